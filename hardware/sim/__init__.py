@@ -1,0 +1,1 @@
+"""Simulated X-ray suite: aortic-arch phantom, MuJoCo guidewire, bi-planar fluoroscopy, scripted expert."""

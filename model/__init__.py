@@ -1,0 +1,1 @@
+"""SplineFormer: B-spline maths, the shape network, datasets, training, evaluation and the navigation policy."""
