@@ -1,0 +1,346 @@
+"""The shape model and the navigation policy, in their own worker process (multiprocessing, spawn).
+
+Frames arrive on a bounded queue (from the control process for the simulator, or from a frame-source thread
+inside this worker for a video file, image folder or capture device). The worker always takes the NEWEST
+frame and drops the stale ones, runs the shape model on every plane, then the policy, and puts one
+`InferenceResult` on a bounded results queue (oldest dropped). A stalled model therefore never backs up the
+control loop, and the GUI never shows an old frame as if it were new.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import queue
+import threading
+import time
+import traceback
+from dataclasses import dataclass
+
+import numpy as np
+
+from console.messages import FrameMsg, InferenceResult, PlanePrediction, WorkerEvent
+
+
+@dataclass(frozen=True)
+class InferenceConfig:
+    """What the inference worker loads and how it reads frames."""
+
+    checkpoint: str | None = None  # shape model checkpoint (None = the one shipped in static/)
+    policy_checkpoint: str | None = None  # navigation policy checkpoint (None = the one shipped in static/)
+    use_policy: bool = True  # load a policy (AUTONOMOUS needs one)
+    source: str = "sim"  # "sim" (frames from the control process) or a source spec (see console.sources)
+    attention_size_px: int = 64  # attention maps are sent to the GUI at this coarse size (uint8)
+    torch_threads: int = 1  # CPU threads for torch in this worker
+    predictor_factory: object = None  # tests only: picklable callable(InferenceConfig) -> predictor
+    policy_factory: object = None  # tests only: picklable callable(InferenceConfig) -> policy runner
+
+    def __post_init__(self) -> None:
+        if not 8 <= self.attention_size_px <= 512:
+            raise ValueError(f"attention_size_px must be within 8..512, got {self.attention_size_px}")
+        if self.torch_threads < 1:
+            raise ValueError("torch_threads must be >= 1")
+
+
+@dataclass(frozen=True)
+class PolicyTarget:
+    """GUI -> worker: the chosen target; also resets the policy's history (new episode or autonomy start)."""
+
+    target: str
+
+
+@dataclass
+class InferenceChannels:
+    frames: object  # mp.Queue of FrameMsg in (bounded; the worker drains it and keeps the newest)
+    results: object  # mp.Queue of InferenceResult out (bounded, oldest dropped)
+    events: object  # mp.Queue of WorkerEvent out
+    commands: object  # mp.Queue of PolicyTarget in
+    shutdown: object  # mp.Event
+    position: object  # mp.Array("d", 3) written by the control process: advance_mm, rotate_deg, known
+
+
+def make_inference_channels(ctx, frames) -> InferenceChannels:
+    return InferenceChannels(
+        frames=frames,
+        results=ctx.Queue(maxsize=2),
+        events=ctx.Queue(maxsize=256),
+        commands=ctx.Queue(maxsize=16),
+        shutdown=ctx.Event(),
+        position=None,
+    )
+
+
+# --------------------------------------------------------------------------------------------- adapters
+
+
+def _coarse_map(attention, size_px: int) -> np.ndarray | None:
+    """(H, W) float attention -> (size, size) uint8 scaled to its own maximum."""
+    import cv2
+
+    if attention is None:
+        return None
+    a = np.asarray(attention, dtype=np.float32)
+    if a.ndim != 2 or a.size == 0 or not np.all(np.isfinite(a)):
+        return None
+    a = cv2.resize(a, (size_px, size_px), interpolation=cv2.INTER_AREA)
+    peak = float(a.max())
+    if peak <= 0:
+        return np.zeros((size_px, size_px), np.uint8)
+    return np.clip(a / peak * 255.0, 0, 255).astype(np.uint8)
+
+
+def to_plane_prediction(prediction, size_px: int) -> PlanePrediction:
+    """A model.predictor.ShapePrediction -> the compact message the GUI and the recorder use."""
+    cross = getattr(prediction, "cross_attention", None)
+    cross_maps = None
+    if cross is not None:
+        maps = [_coarse_map(m, size_px) for m in np.asarray(cross)]
+        if maps and all(m is not None for m in maps):
+            cross_maps = np.stack(maps)  # (n, size, size) uint8
+    return PlanePrediction(
+        curve_px=np.asarray(prediction.curve_px, np.float32).reshape(-1, 2),
+        control_points_px=np.asarray(prediction.control_points_px, np.float32).reshape(-1, 2),
+        tip_px=np.asarray(prediction.tip_px, np.float32).reshape(2),
+        eos_confidence=float(prediction.eos_confidence),
+        valid=bool(prediction.valid),
+        encoder_attention=_coarse_map(getattr(prediction, "encoder_attention", None), size_px),
+        cross_attention=cross_maps,
+        latency_ms=float(getattr(prediction, "latency_ms", 0.0)),
+    )
+
+
+def load_predictor(config: InferenceConfig):
+    if config.predictor_factory is not None:
+        return config.predictor_factory(config)
+    from model.predictor import ShapePredictor
+
+    return ShapePredictor.load(config.checkpoint)
+
+
+class PolicyRunner:
+    """Feeds the real policy (model.policy) from the console's frames and predictions.
+
+    The policy's own state builder is used, so the inputs are built exactly as in training and in
+    `splineformer navigate`: predicted spline per view, target in pixels, robot encoders, short history.
+    """
+
+    def __init__(self, policy) -> None:
+        from model.policy import PolicyStateBuilder
+
+        self.policy = policy
+        self.builder = PolicyStateBuilder(policy.config)
+        self.target: str | None = None
+
+    @property
+    def views(self) -> tuple[str, ...]:
+        return tuple(self.policy.config.views)
+
+    def reset(self, target: str) -> None:
+        self.builder.reset()
+        self.target = target
+
+    def act(self, frame: FrameMsg, predictions: dict, raw: dict, position: tuple[float, float] | None):
+        """(2,) action, or a string saying why the policy cannot act on this frame."""
+        from model.policy import ViewState
+
+        target = self.target or frame.target
+        if target is None:
+            return "no target chosen"
+        missing = [v for v in self.views if v not in raw]
+        if missing:
+            return f"policy needs planes {list(self.views)}, the source has {sorted(raw)}"
+        no_target = [v for v in self.views if v not in frame.target_px]
+        if no_target:
+            return f"target site not marked in plane(s) {no_target}"
+        inserted = frame.inserted_mm if frame.inserted_mm is not None else (position[0] if position else None)
+        rotation = frame.rotation_deg if frame.rotation_deg is not None else (position[1] if position else None)
+        if inserted is None or rotation is None:
+            return "robot position unknown"
+        views = []
+        for v in self.views:
+            h, w = frame.images[v].shape[:2]
+            views.append(ViewState.from_prediction(raw[v], (w, h), frame.target_px[v]))
+        compact, pooled = self.builder.build(views, target, float(inserted), float(rotation))
+        return np.clip(np.asarray(self.policy.act(compact, pooled), np.float64).reshape(2), -1.0, 1.0)
+
+
+def load_policy(config: InferenceConfig):
+    if config.policy_factory is not None:
+        return config.policy_factory(config)
+    from model.policy import SplinePolicy
+
+    path = config.policy_checkpoint or default_policy_checkpoint()
+    return PolicyRunner(SplinePolicy.load(path))
+
+
+def default_policy_checkpoint() -> str:
+    """The policy shipped in static/ (its JSON config names the kind)."""
+    from console.paths import STATIC_DIR
+    from model import policy as policy_module
+
+    default = getattr(policy_module, "DEFAULT_CHECKPOINT", None)
+    if default:
+        return str(default)
+    candidates = sorted(STATIC_DIR.glob("*policy*.json"))
+    if not candidates:
+        raise FileNotFoundError(f"{STATIC_DIR}: no shipped policy checkpoint (*policy*.json); pass --policy-checkpoint")
+    return str(candidates[0])
+
+
+# ------------------------------------------------------------------------------------------- the worker
+
+
+def _put_latest(q, item) -> None:
+    for _ in range(3):
+        try:
+            q.put_nowait(item)
+            return
+        except queue.Full:
+            with contextlib.suppress(queue.Empty):
+                q.get_nowait()
+
+
+def _event(channels: InferenceChannels, kind: str, message: str) -> None:
+    with contextlib.suppress(queue.Full):
+        channels.events.put_nowait(WorkerEvent("inference", kind, message))
+
+
+class _SourceReader(threading.Thread):
+    """Reads a video file / image folder / capture device into a one-slot local queue (newest wins)."""
+
+    def __init__(self, spec: str, channels: InferenceChannels) -> None:
+        super().__init__(name="frame-source", daemon=True)
+        self.spec = spec
+        self.channels = channels
+        self.latest: queue.Queue = queue.Queue(maxsize=1)
+
+    def run(self) -> None:
+        from console.sources import open_source, to_frame_msg
+        from hardware.frames import FrameSourceEnded
+
+        try:
+            source = open_source(self.spec)
+        except (OSError, ValueError) as error:
+            _event(self.channels, "source_ended", f"cannot open source {self.spec}: {error}")
+            return
+        _event(self.channels, "info", f"source {self.spec}: planes {list(source.planes)}")
+        with source:
+            while not self.channels.shutdown.is_set():
+                try:
+                    frame = source.read()
+                except FrameSourceEnded as end:
+                    _event(self.channels, "source_ended", f"source {self.spec} ended{': ' + str(end) if str(end) else ''}")
+                    return
+                except OSError as error:
+                    _event(self.channels, "source_ended", f"source {self.spec} failed: {error}")
+                    return
+                _put_latest(self.latest, to_frame_msg(frame))
+
+    def get(self, timeout: float):
+        return self.latest.get(timeout=timeout)
+
+
+class InferenceLoop:
+    def __init__(self, config: InferenceConfig, channels: InferenceChannels) -> None:
+        self.config = config
+        self.channels = channels
+        self.predictor = None
+        self.policy = None
+        self.target: str | None = None
+
+    def _next_frame(self, reader: _SourceReader | None) -> tuple[FrameMsg | None, int]:
+        """The newest frame (waiting up to 0.1 s) and how many older ones were dropped."""
+        dropped = 0
+        try:
+            frame = reader.get(timeout=0.1) if reader is not None else self.channels.frames.get(timeout=0.1)
+        except queue.Empty:
+            return None, 0
+        if reader is None:
+            while True:
+                try:
+                    frame = self.channels.frames.get_nowait()
+                    dropped += 1
+                except queue.Empty:
+                    break
+        return frame, dropped
+
+    def _drain_commands(self) -> None:
+        while True:
+            try:
+                command = self.channels.commands.get_nowait()
+            except queue.Empty:
+                return
+            if isinstance(command, PolicyTarget):
+                self.target = command.target
+                if self.policy is not None:
+                    self.policy.reset(command.target)
+
+    def run(self) -> None:
+        import torch
+
+        torch.set_num_threads(self.config.torch_threads)
+        self.predictor = load_predictor(self.config)
+        if self.config.use_policy:
+            try:
+                self.policy = load_policy(self.config)
+            except (FileNotFoundError, ValueError, ImportError) as error:
+                _event(self.channels, "warning", f"no navigation policy, AUTONOMOUS disabled: {error}")
+        _event(self.channels, "ready", "shape model loaded" + (" + policy" if self.policy else ""))
+        reader = None
+        if self.config.source != "sim":
+            reader = _SourceReader(self.config.source, self.channels)
+            reader.start()
+        while not self.channels.shutdown.is_set():
+            self._drain_commands()
+            frame, dropped = self._next_frame(reader)
+            if frame is None:
+                continue
+            _put_latest(self.channels.results, self.process(frame, dropped))
+
+    def process(self, frame: FrameMsg, dropped: int) -> InferenceResult:
+        raw: dict = {}
+        predictions: dict[str, PlanePrediction] = {}
+        error = None
+        t0 = time.perf_counter()
+        for plane, image in frame.images.items():
+            try:
+                raw[plane] = self.predictor.predict(image)
+                predictions[plane] = to_plane_prediction(raw[plane], self.config.attention_size_px)
+            except (ValueError, RuntimeError) as failure:
+                error = f"frame {frame.frame_id} plane {plane}: prediction failed: {failure}"
+        model_ms = (time.perf_counter() - t0) * 1e3
+        action = None
+        policy_note = None
+        policy_ms = 0.0
+        if self.policy is not None and error is None:
+            t1 = time.perf_counter()
+            position = None
+            if self.channels.position is not None and self.channels.position[2] > 0.5:
+                position = (float(self.channels.position[0]), float(self.channels.position[1]))
+            if self.policy.target is None and (self.target or frame.target):
+                self.policy.reset(self.target or frame.target)
+            try:
+                answer = self.policy.act(frame, predictions, raw, position)
+            except (ValueError, RuntimeError) as failure:
+                answer = f"policy failed: {failure}"
+            policy_ms = (time.perf_counter() - t1) * 1e3
+            if isinstance(answer, str):
+                policy_note = answer
+            else:
+                action = (float(answer[0]), float(answer[1]))
+        return InferenceResult(
+            frame=frame, predictions=predictions, policy_action=action, model_latency_ms=model_ms,
+            policy_latency_ms=policy_ms, done_s=time.monotonic(), dropped_frames=dropped, error=error,
+            policy_note=policy_note,
+        )
+
+
+def inference_main(config: InferenceConfig, channels: InferenceChannels) -> None:
+    """Process entry point (spawn). A failure is reported on the events queue before the process exits."""
+    try:
+        InferenceLoop(config, channels).run()
+    except BaseException as error:  # noqa: BLE001 - the GUI must learn why the model died
+        detail = "".join(traceback.format_exception_only(type(error), error)).strip()
+        with contextlib.suppress(Exception):
+            channels.events.put(WorkerEvent("inference", "error", f"inference worker failed: {detail}"), timeout=1.0)
+        traceback.print_exc()
+        raise SystemExit(1) from None

@@ -1,0 +1,134 @@
+"""Typed messages between the console's processes (GUI, control loop, inference worker).
+
+All are frozen dataclasses of plain values and numpy arrays, so they pickle across `spawn` processes.
+Times are `time.monotonic()` seconds (CLOCK_MONOTONIC is system-wide on Linux, so they compare across
+processes) unless the name says otherwise.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+# --- GUI -> control process ---------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class MoveRequest:
+    """One control step of motion, in normalised units (action in [-1, 1]^2: 2 mm, 15 deg)."""
+
+    action: tuple[float, float]
+    source: str  # "operator" or "policy"
+    sent_s: float  # monotonic time it was sent; the control loop ignores requests older than its max age
+    frame_id: int | None = None  # the frame the policy saw (None for the operator)
+
+
+@dataclass(frozen=True)
+class NewEpisode:
+    """Simulator only: reset the environment (new anatomy seed, target, wire)."""
+
+    seed: int
+    target: str  # "bca" or "lcca"
+    wire: str = "angled"
+
+
+@dataclass(frozen=True)
+class ResetStop:
+    """Operator pressed "Reset stop": clear the control loop's latch (the GUI also clears the Event)."""
+
+
+@dataclass(frozen=True)
+class Shutdown:
+    """Leave the control loop: stop the robot, disconnect, exit."""
+
+
+# --- control process -> GUI ---------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class ControlStatus:
+    """Published every control tick (or a few times a second for a real robot)."""
+
+    tick: int
+    time_s: float  # monotonic
+    connected: bool
+    state: str
+    advance_mm: float | None
+    rotate_deg: float | None
+    position_known: bool
+    alarm: str | None
+    stopped: bool  # the control loop's latch (STOP seen)
+    applied_action: tuple[float, float]  # what was sent to the robot on this tick (normalised)
+    applied_source: str  # "operator", "policy" or "none"
+    tick_ms: float  # how long the tick's work took
+    rate_hz: float  # measured tick rate
+    target: str | None = None
+    distance_to_target_mm: float | None = None
+    tip_force_n: float | None = None
+    episode_done: bool = False
+    episode_success: bool = False
+    warning: str | None = None
+
+
+@dataclass(frozen=True)
+class StopAck:
+    """The control loop saw the STOP event and stopped the robot."""
+
+    event_set_s: float  # monotonic time the STOP was requested (from the shared Value)
+    robot_stopped_s: float  # monotonic time robot.stop() returned
+
+
+@dataclass(frozen=True)
+class WorkerEvent:
+    """A worker reports something the operator must see (source ended, model failed to load...)."""
+
+    worker: str  # "control" or "inference"
+    kind: str  # "ready", "warning", "error", "source_ended"
+    message: str
+
+
+# --- frames and predictions ---------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class FrameMsg:
+    """A frame travelling from its source through the model to the GUI."""
+
+    frame_id: int
+    acquired_s: float  # monotonic time the frame was produced
+    images: dict[str, np.ndarray]  # plane -> (H, W) uint8
+    target: str | None = None
+    target_px: dict[str, np.ndarray] = field(default_factory=dict)  # plane -> (2,)
+    distance_to_target_mm: float | None = None
+    inserted_mm: float | None = None
+    rotation_deg: float | None = None
+    tip_force_n: float | None = None
+    sim_time_s: float | None = None
+
+
+@dataclass(frozen=True)
+class PlanePrediction:
+    """The shape model's answer for one plane, made small enough to pass between processes."""
+
+    curve_px: np.ndarray  # (S, 2) float32 dense curve, tip first
+    control_points_px: np.ndarray  # (n, 2) float32
+    tip_px: np.ndarray  # (2,) float32
+    eos_confidence: float
+    valid: bool
+    encoder_attention: np.ndarray | None  # (h, w) uint8 0..255, coarse; upsampled for display
+    cross_attention: np.ndarray | None  # (n, h, w) uint8 0..255, one map per predicted token
+    latency_ms: float
+
+
+@dataclass(frozen=True)
+class InferenceResult:
+    frame: FrameMsg
+    predictions: dict[str, PlanePrediction]  # plane -> prediction
+    policy_action: tuple[float, float] | None  # None without a policy (or when it could not act)
+    model_latency_ms: float  # all planes
+    policy_latency_ms: float
+    done_s: float  # monotonic
+    dropped_frames: int  # frames skipped since the previous result (stale ones)
+    error: str | None = None  # the prediction failed for this frame (the message says why)
+    policy_note: str | None = None  # why the policy gave no action for this frame (None when it acted)

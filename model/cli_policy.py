@@ -1,0 +1,160 @@
+"""`splineformer train-policy`: behaviour cloning of the navigation policy from demonstration folders."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+KINDS = ("splineformer", "image-bc")
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser(
+        "train-policy",
+        help="train the navigation policy (spline state or image-only baseline) from demonstrations",
+        description="Behaviour cloning from DIR/demonstrations/episode_*.json (+ DIR/images). The spline policy "
+        "is trained on the shape model's own predictions for every frame (computed once, cached in DIR/cache/).",
+    )
+    p.add_argument("--data", type=Path, nargs="+", required=True, metavar="DIR", help="demonstration folders")
+    p.add_argument("--checkpoint", type=Path, default=None,
+                   help="shape model checkpoint (default: the one shipped in static/)")
+    p.add_argument("--out", type=Path, required=True, metavar="RUN_DIR", help="where policy.* and logs go")
+    p.add_argument("--kind", choices=KINDS, default="splineformer", help="policy kind (default splineformer)")
+    p.add_argument("--epochs", type=int, default=40)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--batch-size", type=int, default=256)
+    p.add_argument("--lr", type=float, default=1e-3)
+    p.add_argument("--val-fraction", type=float, default=0.1, help="share of anatomy seeds held out")
+    p.add_argument("--no-pooled", action="store_true", help="spline policy: do not use pooled encoder features")
+    p.add_argument("--state", choices=("predicted", "gt"), default="predicted",
+                   help="spline state source: the shape model's predictions (default) or, for pipeline "
+                   "development only, the simulator's ground truth from annotations.xml")
+    p.add_argument("--image-px", type=int, default=96, help="image-bc: frame size fed to the CNN")
+    p.add_argument("--threads", type=int, default=1, help="torch CPU threads")
+    p.add_argument("--json", action="store_true", help="print a JSON summary")
+    p.set_defaults(handler=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    import torch
+
+    from model.policy_train import TrainConfig
+
+    torch.set_num_threads(max(1, args.threads))
+    args.out.mkdir(parents=True, exist_ok=True)
+    train = TrainConfig(epochs=args.epochs, batch_size=args.batch_size, learning_rate=args.lr,
+                        val_fraction=args.val_fraction, seed=args.seed)
+    log_file = open(args.out / "train.log", "a")  # noqa: SIM115
+
+    def log(message: str) -> None:
+        log_file.write(message + "\n")
+        log_file.flush()
+
+    try:
+        summary = _train_spline(args, train, log) if args.kind == "splineformer" else _train_image(args, train, log)
+    finally:
+        log_file.close()
+    (args.out / "summary.json").write_text(json.dumps(summary, indent=2))
+    if args.json:
+        print(json.dumps(summary))
+    else:
+        last = summary["history"][-1] if summary["history"] else {}
+        print(f"policy {summary['checkpoint']}: {summary['train_steps']} training steps, "
+              f"{summary['val_steps']} validation steps, best epoch {summary['best_epoch']} "
+              f"val loss {summary['best_val_loss']:.4f} (last epoch train {last.get('train_loss', float('nan')):.4f})")
+    return 0
+
+
+def _train_spline(args, train, log) -> dict:
+    from model.policy import PolicyConfig
+    from model.policy_train import (
+        build_policy_arrays,
+        cached_states,
+        load_episode_records,
+        train_spline_policy,
+    )
+
+    base = PolicyConfig()
+    records = load_episode_records(args.data, base.views)
+    predictor, checkpoint_id = (None, "gt") if args.state == "gt" else load_shape_model(args.checkpoint)
+    if args.state == "gt":
+        print("train-policy: WARNING --state gt trains on ground truth; for development only", file=sys.stderr)
+    states = cached_states(records, base.views, state=args.state, predictor=predictor, checkpoint_id=checkpoint_id)
+    pooled_dim = 0
+    if not args.no_pooled and args.state == "predicted":
+        first = next(iter(states.values()))
+        pooled_dim = 0 if first.pooled is None else int(first.pooled.shape[1])
+    config = PolicyConfig(pooled_dim=pooled_dim)
+    arrays = build_policy_arrays(records, states, config)
+    meta = _meta(args, records, checkpoint_id)
+    policy, info = train_spline_policy(arrays, config, train, out_dir=args.out, meta=meta, log=log)
+    return _summary(args, policy, info)
+
+
+def _train_image(args, train, log) -> dict:
+    from model.image_bc import ImageBCConfig
+    from model.policy_train import build_image_arrays, load_episode_records, train_image_bc
+
+    config = ImageBCConfig(image_px=args.image_px)
+    records = load_episode_records(args.data, config.views)
+    frames, side, actions, seeds = build_image_arrays(records, config)
+    meta = _meta(args, records, None)
+    policy, info = train_image_bc(frames, side, actions, seeds, config, train, out_dir=args.out, meta=meta, log=log)
+    return _summary(args, policy, info)
+
+
+def load_shape_model(checkpoint: Path | None):
+    """(predictor, short checkpoint id) — the id keys the prediction cache."""
+    from model.policy_train import file_digest
+    from model.predictor import ShapePredictor
+
+    predictor = ShapePredictor.load(checkpoint)
+    return predictor, shape_checkpoint_id(predictor, checkpoint, file_digest)
+
+
+def shape_checkpoint_id(predictor, checkpoint: Path | None, digest) -> str:
+    for candidate in (checkpoint, getattr(predictor, "checkpoint_path", None), getattr(predictor, "path", None)):
+        if candidate is None:
+            continue
+        path = Path(candidate)
+        for p in (path, path.with_suffix(".safetensors")):
+            if p.is_file():
+                return digest(p)
+    return "default"
+
+
+def _meta(args, records, checkpoint_id) -> dict:
+    seeds = sorted({r.seed for r in records if r.seed is not None})
+    sources: dict[str, int] = {}
+    for r in records:
+        sources[r.source] = sources.get(r.source, 0) + 1
+    return {
+        "kind": args.kind,
+        "data": [str(d) for d in args.data],
+        "episodes": len(records),
+        "steps": sum(len(r.steps) for r in records),
+        "episode_sources": sources,
+        "anatomy_seeds": {"min": seeds[0] if seeds else None, "max": seeds[-1] if seeds else None,
+                          "count": len(seeds)},
+        "targets": sorted({r.target for r in records}),
+        "state": getattr(args, "state", "image"),
+        "shape_checkpoint_id": checkpoint_id,
+        "shape_checkpoint": None if args.checkpoint is None else str(args.checkpoint),
+        "train_seed": args.seed,
+        "epochs": args.epochs,
+    }
+
+
+def _summary(args, policy, info) -> dict:
+    return {
+        "kind": args.kind,
+        "checkpoint": str(args.out / "policy.safetensors"),
+        "train_steps": info["train_steps"],
+        "val_steps": info["val_steps"],
+        "best_epoch": policy.meta.get("epoch"),
+        "best_val_loss": policy.meta.get("val_loss"),
+        "train_seconds": policy.meta.get("train_seconds"),
+        "history": info["history"],
+    }

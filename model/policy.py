@@ -1,0 +1,417 @@
+"""Behaviour-cloning navigation policy on the compact SplineFormer state (DESIGN.md §1).
+
+The state of one control step is built from what the console really has: per view (AP and lateral) the
+*predicted* guidewire spline (its curve sampled from the tip, the tip, the shape model's EOS confidence),
+the pooled encoder features, the target site marked on the roadmap (pixels in each view), the chosen target,
+the robot's own encoders (inserted length, rotation) and a short history (the last few executed moves and
+tip displacements). `PolicyStateBuilder` turns a stream of those into fixed-size vectors, in exactly the
+same way for training (over recorded demonstrations) and at test time (in the loop), so inputs match.
+
+`PolicyNet` is an MLP on the normalised compact vector plus a small projection of the pooled features,
+with a tanh head giving the action `a in [-1,1]^2` (translation, rotation; hardware.robot units).
+Checkpoints are `NAME.safetensors` (weights and normalisation) plus `NAME.json` (config and metadata).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections import deque
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+
+import numpy as np
+
+from hardware.robot import MAX_ADVANCE_MM_PER_STEP, MAX_ROTATE_DEG_PER_STEP
+
+POLICY_KIND = "splineformer-policy"
+VIEWS = ("ap", "lat")
+INSERTED_SCALE_MM = 400.0  # inserted length is divided by this before entering the network
+
+
+@dataclass(frozen=True)
+class PolicyConfig:
+    """Shape of the policy's input and network. Validated on creation; stored in every checkpoint."""
+
+    views: tuple[str, ...] = VIEWS  # planes read every step, in this order
+    targets: tuple[str, ...] = ("bca", "lcca", "lsa")  # one-hot order of the chosen target
+    tip_points: int = 10  # curve points sampled from the tip at fixed arc-length spacing (per view)
+    tip_spacing: float = 0.02  # spacing of those points as a fraction of the image width
+    body_points: int = 6  # points spread evenly over the whole predicted curve (per view)
+    history: int = 4  # previous steps whose executed move and tip displacement are appended
+    pooled_dim: int = 0  # length of the shape model's pooled features per view (0 = not used)
+    pooled_proj: int = 32  # pooled features (all views) are projected to this many values
+    hidden: int = 256  # width of the MLP layers
+    layers: int = 3  # number of hidden layers
+    dropout: float = 0.1  # dropout after each hidden layer (training only)
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "views", tuple(self.views))
+        object.__setattr__(self, "targets", tuple(self.targets))
+        if not self.views:
+            raise ValueError("PolicyConfig.views must name at least one plane")
+        if not self.targets:
+            raise ValueError("PolicyConfig.targets must name at least one target")
+        for name in ("tip_points", "body_points", "hidden", "layers"):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"PolicyConfig.{name} must be >= 1, got {getattr(self, name)}")
+        if self.history < 0 or self.pooled_dim < 0 or self.pooled_proj < 1:
+            raise ValueError("PolicyConfig.history and pooled_dim must be >= 0, pooled_proj >= 1")
+        if not 0.0 < self.tip_spacing < 0.5:
+            raise ValueError(f"PolicyConfig.tip_spacing must be in (0, 0.5), got {self.tip_spacing}")
+        if not 0.0 <= self.dropout < 1.0:
+            raise ValueError(f"PolicyConfig.dropout must be in [0, 1), got {self.dropout}")
+
+    @property
+    def per_view_dim(self) -> int:
+        # tip (2) + tip points rel. tip (2*T) + body points (2*B) + target rel. tip (2) + target (2) + eos, valid
+        return 2 + 2 * self.tip_points + 2 * self.body_points + 2 + 2 + 2
+
+    @property
+    def compact_dim(self) -> int:
+        """Length of the compact state vector (everything except the pooled features)."""
+        per_history = 2 + 2 * len(self.views)  # executed (advance, rotate) + tip displacement per view
+        return (
+            len(self.views) * self.per_view_dim
+            + len(self.targets)
+            + 3  # sin, cos of rotation; inserted length
+            + self.history * per_history
+        )
+
+    @property
+    def pooled_total(self) -> int:
+        return self.pooled_dim * len(self.views)
+
+    def to_json(self) -> dict:
+        return asdict(self)
+
+    @staticmethod
+    def from_json(payload: dict) -> PolicyConfig:
+        known = {f.name for f in fields(PolicyConfig)}
+        unknown = set(payload) - known
+        if unknown:
+            raise ValueError(f"policy config has unknown fields {sorted(unknown)}")
+        return PolicyConfig(**payload)
+
+
+@dataclass(frozen=True)
+class ViewState:
+    """What the shape model (or, as a stand-in, the simulator's ground truth) says about one view."""
+
+    curve_px: np.ndarray  # (S, 2) points along the wire, tip first, pixels
+    image_size_px: tuple[int, int]  # (W, H)
+    target_px: np.ndarray  # (2,) target site in this view, pixels
+    eos_confidence: float = 1.0
+    valid: bool = True
+    pooled: np.ndarray | None = None  # (d,) pooled encoder features, None when unavailable
+
+    @staticmethod
+    def from_prediction(prediction, image_size_px: tuple[int, int], target_px) -> ViewState:
+        """From a model.predictor.ShapePrediction (curve_px, tip_px, eos_confidence, valid, pooled_features)."""
+        curve = np.asarray(prediction.curve_px, dtype=np.float64).reshape(-1, 2)
+        tip = np.asarray(prediction.tip_px, dtype=np.float64).reshape(2)
+        if curve.shape[0] == 0 or not np.all(np.isfinite(curve)):
+            curve = tip[None, :]
+        elif np.linalg.norm(curve[0] - tip) > np.linalg.norm(curve[-1] - tip):
+            curve = curve[::-1]
+        pooled = getattr(prediction, "pooled_features", None)
+        return ViewState(
+            curve_px=curve,
+            image_size_px=(int(image_size_px[0]), int(image_size_px[1])),
+            target_px=np.asarray(target_px, dtype=np.float64).reshape(2),
+            eos_confidence=float(getattr(prediction, "eos_confidence", 1.0)),
+            valid=bool(getattr(prediction, "valid", True)),
+            pooled=None if pooled is None else np.asarray(pooled, dtype=np.float32).reshape(-1),
+        )
+
+
+def resample_from_tip(curve_px: np.ndarray, spacing_px: float, count: int) -> np.ndarray:
+    """`count` points at arc length 0, spacing, 2*spacing, ... from the tip; past the end the last point."""
+    curve = np.asarray(curve_px, dtype=np.float64).reshape(-1, 2)
+    if curve.shape[0] == 1:
+        return np.repeat(curve, count, axis=0)
+    seg = np.linalg.norm(np.diff(curve, axis=0), axis=1)
+    cum = np.concatenate([[0.0], np.cumsum(seg)])
+    s = np.minimum(np.arange(count) * spacing_px, cum[-1])
+    return np.stack([np.interp(s, cum, curve[:, 0]), np.interp(s, cum, curve[:, 1])], axis=1)  # (count, 2)
+
+
+def resample_even(curve_px: np.ndarray, count: int) -> np.ndarray:
+    """`count` points spread evenly by arc length over the whole curve, tip first."""
+    curve = np.asarray(curve_px, dtype=np.float64).reshape(-1, 2)
+    if curve.shape[0] == 1:
+        return np.repeat(curve, count, axis=0)
+    seg = np.linalg.norm(np.diff(curve, axis=0), axis=1)
+    cum = np.concatenate([[0.0], np.cumsum(seg)])
+    s = np.linspace(0.0, cum[-1], count)
+    return np.stack([np.interp(s, cum, curve[:, 0]), np.interp(s, cum, curve[:, 1])], axis=1)  # (count, 2)
+
+
+def encode_view(view: ViewState, config: PolicyConfig) -> np.ndarray:
+    """(per_view_dim,) features of one view; positions in image-width units, centred on the image."""
+    w, h = view.image_size_px
+    scale = float(max(w, h))
+    centre = np.array([w / 2.0, h / 2.0])
+    curve = np.asarray(view.curve_px, dtype=np.float64).reshape(-1, 2)
+    tip = curve[0]
+    near = resample_from_tip(curve, config.tip_spacing * w, config.tip_points)  # (T, 2)
+    body = resample_even(curve, config.body_points)  # (B, 2)
+    target = np.asarray(view.target_px, dtype=np.float64).reshape(2)
+    parts = [
+        (tip - centre) / scale * 2.0,
+        ((near - tip) / (config.tip_spacing * w * config.tip_points)).reshape(-1),
+        ((body - centre) / scale * 2.0).reshape(-1),
+        (target - tip) / scale * 2.0,
+        (target - centre) / scale * 2.0,
+        [float(view.eos_confidence), 1.0 if view.valid else 0.0],
+    ]
+    return np.concatenate([np.asarray(p, dtype=np.float64).reshape(-1) for p in parts]).astype(np.float32)
+
+
+@dataclass
+class PolicyStateBuilder:
+    """Turns one episode's stream of observations into policy inputs, keeping the short history.
+
+    Call `reset()` at the start of an episode, then `build(...)` once per control step, in order.
+    The executed move of the previous step is read off the robot's encoders (change of inserted length
+    and rotation), so it is the same whether the move came from the expert, noise or the policy.
+    """
+
+    config: PolicyConfig
+    _moves: deque = field(init=False)
+    _tip_deltas: deque = field(init=False)
+    _last_tips: np.ndarray | None = field(init=False, default=None)
+    _last_robot: tuple[float, float] | None = field(init=False, default=None)
+    _last_valid: list | None = field(init=False, default=None)
+
+    def __post_init__(self) -> None:
+        self.reset()
+
+    def reset(self) -> None:
+        k = self.config.history
+        n = len(self.config.views)
+        self._moves = deque([np.zeros(2, np.float32)] * k, maxlen=max(k, 1))
+        self._tip_deltas = deque([np.zeros(2 * n, np.float32)] * k, maxlen=max(k, 1))
+        self._last_tips = None
+        self._last_robot = None
+        self._last_valid = None
+
+    def build(
+        self, views: list[ViewState], target: str, inserted_mm: float, rotation_deg: float
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Returns (compact (compact_dim,), pooled (pooled_total,)) float32 for this step."""
+        cfg = self.config
+        if len(views) != len(cfg.views):
+            raise ValueError(f"policy expects {len(cfg.views)} views {cfg.views}, got {len(views)}")
+        if target not in cfg.targets:
+            raise ValueError(f"unknown target {target!r}; this policy knows {list(cfg.targets)}")
+        # An invalid prediction (the shape model found no wire) falls back to the last valid one of that view.
+        if self._last_valid is None:
+            self._last_valid = list(views)
+        views = [v if v.valid or self._last_valid[i] is None else _as_stale(self._last_valid[i], v)
+                 for i, v in enumerate(views)]
+        self._last_valid = [v if v.valid else self._last_valid[i] for i, v in enumerate(views)]
+
+        tips = np.concatenate(
+            [(np.asarray(v.curve_px[0], np.float64) / max(v.image_size_px)) * 2.0 for v in views]
+        )
+        if cfg.history:
+            if self._last_robot is not None:
+                move = np.array(
+                    [(inserted_mm - self._last_robot[0]) / MAX_ADVANCE_MM_PER_STEP,
+                     (rotation_deg - self._last_robot[1]) / MAX_ROTATE_DEG_PER_STEP],
+                    np.float32,
+                )
+                self._moves.append(np.clip(move, -3.0, 3.0))
+                self._tip_deltas.append(np.clip((tips - self._last_tips) * 10.0, -3.0, 3.0).astype(np.float32))
+        self._last_tips = tips
+        self._last_robot = (float(inserted_mm), float(rotation_deg))
+
+        one_hot = np.zeros(len(cfg.targets), np.float32)
+        one_hot[cfg.targets.index(target)] = 1.0
+        rot = math.radians(rotation_deg)
+        parts = [encode_view(v, cfg) for v in views]
+        parts.append(one_hot)
+        parts.append(np.array([math.sin(rot), math.cos(rot), inserted_mm / INSERTED_SCALE_MM], np.float32))
+        if cfg.history:
+            parts.extend(list(self._moves))
+            parts.extend(list(self._tip_deltas))
+        compact = np.concatenate(parts).astype(np.float32)
+        assert compact.shape == (cfg.compact_dim,), (compact.shape, cfg.compact_dim)
+        if cfg.pooled_dim:
+            pooled = []
+            for v in views:
+                if v.pooled is None:
+                    pooled.append(np.zeros(cfg.pooled_dim, np.float32))
+                elif v.pooled.shape != (cfg.pooled_dim,):
+                    raise ValueError(f"pooled features have length {v.pooled.shape[0]}, policy expects {cfg.pooled_dim}")
+                else:
+                    pooled.append(v.pooled.astype(np.float32))
+            pooled_vec = np.concatenate(pooled)
+        else:
+            pooled_vec = np.zeros(0, np.float32)
+        return compact, pooled_vec
+
+
+def _as_stale(last: ViewState, now: ViewState) -> ViewState:
+    """The last valid view state, marked invalid, with the current target and pooled features."""
+    return ViewState(last.curve_px, now.image_size_px, now.target_px, now.eos_confidence, False,
+                     now.pooled if now.pooled is not None else last.pooled)
+
+
+# ----------------------------------------------------------------------------------------------- network
+
+
+def _torch():
+    import torch
+
+    return torch
+
+
+def build_network(config: PolicyConfig):
+    """The policy network: normalise -> MLP -> tanh. Normalisation statistics are buffers (saved with it)."""
+    torch = _torch()
+    nn = torch.nn
+
+    class PolicyNet(nn.Module):
+        def __init__(self, cfg: PolicyConfig) -> None:
+            super().__init__()
+            self.config = cfg
+            self.register_buffer("compact_mean", torch.zeros(cfg.compact_dim))
+            self.register_buffer("compact_std", torch.ones(cfg.compact_dim))
+            width_in = cfg.compact_dim
+            if cfg.pooled_dim:
+                self.register_buffer("pooled_mean", torch.zeros(cfg.pooled_total))
+                self.register_buffer("pooled_std", torch.ones(cfg.pooled_total))
+                self.pooled = nn.Sequential(nn.Linear(cfg.pooled_total, cfg.pooled_proj), nn.Tanh())
+                width_in += cfg.pooled_proj
+            layers: list = []
+            for i in range(cfg.layers):
+                layers += [nn.Linear(width_in if i == 0 else cfg.hidden, cfg.hidden), nn.GELU(),
+                           nn.Dropout(cfg.dropout)]
+            self.mlp = nn.Sequential(*layers)
+            self.head = nn.Linear(cfg.hidden, 2)
+
+        def forward(self, compact, pooled=None):  # compact (B, C), pooled (B, P) -> action (B, 2)
+            x = (compact - self.compact_mean) / self.compact_std
+            if self.config.pooled_dim:
+                if pooled is None:
+                    raise ValueError("this policy needs pooled features")
+                p = (pooled - self.pooled_mean) / self.pooled_std
+                x = torch.cat([x, self.pooled(p)], dim=1)
+            return torch.tanh(self.head(self.mlp(x)))
+
+        def set_normalisation(self, compact: np.ndarray, pooled: np.ndarray | None = None) -> None:
+            """Set input statistics from training inputs compact (N, C), pooled (N, P)."""
+            self.compact_mean.copy_(torch.as_tensor(compact.mean(0), dtype=torch.float32))
+            self.compact_std.copy_(torch.as_tensor(compact.std(0) + 1e-3, dtype=torch.float32))
+            if self.config.pooled_dim and pooled is not None:
+                self.pooled_mean.copy_(torch.as_tensor(pooled.mean(0), dtype=torch.float32))
+                self.pooled_std.copy_(torch.as_tensor(pooled.std(0) + 1e-3, dtype=torch.float32))
+
+    return PolicyNet(config)
+
+
+# -------------------------------------------------------------------------------------------- checkpoints
+
+
+def checkpoint_paths(path: Path) -> tuple[Path, Path]:
+    """`run/policy` or `run/policy.safetensors` or `run/policy.json` -> (weights, config) paths."""
+    path = Path(path)
+    if path.suffix in (".safetensors", ".json"):
+        path = path.with_suffix("")
+    return path.with_suffix(".safetensors"), path.with_suffix(".json")
+
+
+def save_checkpoint(path: Path, network, *, kind: str, config_json: dict, meta: dict | None = None) -> Path:
+    """Write weights (safetensors) and `{kind, config, meta}` (JSON) side by side; returns the weights path."""
+    from safetensors.torch import save_file
+
+    weights, config_path = checkpoint_paths(path)
+    weights.parent.mkdir(parents=True, exist_ok=True)
+    state = {k: v.detach().cpu().contiguous() for k, v in network.state_dict().items()}
+    tmp = weights.with_suffix(".safetensors.tmp")
+    save_file(state, str(tmp))
+    tmp.replace(weights)
+    payload = {"kind": kind, "config": config_json, "meta": meta or {}}
+    config_path.write_text(json.dumps(payload, indent=2, default=_json_default))
+    return weights
+
+
+def _json_default(value):
+    if isinstance(value, (np.floating, np.integer)):
+        return value.item()
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, Path):
+        return str(value)
+    raise TypeError(f"cannot write {type(value).__name__} to JSON")
+
+
+def read_checkpoint_json(path: Path, expected_kind: str) -> tuple[dict, dict, Path]:
+    """(config dict, meta dict, weights path) of a checkpoint, with clear errors for what is wrong."""
+    weights, config_path = checkpoint_paths(path)
+    if not config_path.exists():
+        raise FileNotFoundError(f"{config_path}: policy checkpoint config not found")
+    if not weights.exists():
+        raise FileNotFoundError(f"{weights}: policy checkpoint weights not found")
+    try:
+        payload = json.loads(config_path.read_text())
+    except json.JSONDecodeError as error:
+        raise ValueError(f"{config_path}: not valid JSON ({error})") from error
+    if not isinstance(payload, dict) or "config" not in payload:
+        raise ValueError(f"{config_path}: missing field 'config'")
+    if payload.get("kind") != expected_kind:
+        raise ValueError(f"{config_path}: checkpoint kind is {payload.get('kind')!r}, expected {expected_kind!r}")
+    return dict(payload["config"]), dict(payload.get("meta", {})), weights
+
+
+def load_state_dict_into(network, weights: Path) -> None:
+    from safetensors import SafetensorError
+    from safetensors.torch import load_file
+
+    try:
+        state = load_file(str(weights))
+    except (SafetensorError, OSError, ValueError) as error:
+        raise ValueError(f"{weights}: cannot read safetensors weights ({error})") from error
+    own = network.state_dict()
+    missing = sorted(set(own) - set(state))
+    unexpected = sorted(set(state) - set(own))
+    if missing or unexpected:
+        raise ValueError(f"{weights}: weights do not match the config (missing {missing[:3]}, unexpected {unexpected[:3]})")
+    for key, tensor in state.items():
+        if tuple(tensor.shape) != tuple(own[key].shape):
+            raise ValueError(f"{weights}: tensor {key} has shape {tuple(tensor.shape)}, config needs {tuple(own[key].shape)}")
+    network.load_state_dict(state)
+
+
+@dataclass
+class SplinePolicy:
+    """A loaded policy: config + network (eval mode) + metadata."""
+
+    config: PolicyConfig
+    network: object
+    meta: dict
+
+    def save(self, path: Path) -> Path:
+        return save_checkpoint(path, self.network, kind=POLICY_KIND, config_json=self.config.to_json(), meta=self.meta)
+
+    @staticmethod
+    def load(path: Path) -> SplinePolicy:
+        config_json, meta, weights = read_checkpoint_json(path, POLICY_KIND)
+        try:
+            config = PolicyConfig.from_json(config_json)
+        except (TypeError, ValueError) as error:
+            raise ValueError(f"{checkpoint_paths(path)[1]}: bad policy config ({error})") from error
+        network = build_network(config)
+        load_state_dict_into(network, weights)
+        network.eval()
+        return SplinePolicy(config, network, meta)
+
+    def act(self, compact: np.ndarray, pooled: np.ndarray) -> np.ndarray:
+        """(2,) action in [-1, 1] for one state."""
+        torch = _torch()
+        with torch.no_grad():
+            c = torch.as_tensor(compact, dtype=torch.float32).reshape(1, -1)
+            p = torch.as_tensor(pooled, dtype=torch.float32).reshape(1, -1) if self.config.pooled_dim else None
+            return self.network(c, p)[0].numpy().astype(np.float64)

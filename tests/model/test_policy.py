@@ -1,0 +1,161 @@
+"""Policy state encoding, network and checkpoints (model/policy.py, model/image_bc.py)."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+
+import numpy as np
+import pytest
+import torch
+
+from model.image_bc import ImageBCConfig, ImageBCPolicy, ImageBCStateBuilder
+from model.image_bc import build_network as build_cnn
+from model.policy import (
+    PolicyConfig,
+    PolicyStateBuilder,
+    SplinePolicy,
+    ViewState,
+    build_network,
+    encode_view,
+    resample_from_tip,
+)
+
+torch.set_num_threads(1)
+
+
+def _curve(tip=(100.0, 60.0), length=80.0, n=30):
+    s = np.linspace(0.0, length, n)
+    return np.stack([tip[0] + 0.0 * s, tip[1] + s], axis=1)  # straight down from the tip
+
+
+def _views(tip=(100.0, 60.0), pooled=None):
+    return [ViewState(_curve(tip), (256, 256), np.array([150.0, 20.0]), 0.9, True, pooled) for _ in range(2)]
+
+
+def test_config_rejects_bad_values():
+    with pytest.raises(ValueError, match="tip_points"):
+        PolicyConfig(tip_points=0)
+    with pytest.raises(ValueError, match="tip_spacing"):
+        PolicyConfig(tip_spacing=0.9)
+    with pytest.raises(ValueError, match="unknown fields"):
+        PolicyConfig.from_json({"nonsense": 1})
+    assert PolicyConfig.from_json(PolicyConfig(history=2).to_json()) == PolicyConfig(history=2)
+
+
+def test_resample_from_tip_spacing_and_padding():
+    points = resample_from_tip(_curve(length=20.0), spacing_px=5.0, count=6)
+    np.testing.assert_allclose(points[:, 1] - 60.0, [0, 5, 10, 15, 20, 20], atol=1e-9)
+
+
+def test_encode_view_is_tip_relative_for_the_near_part():
+    cfg = PolicyConfig()
+    a = encode_view(_views((100.0, 60.0))[0], cfg)
+    b = encode_view(_views((120.0, 70.0))[0], cfg)
+    near = slice(2, 2 + 2 * cfg.tip_points)
+    np.testing.assert_allclose(a[near], b[near], atol=1e-6)  # same shape, shifted: same near-tip code
+    assert not np.allclose(a[:2], b[:2])  # but the tip position differs
+    assert a.shape == (cfg.per_view_dim,)
+
+
+def test_from_prediction_orders_the_curve_tip_first():
+    @dataclass
+    class Pred:
+        curve_px: np.ndarray
+        tip_px: np.ndarray
+        eos_confidence: float = 0.8
+        valid: bool = True
+        pooled_features: np.ndarray = np.zeros(4, np.float32)
+
+    curve = _curve()
+    view = ViewState.from_prediction(Pred(curve[::-1], curve[0]), (256, 256), (1.0, 2.0))
+    np.testing.assert_allclose(view.curve_px[0], curve[0])
+    assert view.pooled.shape == (4,)
+
+
+def test_builder_history_reads_moves_off_the_encoders():
+    cfg = PolicyConfig(history=2)
+    builder = PolicyStateBuilder(cfg)
+    c0, _ = builder.build(_views(), "lcca", inserted_mm=10.0, rotation_deg=0.0)
+    c1, _ = builder.build(_views(), "lcca", inserted_mm=11.0, rotation_deg=-15.0)
+    assert c0.shape == c1.shape == (cfg.compact_dim,)
+    hist = c1[-(2 * 2 + 2 * 2 * 2):]  # 2 moves (2 each), then 2 tip displacements (4 each)
+    np.testing.assert_allclose(hist[2:4], [0.5, -1.0], atol=1e-6)  # newest move: +1 mm / 2, -15 deg / 15
+    np.testing.assert_allclose(hist[0:2], [0.0, 0.0])
+    builder.reset()
+    c2, _ = builder.build(_views(), "lcca", inserted_mm=11.0, rotation_deg=-15.0)
+    np.testing.assert_allclose(c2[-12:], 0.0)
+    with pytest.raises(ValueError, match="unknown target"):
+        builder.build(_views(), "aorta", 0.0, 0.0)
+
+
+def test_builder_falls_back_to_last_valid_view():
+    cfg = PolicyConfig(history=0)
+    builder = PolicyStateBuilder(cfg)
+    good = builder.build(_views((100.0, 60.0)), "bca", 0.0, 0.0)[0]
+    bad_views = [ViewState(_curve((10.0, 10.0)), (256, 256), np.array([150.0, 20.0]), 0.1, False) for _ in range(2)]
+    stale = builder.build(bad_views, "bca", 0.0, 0.0)[0]
+    np.testing.assert_allclose(stale[:2], good[:2])  # tip from the last valid prediction
+    valid_flag = cfg.per_view_dim - 1
+    assert stale[valid_flag] == 0.0 and good[valid_flag] == 1.0
+
+
+def test_checkpoint_roundtrip_and_errors(tmp_path):
+    cfg = PolicyConfig(pooled_dim=8, hidden=32, layers=2)
+    net = build_network(cfg)
+    rng = np.random.default_rng(0)
+    net.set_normalisation(rng.normal(size=(50, cfg.compact_dim)).astype(np.float32),
+                          rng.normal(size=(50, cfg.pooled_total)).astype(np.float32))
+    net.eval()
+    policy = SplinePolicy(cfg, net, {"note": "test"})
+    policy.save(tmp_path / "p")
+    loaded = SplinePolicy.load(tmp_path / "p.safetensors")
+    compact, pooled = PolicyStateBuilder(cfg).build(_views(pooled=np.ones(8, np.float32)), "bca", 5.0, 30.0)
+    np.testing.assert_allclose(policy.act(compact, pooled), loaded.act(compact, pooled), atol=1e-6)
+    action = loaded.act(compact, pooled)
+    assert action.shape == (2,) and np.all(np.abs(action) <= 1.0)
+    assert loaded.meta["note"] == "test"
+
+    with pytest.raises(FileNotFoundError, match="config not found"):
+        SplinePolicy.load(tmp_path / "missing")
+    # a config that does not match the weights
+    payload = json.loads((tmp_path / "p.json").read_text())
+    payload["config"]["hidden"] = 64
+    (tmp_path / "p.json").write_text(json.dumps(payload))
+    with pytest.raises(ValueError, match="shape"):
+        SplinePolicy.load(tmp_path / "p")
+    payload["kind"] = "something-else"
+    (tmp_path / "p.json").write_text(json.dumps(payload))
+    with pytest.raises(ValueError, match="kind"):
+        SplinePolicy.load(tmp_path / "p")
+    (tmp_path / "p.json").write_text("{not json")
+    with pytest.raises(ValueError, match="not valid JSON"):
+        SplinePolicy.load(tmp_path / "p")
+    (tmp_path / "q.json").write_text(json.dumps({"kind": "splineformer-policy", "config": {}}))
+    (tmp_path / "q.safetensors").write_bytes(b"garbage")
+    with pytest.raises(ValueError, match="safetensors"):
+        SplinePolicy.load(tmp_path / "q")
+
+
+def test_image_bc_builder_network_and_checkpoint(tmp_path):
+    cfg = ImageBCConfig(image_px=32, channels=(8, 8), hidden=16, history=2)
+    builder = ImageBCStateBuilder(cfg)
+    rng = np.random.default_rng(1)
+    images = {v: rng.integers(0, 255, size=(128, 128), dtype=np.uint8) for v in cfg.views}
+    target_px = {v: np.array([64.0, 0.0]) for v in cfg.views}
+    builder.build(images, target_px, "bca", 0.0, 0.0)
+    frames, side = builder.build(images, target_px, "bca", 2.0, 15.0)
+    assert frames.shape == (2, 32, 32) and frames.min() >= -1.0 and frames.max() <= 1.0
+    assert side.shape == (cfg.side_dim,)
+    np.testing.assert_allclose(side[-2:], [1.0, 1.0])  # newest move: full advance, full rotation
+    np.testing.assert_allclose(side[3:5], [0.0, -1.0])  # target (64, 0) in a 128 frame: top centre
+    net = build_cnn(cfg)
+    net.eval()
+    policy = ImageBCPolicy(cfg, net, {})
+    policy.save(tmp_path / "cnn")
+    loaded = ImageBCPolicy.load(tmp_path / "cnn")
+    np.testing.assert_allclose(policy.act(frames, side), loaded.act(frames, side), atol=1e-6)
+    with pytest.raises(ValueError, match="kind"):
+        SplinePolicy.load(tmp_path / "cnn")
+    with pytest.raises(ValueError, match="lacks views"):
+        builder.build({"ap": images["ap"]}, target_px, "bca", 0.0, 0.0)
