@@ -15,7 +15,13 @@ from console.errors import CommandError
 
 # Modules that define `register(subparsers)`; each adds working subcommands only.
 COMMAND_MODULES = [
+    "console.cli_console",
+    "hardware.cli_robot",
+    "hardware.sim.cli_simulate",
     "model.cli_dataset",
+    "model.cli_policy",
+    "model.cli_train",
+    "model.cli_evaluate",
 ]
 
 

@@ -45,9 +45,12 @@ class ControlConfig:
 
     robot: str = "sim"  # "sim" (the MuJoCo simulator's wire) or "grbl" (the real robot on a serial port)
     serial_port: str | None = None  # serial device of the GRBL robot (required for robot="grbl")
-    rate_hz: float = 20.0  # control ticks per second (one simulator step or one robot move per tick)
+    rate_hz: float | None = None  # control ticks per second (None: the simulator's real time, 20 for GRBL)
     max_command_age_s: float = 0.3  # move requests older than this are ignored (watchdog)
     publish_frames: bool = True  # simulator only: render and publish frames (False when another source is used)
+    fluoro_fps: float = 20.0  # simulator only: fluoroscopy frames per second
+    settle_ticks: int = 3  # simulator only: physics keeps running this many ticks after the last move
+    policy_wait_s: float = 0.3  # simulator autonomy: how long a tick waits for the policy's answer
     seed: int = 0  # simulator: anatomy seed of the first episode
     target: str = "bca"  # simulator: target of the first episode
     wire: str = "angled"  # simulator: wire of the first episode
@@ -59,8 +62,10 @@ class ControlConfig:
             raise ValueError(f"--robot must be one of {ROBOT_KINDS}, got {self.robot!r}")
         if self.robot == "grbl" and not self.serial_port:
             raise ValueError("--robot grbl needs --serial-port (e.g. /dev/ttyACM0)")
-        if not 1.0 <= self.rate_hz <= 200.0:
+        if self.rate_hz is not None and not 1.0 <= self.rate_hz <= 200.0:
             raise ValueError(f"control rate_hz must be within 1..200, got {self.rate_hz}")
+        if not 1.0 <= self.fluoro_fps <= 60.0:
+            raise ValueError(f"fluoro_fps must be within 1..60, got {self.fluoro_fps}")
         if self.max_command_age_s <= 0:
             raise ValueError("max_command_age_s must be > 0")
         if self.target not in ("bca", "lcca", "lsa"):
@@ -86,90 +91,216 @@ class TickResult:
     warning: str | None = None
 
 
-class SimPlant:
-    """The simulator: a NavigationEnv stepped once per tick with the tick's action (zero when idle).
+@dataclass(frozen=True)
+class _SimSnapshot:
+    """The simulator state after a physics step, read by the fluoroscope thread."""
 
-    The env is the simulated robot and the simulated fluoroscope at once; after an episode ends the last
-    frame is republished (so the operator keeps seeing it) and the wire is not moved until a NewEpisode.
+    renderer: object  # hardware.sim.fluoro.FluoroRenderer of this anatomy
+    params: object  # FrameParams of this episode (dose, contrast, blur: fixed during an episode)
+    contrast: bool
+    wire_mm: np.ndarray  # (N, 3) tip first
+    target_point_mm: np.ndarray  # (3,)
+    target: str
+    step_index: int
+    sim_time_s: float
+    inserted_mm: float
+    rotation_deg: float
+    tip_force_n: float
+    distance_to_target_mm: float
+
+
+class SimPlant:
+    """The simulator: a NavigationEnv (physics only) stepped once per tick, plus a fluoroscope thread.
+
+    Physics: one env step (`control_dt_s` of simulated time) per tick with the tick's action; when the wire
+    has been still for `settle_ticks`, physics pauses (nothing moves) until the next move.
+    Fluoroscope: like a real imager it acquires at its own rate (`fluoro_fps`), rendering the wire as of
+    the last physics step with fresh noise, so the frame rate does not depend on the robot's rate.
+    After an episode ends the wire is not moved until a NewEpisode.
     """
 
+    lockstep = True  # policy moves are matched to the frame of the previous step (as in `navigate`)
+
+    @property
+    def default_rate_hz(self) -> float:
+        return 1.0 / float(self.env.config.control_dt_s)  # real time
+
     def __init__(self, config: ControlConfig) -> None:
+        from hardware.safety import SafetyLayer
         from hardware.sim.env import EnvConfig, NavigationEnv
+        from hardware.sim_robot import SimRobot
 
         self.config = config
-        self.env = NavigationEnv(EnvConfig(**config.env_options))
-        self.frame_id = 0
-        self.target = config.target
+        options = {"max_steps": 10**7, **config.env_options, "render": False}
+        self.env = NavigationEnv(EnvConfig(**options))
+        self.views = tuple(self.env.config.views)
+        self.size_px = int(self.env.config.image_size_px)
+        self.sim_robot = SimRobot(self.env, step_when_idle=False)
+        self.sim_robot.connect()
+        # The same safety layer as for the real robot; its speed limits are set so that a full action per
+        # control step (2 mm, 15 deg, as the policy was trained) passes, with margin for tick jitter.
+        self.robot = SafetyLayer(self.sim_robot, sim_safety_config(config.rate_hz or self.default_rate_hz))
+        self.steps = 0
+        self.still_ticks = 0
         self.done = False
         self.success = False
-        self.observation = None
-        self.sim_time_s = 0.0
+        self.reason: str | None = None
+        self.tip_force_n = 0.0
+        self.snapshot: _SimSnapshot | None = None
+        self._renderer_key = None
+        self._renderer = None
+        self._frame_thread: threading.Thread | None = None
+        self._frame_id = 0
         self.new_episode(config.seed, config.target, config.wire)
 
+    # --- physics (the control loop's thread) ---------------------------------------------------------
     def new_episode(self, seed: int, target: str, wire: str) -> None:
-        self.observation = self.env.reset(seed=seed, target=target, wire=wire)
+        from hardware.sim.fluoro import FluoroRenderer, FrameParams
+
+        self.sim_robot.reset(seed=int(seed), target=target, wire=wire)
+        if self._renderer_key != int(seed):
+            self._renderer = FluoroRenderer(self.env.tree, views=self.views, size_px=self.size_px, seed=int(seed))
+            self._renderer_key = int(seed)
+        self._rng = np.random.default_rng(np.random.SeedSequence([int(seed), 0xC0]))
+        self._params = FrameParams.sample(self._rng)
         self.target = target
         self.done = False
         self.success = False
-        self.sim_time_s = 0.0
+        self.reason = None
+        self.tip_force_n = 0.0
+        self.steps = 0
+        self.still_ticks = 0
+        self._snap()
 
-    def tick(self, action: np.ndarray | None) -> TickResult:
-        """Step the physics once with `action` (2,) in [-1, 1] (None = hold still) and render."""
+    def _snap(self) -> None:
+        env = self.env
+        wire = env.wire_points_mm()
+        target_point = env.target_point_mm()
+        self.snapshot = _SimSnapshot(
+            renderer=self._renderer, params=self._params, contrast=bool(env.contrast), wire_mm=wire,
+            target_point_mm=target_point, target=self.target, step_index=self.steps,
+            sim_time_s=float(env.data.time), inserted_mm=float(env.inserted_mm()),
+            rotation_deg=float(env.rotation_deg()), tip_force_n=float(self.tip_force_n),
+            distance_to_target_mm=float(np.linalg.norm(wire[0] - target_point)),
+        )
+
+    def tick(self, action: np.ndarray | None, source: str = "operator") -> TickResult:
+        """One physics step with `action` (2,) in [-1, 1] through the safety layer (None = hold still)."""
         warning = None
+        moving = action is not None and bool(np.any(action))
+        commanded = action is not None  # a policy's zero action still steps the physics (lockstep)
+        if moving:
+            try:
+                self.robot.move_action((float(action[0]), float(action[1])), source=source)
+            except (OSError, RuntimeError, ValueError) as error:  # RobotFault and the like: reported
+                warning = f"simulated robot refused the move: {error}"
+        self.still_ticks = 0 if commanded else self.still_ticks + 1
+        # After motion the wire settles for a few steps; then physics pauses until the next move.
+        self.sim_robot.step_when_idle = self.still_ticks <= self.config.settle_ticks
+        stepped = None
         if not self.done:
-            obs, done, info = self.env.step(np.zeros(2) if action is None else np.asarray(action, float))
-            self.observation = obs
-            self.sim_time_s = float(getattr(info, "time_s", self.sim_time_s))
+            try:
+                stepped = self.sim_robot.tick()
+            except (OSError, RuntimeError) as error:
+                warning = f"simulator step failed: {error}"
+        if stepped is not None:
+            _, done, info = stepped
+            self.steps += 1
+            self.tip_force_n = float(info.tip_force_n)
             if done:
                 self.done = True
-                self.success = bool(getattr(info, "success", False))
-                reason = getattr(info, "reason", None) or ("target reached" if self.success else "episode ended")
-                warning = f"simulator episode ended: {reason}"
-        obs = self.observation
-        self.frame_id += 1
-        frame = None
-        if self.config.publish_frames:
-            frame = FrameMsg(
-                frame_id=self.frame_id,
-                acquired_s=time.monotonic(),
-                images={k: np.asarray(v) for k, v in obs.images.items()},
-                target=self.target,
-                target_px={k: np.asarray(v, float) for k, v in (obs.target_px or {}).items()},
-                distance_to_target_mm=_opt_float(obs.distance_to_target_mm),
-                inserted_mm=_opt_float(obs.inserted_mm),
-                rotation_deg=_opt_float(obs.rotation_deg),
-                tip_force_n=_opt_float(obs.tip_force_n),
-                sim_time_s=self.sim_time_s,
-            )
+                self.success = bool(info.success)
+                self.reason = info.reason
+                warning = f"simulator episode ended: {info.reason}" + (" (target reached)" if self.success else "")
+            self._snap()
+        snap = self.snapshot
+        status = self.robot.status()
         return TickResult(
-            connected=True,
-            state="Done" if self.done else ("Jog" if action is not None and np.any(action) else "Idle"),
-            advance_mm=_opt_float(obs.inserted_mm),
-            rotate_deg=_opt_float(obs.rotation_deg),
-            frame=frame,
+            connected=status.connected,
+            state=status.state,
+            advance_mm=snap.inserted_mm,
+            rotate_deg=snap.rotation_deg,
+            alarm=status.alarm,
             target=self.target,
-            distance_to_target_mm=_opt_float(obs.distance_to_target_mm),
-            tip_force_n=_opt_float(obs.tip_force_n),
+            distance_to_target_mm=snap.distance_to_target_mm,
+            tip_force_n=snap.tip_force_n,
             episode_done=self.done,
             episode_success=self.success,
             warning=warning,
         )
 
+    # --- fluoroscope (its own thread) ------------------------------------------------------------------
+    def render_frame(self) -> FrameMsg:
+        snap = self.snapshot
+        views = snap.renderer.render(snap.wire_mm, contrast=snap.contrast, rng=self._rng, params=snap.params)
+        self._frame_id += 1
+        return FrameMsg(
+            frame_id=self._frame_id,
+            acquired_s=time.monotonic(),
+            images={name: view.image for name, view in views.items()},
+            target=snap.target,
+            target_px={name: np.asarray(snap.renderer.target_px(name, snap.target_point_mm), float) for name in views},
+            distance_to_target_mm=snap.distance_to_target_mm,
+            inserted_mm=snap.inserted_mm,
+            rotation_deg=snap.rotation_deg,
+            tip_force_n=snap.tip_force_n,
+            sim_time_s=snap.sim_time_s,
+            step_index=snap.step_index,
+        )
+
+    def start_frames(self, publish, shutdown) -> None:
+        """Acquire frames at `fluoro_fps` until `shutdown` is set; `publish(FrameMsg)` must not block."""
+        if not self.config.publish_frames:
+            return
+
+        def run() -> None:
+            period_s = 1.0 / self.config.fluoro_fps
+            next_s = time.monotonic()
+            while not shutdown.is_set():
+                try:
+                    publish(self.render_frame())
+                except Exception as error:  # noqa: BLE001 - a failed render is reported, the loop goes on
+                    publish(WorkerEvent("control", "warning", f"fluoroscopy render failed: {error}"))
+                next_s += period_s
+                delay = next_s - time.monotonic()
+                if delay > 0:
+                    shutdown.wait(delay)
+                else:
+                    next_s = time.monotonic()
+
+        self._frame_thread = threading.Thread(target=run, name="fluoroscope", daemon=True)
+        self._frame_thread.start()
+
     def stop_now(self) -> bool:
-        """Called from the stop watcher thread. The env is not thread-safe: the loop stops it at the tick."""
+        """From the stop watcher thread: drop all queued motion at once. A physics step already running
+        finishes (it cannot be cut), so the loop acknowledges the stop when that step has ended."""
+        self.robot.stop(source="STOP")
         return False
 
     def stop(self) -> None:
-        pass  # the simulated wire only moves inside tick(); nothing is queued
+        self.robot.stop(source="STOP")
 
     def close(self) -> None:
-        close = getattr(self.env, "close", None)
-        if close is not None:
-            close()
+        if self._frame_thread is not None:
+            self._frame_thread.join(timeout=1.0)
+        with contextlib.suppress(Exception):
+            self.robot.disconnect()
+
+
+def sim_safety_config(rate_hz: float):
+    """Safety limits for the simulated robot: full steps at the control rate pass (x1.5 for jitter)."""
+    from hardware.robot import MAX_ADVANCE_MM_PER_STEP, MAX_ROTATE_DEG_PER_STEP
+    from hardware.safety import SafetyConfig
+
+    return SafetyConfig(max_advance_speed_mm_s=1.5 * MAX_ADVANCE_MM_PER_STEP * rate_hz,
+                        max_rotate_speed_deg_s=1.5 * MAX_ROTATE_DEG_PER_STEP * rate_hz)
 
 
 class RobotPlant:
     """A real robot (GRBL) behind the safety layer; frames come from another source."""
+
+    lockstep = False
+    steps = 0
 
     def __init__(self, config: ControlConfig) -> None:
         from hardware.grbl import GrblRobot
@@ -183,11 +314,23 @@ class RobotPlant:
     def new_episode(self, seed: int, target: str, wire: str) -> None:
         raise ValueError("a new simulator episode needs --robot sim")
 
-    def tick(self, action: np.ndarray | None) -> TickResult:
+    def start_frames(self, publish, shutdown) -> None:
+        pass  # frames come from the console's frame source
+
+    def tick(self, action: np.ndarray | None, source: str = "operator") -> TickResult:
+        warning = None
         if action is not None and np.any(action):
-            self.robot.move_action((float(action[0]), float(action[1])))
-        status = self.robot.status()
+            try:
+                self.robot.move_action((float(action[0]), float(action[1])), source=source)
+            except Exception as error:  # noqa: BLE001 - alarm, lost port...: reported, the loop goes on
+                warning = f"robot refused the move: {error}"
+        try:
+            status = self.robot.status()
+        except Exception as error:  # noqa: BLE001
+            return TickResult(connected=False, state="Disconnected", advance_mm=None, rotate_deg=None,
+                              position_known=False, alarm=None, warning=f"robot status failed: {error}")
         return TickResult(
+            warning=warning,
             connected=status.connected,
             state=status.state,
             advance_mm=status.advance_mm,
@@ -197,12 +340,13 @@ class RobotPlant:
         )
 
     def stop_now(self) -> bool:
-        # GRBL's realtime jog cancel may be written from any thread; the driver serialises its writes.
-        self.robot.stop()
+        # GRBL's realtime jog cancel may be written from any thread; the driver serialises its writes and
+        # returns once GRBL has left Jog (escalating to a soft reset if it does not).
+        self.robot.stop(source="STOP")
         return True
 
     def stop(self) -> None:
-        self.robot.stop()
+        self.robot.stop(source="STOP")
 
     def close(self) -> None:
         with contextlib.suppress(Exception):
@@ -211,13 +355,10 @@ class RobotPlant:
 
 
 def _wrap_safety(robot, config: ControlConfig):
-    """Put hardware.safety's layer (clamps, rate limit, watchdog, latching e-stop) between us and the robot."""
-    from hardware import safety
+    """Put hardware.safety's layer (clamps, rate limit, watchdog) between the loop and the robot."""
+    from hardware.safety import SafetyLayer
 
-    wrapper = getattr(safety, "SafeRobot", None) or getattr(safety, "SafetyLayer", None)
-    if wrapper is None:
-        raise ImportError("hardware.safety has no SafeRobot/SafetyLayer")
-    return wrapper(robot)
+    return SafetyLayer(robot)
 
 
 def _opt_float(value) -> float | None:
@@ -292,7 +433,9 @@ class ControlLoop:
         self.position = channels.position
         self.latched = False
         self._latch_lock = threading.Lock()
-        self._ack_pending = False
+        self._ack_pending: float | None = None  # seen_s of a STOP the loop still has to acknowledge
+        self._pending: MoveRequest | None = None  # newest move request not used yet
+        self._last_policy_s = -1e9  # when the last policy move was applied (lockstep autonomy)
         self.plant = None
         self.tick = 0
 
@@ -304,39 +447,43 @@ class ControlLoop:
                 continue
             with self._latch_lock:
                 if self.latched:
-                    time.sleep(0.005)
-                    continue
-                self.latched = True
+                    seen = None
+                else:
+                    self.latched = True
+                    seen = time.monotonic()
+            if seen is None:
+                time.sleep(0.005)
+                continue
             stopped_now = False
             try:
                 stopped_now = bool(self.plant.stop_now())
             except Exception as error:  # noqa: BLE001 - report, the loop still refuses moves
                 _put_nowait(self.events_out, WorkerEvent("control", "error", f"robot stop failed: {error}"))
             if stopped_now:
-                _put_nowait(self.events_out, StopAck(float(self.stop_time.value), time.monotonic()))
+                _put_nowait(self.events_out, StopAck(float(self.stop_time.value), seen, time.monotonic()))
             else:
-                self._ack_pending = True  # the loop acks at the end of the in-flight tick
+                self._ack_pending = seen  # the loop acks when the in-flight tick has ended
 
     def _check_stop_in_loop(self) -> None:
         if self.stop_event.is_set():
             with self._latch_lock:
                 if not self.latched:
                     self.latched = True
-                    self._ack_pending = True
+                    self._ack_pending = time.monotonic()
 
     # --- commands ------------------------------------------------------------------------------------
-    def _drain_commands(self) -> MoveRequest | None:
-        newest: MoveRequest | None = None
+    def _drain_commands(self) -> None:
         while True:
             try:
                 command = self.commands.get_nowait()
             except queue.Empty:
-                return newest
+                return
             if isinstance(command, MoveRequest):
-                newest = command
+                self._pending = command
             elif isinstance(command, NewEpisode):
                 try:
                     self.plant.new_episode(command.seed, command.target, command.wire)
+                    self._pending = None
                     _put_nowait(self.events_out, WorkerEvent(
                         "control", "info", f"new episode: seed {command.seed}, target {command.target.upper()}"))
                 except (ValueError, RuntimeError) as error:
@@ -348,12 +495,44 @@ class ControlLoop:
             elif isinstance(command, Shutdown):
                 self.shutdown_event.set()
 
+    def _take_move(self, now: float) -> MoveRequest | None:
+        """The newest usable move request (used once), or None (hold still)."""
+        self._drain_commands()
+        if getattr(self.plant, "lockstep", False) and now - self._last_policy_s < 1.0:
+            # Autonomy on the simulator: wait (briefly) for the policy's answer to the last step's frame,
+            # so the policy sees every step as in `splineformer navigate`. Operator input ends the wait.
+            deadline = now + self.config.policy_wait_s
+            while not self.latched and not self.shutdown_event.is_set():
+                request = self._pending
+                if request is not None and (request.source != "policy" or request.step_index is None
+                                            or request.step_index >= self.plant.steps):
+                    break
+                if time.monotonic() >= deadline:
+                    break
+                self.stop_event.wait(0.003)
+                self._check_stop_in_loop()
+                self._drain_commands()
+        request, self._pending = self._pending, None
+        if request is None or time.monotonic() - request.sent_s > self.config.max_command_age_s:
+            return None
+        if request.source == "policy" and request.step_index is not None and request.step_index < self.plant.steps:
+            return None  # an answer to an older frame than the wire's current state
+        return request
+
+    def _publish(self, item) -> None:
+        if isinstance(item, FrameMsg):
+            _put_latest(self.frames_out, item)
+        else:
+            _put_nowait(self.events_out, item)
+
     def run(self) -> None:
         self.plant = make_plant(self.config)
-        _put_nowait(self.events_out, WorkerEvent("control", "ready", f"robot {self.config.robot} ready"))
+        rate = self.config.rate_hz or getattr(self.plant, "default_rate_hz", None) or 20.0
+        _put_nowait(self.events_out, WorkerEvent("control", "ready", f"robot {self.config.robot} ready, {rate:.0f} Hz"))
         watcher = threading.Thread(target=self._watch_stop, name="stop-watcher", daemon=True)
         watcher.start()
-        period_s = 1.0 / self.config.rate_hz
+        self.plant.start_frames(self._publish, self.shutdown_event)
+        period_s = 1.0 / rate
         next_tick = time.monotonic()
         rate_hz = 0.0
         last_tick_start = None
@@ -362,23 +541,27 @@ class ControlLoop:
                 start = time.monotonic()
                 if last_tick_start is not None:
                     dt = start - last_tick_start
-                    rate_hz = 0.9 * rate_hz + 0.1 * (1.0 / dt) if rate_hz else 1.0 / dt
+                    rate_hz = 0.8 * rate_hz + 0.2 * (1.0 / dt) if rate_hz else 1.0 / dt
                 last_tick_start = start
                 self._check_stop_in_loop()
-                request = self._drain_commands()
-                action = None
-                source = "none"
-                if request is not None and not self.latched and start - request.sent_s <= self.config.max_command_age_s:
+                request = None if self.latched else self._take_move(start)
+                self._check_stop_in_loop()
+                action, source = None, "none"
+                if request is not None and not self.latched:
                     action = np.clip(np.asarray(request.action, dtype=np.float64), -1.0, 1.0)  # (2,)
                     source = request.source
-                self._check_stop_in_loop()
+                    if source == "policy":
+                        self._last_policy_s = time.monotonic()
+                    elif source == "operator":
+                        self._last_policy_s = -1e9
                 if self.latched:
-                    action, source = None, "none"
-                result = self.plant.tick(action)
-                if self._ack_pending:
-                    self._ack_pending = False
+                    self._last_policy_s = -1e9
+                work_start = time.monotonic()
+                result = self.plant.tick(action, source)
+                if self._ack_pending is not None:
+                    seen, self._ack_pending = self._ack_pending, None
                     self.plant.stop()
-                    _put_nowait(self.events_out, StopAck(float(self.stop_time.value), time.monotonic()))
+                    _put_nowait(self.events_out, StopAck(float(self.stop_time.value), seen, time.monotonic()))
                 if result.frame is not None:
                     _put_latest(self.frames_out, result.frame)
                 if result.advance_mm is not None and result.rotate_deg is not None:
@@ -391,16 +574,16 @@ class ControlLoop:
                     tick=self.tick, time_s=time.monotonic(), connected=result.connected, state=result.state,
                     advance_mm=result.advance_mm, rotate_deg=result.rotate_deg,
                     position_known=result.position_known, alarm=result.alarm, stopped=self.latched,
-                    applied_action=applied, applied_source=source, tick_ms=(time.monotonic() - start) * 1e3,
+                    applied_action=applied, applied_source=source, tick_ms=(time.monotonic() - work_start) * 1e3,
                     rate_hz=rate_hz, target=result.target, distance_to_target_mm=result.distance_to_target_mm,
                     tip_force_n=result.tip_force_n, episode_done=result.episode_done,
                     episode_success=result.episode_success, warning=result.warning,
+                    tick_started_s=work_start,
                 ))
                 next_tick += period_s
                 delay = next_tick - time.monotonic()
                 if delay > 0:
-                    # Sleep in the stop event so a STOP wakes the loop at once.
-                    self.stop_event.wait(timeout=delay) if not self.latched else time.sleep(delay)
+                    self.shutdown_event.wait(timeout=delay)
                 else:
                     next_tick = time.monotonic()  # fell behind: do not try to catch up with a burst
         finally:

@@ -48,6 +48,11 @@ class PolicyTarget:
     target: str
 
 
+@dataclass(frozen=True)
+class PolicyPoke:
+    """GUI -> worker: answer the current step again (autonomy starts while the wire is still)."""
+
+
 @dataclass
 class InferenceChannels:
     frames: object  # mp.Queue of FrameMsg in (bounded; the worker drains it and keeps the newest)
@@ -105,6 +110,7 @@ def to_plane_prediction(prediction, size_px: int) -> PlanePrediction:
         encoder_attention=_coarse_map(getattr(prediction, "encoder_attention", None), size_px),
         cross_attention=cross_maps,
         latency_ms=float(getattr(prediction, "latency_ms", 0.0)),
+        reason=str(getattr(prediction, "reason", "") or ""),
     )
 
 
@@ -246,6 +252,7 @@ class InferenceLoop:
         self.predictor = None
         self.policy = None
         self.target: str | None = None
+        self.policy_step: int | None = None  # step_index of the frame the policy last answered
 
     def _next_frame(self, reader: _SourceReader | None) -> tuple[FrameMsg | None, int]:
         """The newest frame (waiting up to 0.1 s) and how many older ones were dropped."""
@@ -273,6 +280,9 @@ class InferenceLoop:
                 self.target = command.target
                 if self.policy is not None:
                     self.policy.reset(command.target)
+                self.policy_step = None
+            elif isinstance(command, PolicyPoke):
+                self.policy_step = None
 
     def run(self) -> None:
         import torch
@@ -301,17 +311,29 @@ class InferenceLoop:
         predictions: dict[str, PlanePrediction] = {}
         error = None
         t0 = time.perf_counter()
-        for plane, image in frame.images.items():
-            try:
-                raw[plane] = self.predictor.predict(image)
-                predictions[plane] = to_plane_prediction(raw[plane], self.config.attention_size_px)
-            except (ValueError, RuntimeError) as failure:
-                error = f"frame {frame.frame_id} plane {plane}: prediction failed: {failure}"
+        planes = list(frame.images)
+        try:
+            batch = getattr(self.predictor, "predict_batch", None)
+            if batch is not None:  # all planes in one batch: one encoder pass, one decoding loop
+                answers = batch([frame.images[p] for p in planes])
+            else:
+                answers = [self.predictor.predict(frame.images[p]) for p in planes]
+            for plane, answer in zip(planes, answers, strict=True):
+                raw[plane] = answer
+                predictions[plane] = to_plane_prediction(answer, self.config.attention_size_px)
+        except (ValueError, RuntimeError) as failure:
+            error = f"frame {frame.frame_id}: prediction failed: {failure}"
         model_ms = (time.perf_counter() - t0) * 1e3
         action = None
         policy_note = None
         policy_ms = 0.0
-        if self.policy is not None and error is None:
+        # The policy answers once per simulator step (the first frame showing it), as in `navigate`;
+        # for live sources (no step index) it answers every frame.
+        policy_due = frame.step_index is None or frame.step_index != self.policy_step
+        policy_ran = False
+        if self.policy is not None and error is None and policy_due:
+            policy_ran = True
+            self.policy_step = frame.step_index
             t1 = time.perf_counter()
             position = None
             if self.channels.position is not None and self.channels.position[2] > 0.5:
@@ -330,7 +352,7 @@ class InferenceLoop:
         return InferenceResult(
             frame=frame, predictions=predictions, policy_action=action, model_latency_ms=model_ms,
             policy_latency_ms=policy_ms, done_s=time.monotonic(), dropped_frames=dropped, error=error,
-            policy_note=policy_note,
+            policy_note=policy_note, policy_ran=policy_ran,
         )
 
 

@@ -22,6 +22,7 @@ class MoveRequest:
     source: str  # "operator" or "policy"
     sent_s: float  # monotonic time it was sent; the control loop ignores requests older than its max age
     frame_id: int | None = None  # the frame the policy saw (None for the operator)
+    step_index: int | None = None  # simulator: the physics step count of that frame (lockstep autonomy)
 
 
 @dataclass(frozen=True)
@@ -69,6 +70,7 @@ class ControlStatus:
     episode_done: bool = False
     episode_success: bool = False
     warning: str | None = None
+    tick_started_s: float = 0.0  # monotonic time the tick's robot work began (STOP checks: moves after a STOP)
 
 
 @dataclass(frozen=True)
@@ -76,7 +78,8 @@ class StopAck:
     """The control loop saw the STOP event and stopped the robot."""
 
     event_set_s: float  # monotonic time the STOP was requested (from the shared Value)
-    robot_stopped_s: float  # monotonic time robot.stop() returned
+    seen_s: float  # monotonic time the control process saw it and latched (no further move is sent)
+    robot_stopped_s: float  # monotonic time the robot reported stopped (real robot) / the in-flight step ended (sim)
 
 
 @dataclass(frozen=True)
@@ -105,6 +108,7 @@ class FrameMsg:
     rotation_deg: float | None = None
     tip_force_n: float | None = None
     sim_time_s: float | None = None
+    step_index: int | None = None  # simulator: physics steps done when this frame was rendered
 
 
 @dataclass(frozen=True)
@@ -119,6 +123,7 @@ class PlanePrediction:
     encoder_attention: np.ndarray | None  # (h, w) uint8 0..255, coarse; upsampled for display
     cross_attention: np.ndarray | None  # (n, h, w) uint8 0..255, one map per predicted token
     latency_ms: float
+    reason: str = ""  # why the prediction is invalid ("" when valid)
 
 
 @dataclass(frozen=True)
@@ -132,3 +137,4 @@ class InferenceResult:
     dropped_frames: int  # frames skipped since the previous result (stale ones)
     error: str | None = None  # the prediction failed for this frame (the message says why)
     policy_note: str | None = None  # why the policy gave no action for this frame (None when it acted)
+    policy_ran: bool = False  # the policy was asked on this frame (once per simulator step; every frame otherwise)

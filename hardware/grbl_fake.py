@@ -104,7 +104,8 @@ class FakeGrbl:
         self.max_rx_bytes = 0  # the most unprocessed line bytes ever waiting in the RX buffer
         self.rx_overflow = False  # True if the client ever exceeded the 128-byte RX buffer
         self.resets = 0
-        self.reply_delay_s = 0.0  # delay before each `ok` (a slow board)
+        self.reply_delay_s = 0.0  # time to parse each line (a slow board): lines wait in the RX buffer meanwhile
+        self._next_line_time = 0.0
         self.ignore_jog_cancel = False  # a board that never honours 0x85 (to test the reset escalation)
         self._lock = threading.RLock()
         self._wake = threading.Event()
@@ -149,6 +150,11 @@ class FakeGrbl:
     def push(self, text: str | bytes) -> None:
         """Send raw text unprompted (garbled lines, unsolicited messages)."""
         self._write(text.encode("ascii") if isinstance(text, str) else text)
+
+    def feed_hold(self) -> None:
+        """The feed-hold pin on the CNC shield is pressed (same as a `!` byte)."""
+        with self._lock:
+            self._realtime(FEED_HOLD[0])
 
     def trigger_alarm(self, code: int = 1) -> None:
         """A hard-limit style alarm: motion halts at once, state Alarm, `ALARM:N` pushed."""
@@ -195,6 +201,18 @@ class FakeGrbl:
     def moving(self) -> bool:
         with self._lock:
             return bool(self._planner)
+
+    def queued_distance(self, axis: int) -> float:
+        """Distance on `axis` still to run: what is left in the planner plus jog lines waiting in the RX buffer."""
+        with self._lock:
+            planned = sum(abs(b.unit[axis]) * (b.length - b.done) for b in self._planner)
+            waiting = 0.0
+            letter = "XYZ"[axis]
+            for raw in bytes(self._rx).decode("ascii", "replace").split("\n"):
+                for name, number in _WORD_RE.findall(raw.upper().replace(" ", "")):
+                    if name == letter and raw.upper().startswith("$J="):
+                        waiting += abs(float(number))
+            return planned + waiting
 
     def status_line(self) -> str:
         with self._lock:
@@ -259,6 +277,8 @@ class FakeGrbl:
             self._wake.set()
 
     def _realtime(self, byte: int) -> None:
+        if self.responder == "chatter":
+            self._write_line(f"unknown command 0x{byte:02x}")
         if self.responder != "grbl":
             return
         if byte == STATUS_QUERY[0]:
@@ -289,7 +309,7 @@ class FakeGrbl:
             self._write_line("ALARM:3")
             self.state = "Alarm"
         elif self.state != "Alarm":
-            self.state = "Alarm" if self.settings.get(22) and self.resets == 0 else "Idle"
+            self.state = "Idle"  # homing-enabled boards start in Alarm only at power-up
         self.substate = None
         self._write(b"\r\n" + BANNER.encode() + b"\r\n")
         if self.state == "Alarm":
@@ -390,6 +410,9 @@ class FakeGrbl:
             newline = self._rx.find(b"\n")
             if newline < 0:
                 return
+            if self.reply_delay_s and time.monotonic() < self._next_line_time:
+                return
+            self._next_line_time = time.monotonic() + self.reply_delay_s
             line = self._rx[:newline].decode("ascii", "replace").strip().replace(" ", "").upper()
             raw = self._rx[:newline].decode("ascii", "replace").strip()
             if line.startswith("$J=") and len(self._planner) >= PLANNER_BLOCKS:
@@ -413,8 +436,6 @@ class FakeGrbl:
                 self._write_line(reply)
 
     def _reply_ok(self) -> None:
-        if self.reply_delay_s:
-            time.sleep(self.reply_delay_s)
         self._write_line("ok")
 
     def _execute(self, line: str) -> str:

@@ -11,6 +11,8 @@ import re
 from dataclasses import dataclass, field
 from enum import Enum
 
+from hardware.robot import RobotFault
+
 BAUD_RATE = 115200
 RX_BUFFER_BYTES = 128  # GRBL's serial receive buffer on an Uno
 MAX_OUTSTANDING_BYTES = 126  # character counting: keep two bytes of slack in the 128-byte buffer
@@ -104,12 +106,25 @@ _SETTING_RE = re.compile(r"^\$(\d+)=(-?\d+(?:\.\d*)?)\s*(?:\(.*\))?$")
 _NUMBER_RE = re.compile(r"^-?\d+(?:\.\d*)?$")
 
 
-class GrblError(OSError):
+class GrblError(RobotFault):
     """The GRBL robot failed: no answer, a lost connection, a refused command. One clear line."""
 
 
 class GrblTimeout(GrblError):
     """GRBL did not answer in time."""
+
+
+class GrblCommandError(GrblError):
+    """GRBL answered `error:N` to a line."""
+
+    def __init__(self, line: str, code: int | None):
+        super().__init__(f"GRBL refused {line!r}: {describe_error(code)}")
+        self.line = line
+        self.code = code
+
+
+class GrblResetDuringCommand(GrblError):
+    """GRBL reset (banner) before it answered a line; the line was discarded."""
 
 
 class GrblSettingsMismatch(ValueError):
@@ -213,7 +228,7 @@ class GrblStatus:
             return self.mpos
         offset = self.wco or wco
         if self.wpos is not None and offset is not None and len(offset) == len(self.wpos):
-            return tuple(w + o for w, o in zip(self.wpos, offset))
+            return tuple(w + o for w, o in zip(self.wpos, offset, strict=True))
         return None
 
 

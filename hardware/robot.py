@@ -13,6 +13,10 @@ MAX_ADVANCE_MM_PER_STEP = 2.0
 MAX_ROTATE_DEG_PER_STEP = 15.0
 
 
+class RobotFault(OSError):
+    """A robot cannot do what was asked: not connected, lost connection, alarm, emergency stop latched."""
+
+
 @dataclass(frozen=True)
 class RobotStatus:
     connected: bool

@@ -41,11 +41,44 @@ class EpisodeRecord:
     source: str  # "expert", "dart", "dagger", ...
 
 
+def simulator_target_px(seed: int, target: str, views: tuple[str, ...], size_px: int) -> dict[str, np.ndarray]:
+    """The target site of a simulator anatomy in each view (as NavigationEnv computes it), for demonstration
+    folders written without meta.target_px (`splineformer simulate`)."""
+    from hardware.sim.env import EnvConfig
+    from hardware.sim.fluoro import FluoroConfig
+    from hardware.sim.lumen import cumulative_length
+    from hardware.sim.phantom import generate_phantom
+    from hardware.sim.projection import arch_isocentre_mm, make_view
+
+    key = (int(seed), target, tuple(views), int(size_px))
+    if key not in _TARGET_CACHE:
+        tree = generate_phantom(int(seed))
+        cfg = FluoroConfig()
+        iso = np.asarray(cfg.isocentre_mm if cfg.isocentre_mm is not None else arch_isocentre_mm(tree), float)
+        centreline = tree[target].centerline_mm
+        cum = cumulative_length(centreline)
+        s = min(EnvConfig().success_depth_mm, cum[-1])
+        point = np.array([np.interp(s, cum, centreline[:, k]) for k in range(3)])
+        out = {}
+        for v in views:
+            geometry = make_view(v, iso, int(size_px), source_to_isocentre_mm=cfg.source_to_isocentre_mm,
+                                 source_to_detector_mm=cfg.source_to_detector_mm, detector_fov_mm=cfg.detector_fov_mm)
+            out[v] = geometry.project(point[None])[0]
+        _TARGET_CACHE[key] = out
+    return _TARGET_CACHE[key]
+
+
+_TARGET_CACHE: dict[tuple, dict[str, np.ndarray]] = {}
+
+
 def episode_target_px(folder: Path, demo, views: tuple[str, ...]) -> dict[str, np.ndarray]:
-    """The target site in each view, from the episode's meta (written by the simulator and the console)."""
+    """The target site in each view, from the episode's meta (written by the policy collector and the console),
+    else recomputed from the simulator anatomy seed."""
     meta = demo.meta or {}
     target_px = meta.get("target_px")
     where = f"{folder}/demonstrations/episode_{demo.episode:05d}.json"
+    if not isinstance(target_px, dict) and demo.seed is not None and "size_px" in meta:
+        return simulator_target_px(int(demo.seed), demo.target, views, int(meta["size_px"]))
     if not isinstance(target_px, dict):
         raise ValueError(f"{where}: meta.target_px (target site per view, pixels) is missing")
     out = {}
@@ -59,19 +92,23 @@ def episode_target_px(folder: Path, demo, views: tuple[str, ...]) -> dict[str, n
     return out
 
 
-def load_episode_records(dirs: list[Path], views: tuple[str, ...], *, min_steps: int = 2) -> list[EpisodeRecord]:
-    """Every episode of every folder with at least `min_steps` steps."""
+def load_episode_records(dirs: list[Path], views: tuple[str, ...], *, min_steps: int = 2,
+                         wires: tuple[str, ...] = ("angled",)) -> list[EpisodeRecord]:
+    """Every episode of every folder with at least `min_steps` framed steps and a wire in `wires`.
+
+    Steps without frames (datasets rendered with --every > 1) are left out."""
     records = []
     for folder in dirs:
         folder = Path(folder)
         if not folder.is_dir():
             raise FileNotFoundError(f"demonstration folder not found: {folder}")
         for demo in read_episodes(folder):
-            if len(demo.steps) < min_steps:
+            framed = [s for s in demo.steps if s.frame_ids]
+            if len(framed) < min_steps or demo.wire not in wires:
                 continue
             target_px = episode_target_px(folder, demo, views)
             steps = []
-            for i, s in enumerate(demo.steps):
+            for i, s in enumerate(framed):
                 missing = [v for v in views if v not in s.frame_ids]
                 if missing:
                     raise ValueError(f"{folder}: episode {demo.episode} step {i} has no frame for views {missing}")
@@ -161,17 +198,23 @@ def ground_truth_states(folder: Path, names: list[str]) -> FrameStates:
     from model.cvat import read_cvat
 
     annotations = {a.name: a for a in read_cvat(Path(folder) / "annotations.xml", tip="first")}
-    curves, sizes, index = [], [], {}
+    curves, sizes, valid, index = [], [], [], {}
     for name in names:
         a = annotations.get(name)
-        if a is None:
-            raise ValueError(f"{folder}/annotations.xml has no polyline for frame {name!r}")
         index[name] = len(curves)
+        if a is None:  # the wire was out of view: an invalid state (the builder keeps the last valid one)
+            w, h = read_grey(Path(folder) / name).shape[1::-1]
+            curves.append(np.tile(np.array([w / 2.0, h / 2.0], np.float32), (CURVE_CACHE_POINTS, 1)))
+            sizes.append((w, h))
+            valid.append(False)
+            continue
         curves.append(resample_curve(a.points_px))
         sizes.append((a.width, a.height))
+        valid.append(True)
     n = len(curves)
     return FrameStates(index, np.asarray(curves, np.float32).reshape(n, CURVE_CACHE_POINTS, 2),
-                       np.asarray(sizes, np.int32).reshape(n, 2), np.ones(n, np.float32), np.ones(n, bool), None)
+                       np.asarray(sizes, np.int32).reshape(n, 2), np.ones(n, np.float32), np.asarray(valid, bool),
+                       None)
 
 
 def predicted_states(folder: Path, names: list[str], predictor, *, batch_size: int = 32,
@@ -184,7 +227,7 @@ def predicted_states(folder: Path, names: list[str], predictor, *, batch_size: i
     for start in range(0, len(names), batch_size):
         chunk = names[start:start + batch_size]
         images = [read_grey(Path(folder) / n) for n in chunk]
-        for image, p in zip(images, predictor.predict_batch(images), strict=True):
+        for image, p in zip(images, predictor.predict_batch(images, attention=False), strict=True):
             curve = np.asarray(p.curve_px, np.float64).reshape(-1, 2)
             tip = np.asarray(p.tip_px, np.float64).reshape(2)
             if curve.shape[0] == 0 or not np.all(np.isfinite(curve)):
@@ -331,7 +374,7 @@ def train_spline_policy(arrays: PolicyArrays, config: PolicyConfig, train: Train
             loss.backward()
             torch.nn.utils.clip_grad_norm_(net.parameters(), 1.0)
             opt.step()
-            total += float(loss) * len(b)
+            total += float(loss.detach()) * len(b)
             count += len(b)
         sched.step()
         val_loss = _evaluate(net, tc, tp, ta, idx_val, config.pooled_dim > 0, train.rotation_weight)
@@ -474,7 +517,7 @@ def train_image_bc(frames: np.ndarray, side: np.ndarray, actions: np.ndarray, se
             loss.backward()
             torch.nn.utils.clip_grad_norm_(net.parameters(), 1.0)
             opt.step()
-            total += float(loss) * len(b)
+            total += float(loss.detach()) * len(b)
             count += len(b)
         sched.step()
         net.eval()

@@ -126,8 +126,7 @@ class MultiHeadAttention(nn.Module):
         self.num_heads = num_heads
         self.head_dim = d_model // num_heads
         self.q_proj = nn.Linear(d_model, d_model)
-        self.k_proj = nn.Linear(d_model, d_model)
-        self.v_proj = nn.Linear(d_model, d_model)
+        self.kv_proj = nn.Linear(d_model, 2 * d_model)  # keys and values in one matmul
         self.out_proj = nn.Linear(d_model, d_model)
         self.dropout = dropout
 
@@ -137,7 +136,9 @@ class MultiHeadAttention(nn.Module):
 
     def project_kv(self, source: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Keys and values (B, h, L, dh) of a source sequence (B, L, d)."""
-        return self.split(self.k_proj(source)), self.split(self.v_proj(source))
+        batch, length, _ = source.shape
+        kv = self.kv_proj(source).view(batch, length, 2, self.num_heads, self.head_dim).permute(2, 0, 3, 1, 4)
+        return kv[0], kv[1]
 
     def forward(
         self,
@@ -384,6 +385,13 @@ class SplineFormer(nn.Module):
         tokens, lengths, eos_prob, cross = result
         return Generation(tokens, lengths, eos_prob, heatmap, memory, cross, encoder_weights)
 
+    @torch.no_grad()
+    def decode_greedy(self, first: torch.Tensor, memory: torch.Tensor, use_cache: bool = True):
+        """Decoding alone (for benchmarks): first tokens (B, 3), memory (B, N, d) -> (tokens, lengths, eos_prob)."""
+        run = self._generate_cached if use_cache else self._generate_uncached
+        tokens, lengths, eos_prob, _ = run(first.to(memory.dtype), memory, False)
+        return tokens, lengths, eos_prob
+
     def generate_uncached(self, image: torch.Tensor, need_weights: bool = False) -> Generation:
         """The same decoding without a cache: the whole prefix (and the memory projection) every step."""
         return self.generate(image, need_weights=need_weights, use_cache=False)
@@ -401,8 +409,9 @@ class SplineFormer(nn.Module):
         batch = first.shape[0]
         max_len = self.config.max_tokens
         cross_kv = [layer.cross_attn.project_kv(memory) for layer in self.decoder]
-        self_k: list[torch.Tensor | None] = [None] * len(self.decoder)
-        self_v: list[torch.Tensor | None] = [None] * len(self.decoder)
+        heads, head_dim = self.config.num_heads, self.config.d_model // self.config.num_heads
+        # Self-attention cache: (layers, 2, B, h, L, dh); step i writes row i and attends to rows 0..i.
+        cache = memory.new_zeros(len(self.decoder), 2, batch, heads, max_len, head_dim)
         tokens = memory.new_zeros(batch, max_len, TOKEN_DIM)
         eos_prob = memory.new_zeros(batch, max_len)
         cross = memory.new_zeros(batch, max_len, self.config.num_heads, memory.shape[1]) if need_weights else None
@@ -415,11 +424,12 @@ class SplineFormer(nn.Module):
             x = self.embed_tokens(current, start=step)  # (B, 1, d)
             weights = None
             for index, layer in enumerate(self.decoder):
-                k, v = layer.self_attn.project_kv(x)
-                self_k[index] = k if self_k[index] is None else torch.cat([self_k[index], k], dim=2)
-                self_v[index] = v if self_v[index] is None else torch.cat([self_v[index], v], dim=2)
+                k, v = layer.self_attn.project_kv(x)  # (B, h, 1, dh)
+                cache[index, 0, :, :, step] = k[:, :, 0]
+                cache[index, 1, :, :, step] = v[:, :, 0]
+                self_kv = (cache[index, 0, :, :, : step + 1], cache[index, 1, :, :, : step + 1])
                 last = index == len(self.decoder) - 1
-                x, weights = layer(x, (self_k[index], self_v[index]), cross_kv[index], need_weights=need_weights and last)
+                x, weights = layer(x, self_kv, cross_kv[index], need_weights=need_weights and last)
             next_token, eos_logit = self.heads(x, current)
             prob = torch.sigmoid(eos_logit[:, 0])
             eos_prob[:, step] = torch.where(done, eos_prob[:, step], prob)

@@ -40,12 +40,13 @@ def render_frame(rng: np.random.Generator, points_px: np.ndarray, size_px: int) 
     shift = 4
     wire = np.zeros((size_px, size_px), np.uint8)
     pts = np.round(points_px * (1 << shift)).astype(np.int32).reshape(-1, 1, 2)
-    cv2.polylines(wire, [pts], False, 255, thickness=2, lineType=cv2.LINE_AA, shift=shift)
+    cv2.polylines(wire, [pts], False, 255, thickness=int(rng.integers(1, 3)), lineType=cv2.LINE_AA, shift=shift)
     tip = np.round(points_px[:6] * (1 << shift)).astype(np.int32).reshape(-1, 1, 2)
     tip_mask = np.zeros_like(wire)
     cv2.polylines(tip_mask, [tip], False, 255, thickness=3, lineType=cv2.LINE_AA, shift=shift)
-    image = background - 90 * wire / 255.0 - 40 * tip_mask / 255.0
-    image = image + rng.normal(0, 6, image.shape)
+    darkness = rng.uniform(40, 110)
+    image = background - darkness * wire / 255.0 - 0.5 * darkness * tip_mask / 255.0
+    image = image + rng.normal(0, rng.uniform(2, 8), image.shape)
     return np.clip(image, 0, 255).astype(np.uint8)
 
 

@@ -62,11 +62,18 @@ def add_tube(att: np.ndarray, view: ViewGeometry, points_mm: np.ndarray, diamete
 
 def add_box(att: np.ndarray, view: ViewGeometry, centre_mm, half_mm, density: float,
             rim: float = 0.3) -> None:
-    """A vertebral body: a projected box (convex hull of its corners) with denser end plates."""
+    """A vertebral body: the projected convex hull of a rounded box (superelliptic cross-section, bevelled
+    end plates), denser end plates and cortex."""
     c = np.asarray(centre_mm, float)
     h = np.asarray(half_mm, float)
-    corners = np.array([c + h * np.array([sx, sy, sz]) for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)])
-    px = view.project(corners)
+    phi = np.linspace(0.0, 2.0 * np.pi, 16, endpoint=False)
+    ring = np.stack([np.sign(np.cos(phi)) * np.abs(np.cos(phi)) ** 0.5,
+                     np.sign(np.sin(phi)) * np.abs(np.sin(phi)) ** 0.5], axis=1)  # (16, 2)
+    layers = []
+    for z_frac, shrink in ((-1.0, 0.9), (-0.8, 1.0), (0.8, 1.0), (1.0, 0.9)):
+        xy = c[:2] + ring * h[:2] * shrink
+        layers.append(np.column_stack([xy, np.full(len(xy), c[2] + z_frac * h[2])]))
+    px = view.project(np.vstack(layers))
     if not np.isfinite(px).all():
         return
     hull = cv2.convexHull(np.round((px - 0.5) * 16).astype(np.int32))
@@ -107,13 +114,13 @@ def background_attenuation(tree: VesselTree, views: dict[str, ViewGeometry], see
     spine_y = desc[1] + rng.uniform(24.0, 34.0)
     vert_half = np.array([rng.uniform(19.0, 25.0), rng.uniform(15.0, 19.0), rng.uniform(10.0, 12.5)])
     pitch = 2 * vert_half[2] + rng.uniform(5.0, 8.0)
-    bone = rng.uniform(0.35, 0.55)
+    bone = rng.uniform(0.25, 0.45)
     z_levels = top[2] + rng.uniform(-pitch, 0) + pitch * np.arange(-7, 6)
     # Chest for the ribs: an ellipse around the spine.
     chest_a, chest_b = rng.uniform(120.0, 150.0), rng.uniform(85.0, 105.0)
     chest_y = spine_y + 25.0 - chest_b
-    rib_drop = rng.uniform(35.0, 60.0)
-    lung_density = -rng.uniform(0.35, 0.6)
+    rib_drop = rng.uniform(70.0, 110.0)
+    lung_density = -rng.uniform(0.6, 0.9)
     heart_density = rng.uniform(0.2, 0.35)
     # Sample every 3D structure once so both views show the same anatomy.
     ellipsoids: list[tuple[tuple, tuple, float]] = []  # (centre, semi-axes, density)
@@ -125,21 +132,24 @@ def background_attenuation(tree: VesselTree, views: dict[str, ViewGeometry], see
                        (rng.uniform(55.0, 70.0), 50.0, rng.uniform(50.0, 60.0)), heart_density))
     boxes = []
     for z in z_levels:  # vertebral bodies, pedicles, spinous processes
-        boxes.append(((spine_x, spine_y, z), vert_half, bone))
+        boxes.append(((spine_x, spine_y, z), vert_half * rng.uniform(0.95, 1.05, size=3), bone))
         for side in (-1.0, 1.0):
             ellipsoids.append(((spine_x + side * vert_half[0] * 0.6, spine_y + vert_half[1] + 6, z + 4),
                                (4.5, 8.0, 6.5), 0.5 * bone))
         ellipsoids.append(((spine_x, spine_y + vert_half[1] + 28.0, z - 8.0), (4.0, 14.0, 8.0), 0.4 * bone))
     tubes = []  # (points, diameter, density)
-    theta = np.linspace(0.05, rng.uniform(2.0, 2.4), 40)
-    for z in z_levels:  # ribs leave their vertebra posteriorly and wrap forward and down
+    theta_end = rng.uniform(2.45, 2.75)
+    theta = np.linspace(0.05, theta_end, 48)
+    for z in z_levels:  # ribs leave their vertebra posteriorly, rise a little, then wrap forward and down
         for side in (-1.0, 1.0):
+            drop = rib_drop * rng.uniform(0.85, 1.15)
             pts = np.stack([
                 spine_x + side * (20.0 + chest_a * np.sin(theta)),
                 chest_y + chest_b * np.cos(theta),
-                z - rib_drop * (theta / np.pi) ** 1.3,
+                z + rng.uniform(-3.0, 3.0) + 14.0 * np.sin(np.minimum(theta, 1.0) * np.pi / 2)
+                - drop * (theta / theta_end) ** 1.6,
             ], axis=1)
-            tubes.append((pts, rng.uniform(8.0, 11.0), rng.uniform(0.12, 0.2)))
+            tubes.append((pts, rng.uniform(8.0, 11.0), rng.uniform(0.1, 0.2)))
     s = np.linspace(0.0, 1.0, 20)[:, None]
     for side in (-1.0, 1.0):  # clavicles above the arch
         start = np.array([spine_x + side * 25.0, chest_y - chest_b + 20.0, top[2] + 70.0])

@@ -146,7 +146,9 @@ def wall_boxes(tree: VesselTree, wall: WallConfig = WallConfig()) -> list[tuple[
             return hit
 
         # Rings centred every ring_mm; evaluate frames at ring centres and at the half-ring boundaries.
-        fine, fine_r = resample_polyline(line, radii, wall.ring_mm / 2.0)
+        total = float(np.linalg.norm(np.diff(line, axis=0), axis=1).sum())
+        rings = max(1, int(math.ceil(total / wall.ring_mm - 1e-6)))
+        fine, fine_r = resample_polyline(line, radii, total / (2 * rings))  # 2 * rings + 1 points
         tangents, u, v = parallel_transport_frames(fine)
         half_tan = math.tan(math.pi / sides)
         for i in range(1, len(fine) - 1, 2):
@@ -157,7 +159,7 @@ def wall_boxes(tree: VesselTree, wall: WallConfig = WallConfig()) -> list[tuple[
                 radial = math.cos(phi) * u[i] + math.sin(phi) * v[i]
                 radial -= tangents[i] * (radial @ tangents[i])
                 radial /= np.linalg.norm(radial)
-                tangential = np.cross(tangents[i], radial)
+                tangential = np.cross(radial, tangents[i])  # right-handed: x = y cross z
                 # Axial extent: distance between wall points at the two half-ring boundaries (outer face).
                 ends = []
                 for j in (i - 1, i + 1):

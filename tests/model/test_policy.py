@@ -63,12 +63,12 @@ def test_from_prediction_orders_the_curve_tip_first():
     class Pred:
         curve_px: np.ndarray
         tip_px: np.ndarray
+        pooled_features: np.ndarray
         eos_confidence: float = 0.8
         valid: bool = True
-        pooled_features: np.ndarray = np.zeros(4, np.float32)
 
     curve = _curve()
-    view = ViewState.from_prediction(Pred(curve[::-1], curve[0]), (256, 256), (1.0, 2.0))
+    view = ViewState.from_prediction(Pred(curve[::-1], curve[0], np.zeros(4, np.float32)), (256, 256), (1.0, 2.0))
     np.testing.assert_allclose(view.curve_px[0], curve[0])
     assert view.pooled.shape == (4,)
 

@@ -1,0 +1,88 @@
+"""Draw the prediction over a fluoroscopy frame with OpenCV (one image per plane, RGB out).
+
+Colours (BGR while drawing): spline green, control points yellow, tip red, target cyan cross-hair.
+An optional attention heatmap (encoder or one decoder token's cross-attention) is blended underneath.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from console.messages import PlanePrediction
+
+GREEN = (60, 220, 60)
+YELLOW = (0, 220, 255)
+RED = (40, 40, 255)
+CYAN = (255, 230, 0)
+GREY = (160, 160, 160)
+
+
+@dataclass(frozen=True)
+class OverlayOptions:
+    show_spline: bool = True
+    show_attention: bool = False
+    attention_map: str = "encoder"  # "encoder" or "token N" (N = 0-based decoder token)
+    attention_opacity: float = 0.45  # 0..1
+    display_size_px: int = 512  # frames are scaled to this height for the browser
+
+
+def attention_for(prediction: PlanePrediction, choice: str) -> np.ndarray | None:
+    """The (h, w) uint8 map named by `choice`, or None when the model gave none."""
+    if choice == "encoder":
+        return prediction.encoder_attention
+    if choice.startswith("token "):
+        maps = prediction.cross_attention
+        index = int(choice.split()[1])
+        if maps is None or len(maps) == 0:
+            return None
+        return maps[min(index, len(maps) - 1)]
+    raise ValueError(f"unknown attention map {choice!r} (encoder or 'token N')")
+
+
+def render_plane(
+    image: np.ndarray,  # (H, W) uint8
+    prediction: PlanePrediction | None,
+    target_px: np.ndarray | None,  # (2,)
+    options: OverlayOptions,
+    label: str = "",
+) -> np.ndarray:
+    """(S, S*W/H, 3) uint8 RGB for the browser, S = options.display_size_px."""
+    h, w = image.shape[:2]
+    scale = options.display_size_px / float(h)
+    size = (max(1, int(round(w * scale))), options.display_size_px)
+    bgr = cv2.cvtColor(cv2.resize(image, size, interpolation=cv2.INTER_LINEAR), cv2.COLOR_GRAY2BGR)
+    if prediction is not None and options.show_attention:
+        heat = attention_for(prediction, options.attention_map)
+        if heat is not None:
+            heat = cv2.resize(heat, size, interpolation=cv2.INTER_LINEAR)
+            colour = cv2.applyColorMap(heat, cv2.COLORMAP_JET)
+            alpha = float(np.clip(options.attention_opacity, 0.0, 1.0))
+            bgr = cv2.addWeighted(colour, alpha, bgr, 1.0 - alpha, 0.0)
+    shift = 4  # sub-pixel drawing: coordinates in 1/16 px
+    k = scale * (1 << shift)
+    if target_px is not None and np.all(np.isfinite(target_px)):
+        c = tuple(int(v) for v in np.round(np.asarray(target_px, float) * k))
+        r = int(8 * (1 << shift))
+        cv2.circle(bgr, c, r, CYAN, 1, cv2.LINE_AA, shift)
+        cv2.line(bgr, (c[0] - 2 * r, c[1]), (c[0] - r // 2, c[1]), CYAN, 1, cv2.LINE_AA, shift)
+        cv2.line(bgr, (c[0] + r // 2, c[1]), (c[0] + 2 * r, c[1]), CYAN, 1, cv2.LINE_AA, shift)
+        cv2.line(bgr, (c[0], c[1] - 2 * r), (c[0], c[1] - r // 2), CYAN, 1, cv2.LINE_AA, shift)
+        cv2.line(bgr, (c[0], c[1] + r // 2), (c[0], c[1] + 2 * r), CYAN, 1, cv2.LINE_AA, shift)
+    if prediction is not None and options.show_spline:
+        colour = GREEN if prediction.valid else GREY
+        curve = prediction.curve_px
+        if len(curve) >= 2 and np.all(np.isfinite(curve)):
+            pts = np.round(curve * k).astype(np.int32).reshape(-1, 1, 2)
+            cv2.polylines(bgr, [pts], False, colour, 2, cv2.LINE_AA, shift)
+        for p in prediction.control_points_px:
+            if np.all(np.isfinite(p)):
+                cv2.circle(bgr, tuple(int(v) for v in np.round(p * k)), 3 << shift, YELLOW, 1, cv2.LINE_AA, shift)
+        if np.all(np.isfinite(prediction.tip_px)):
+            cv2.circle(bgr, tuple(int(v) for v in np.round(prediction.tip_px * k)), 5 << shift, RED, -1,
+                       cv2.LINE_AA, shift)
+    if label:
+        cv2.putText(bgr, label, (8, 20), cv2.FONT_HERSHEY_SIMPLEX, 0.55, (255, 255, 255), 1, cv2.LINE_AA)
+    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)

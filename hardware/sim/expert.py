@@ -1,0 +1,226 @@
+"""Scripted expert: the stand-in for a clinician teleoperating the robot (it may use simulator ground truth).
+
+Rules (DESIGN.md section 6):
+- Plan a path: aorta centreline from the access point to the target's junction, then the target branch.
+- Steer: rotate the tip bend toward the path point ~14 mm ahead of the tip; push only while the angle error
+  is under 35 degrees (otherwise rotate in place).
+- While passing the ostium of a vessel that is not the target, point the tip bend away from that ostium
+  (otherwise the wire falls into the LSA almost every time).
+- Slow down near the target ostium.
+- Pull back from wrong vessels (a non-target branch, or the ascending aorta past the target) and when stuck.
+
+Success rule (the environment's, hardware/sim/env.py): the tip lies inside the target branch's lumen at least
+`EnvConfig.success_depth_mm` (5 mm by default) along the branch centreline past its ostium.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from hardware.sim.lumen import cumulative_length, project_points
+from hardware.sim.vessels import VesselTree
+
+
+@dataclass(frozen=True)
+class ExpertConfig:
+    lookahead_mm: float = 14.0
+    push_angle_deg: float = 35.0  # push only when the bend is within this of the desired direction
+    straight_angle_deg: float = 12.0  # desired direction this close to the shaft: just push
+    rotate_gain: float = 0.8
+    engage_before_mm: float = 12.0  # from this far before the target junction (aorta arc length) ...
+    engage_pullback_after_mm: float = 3.0  # ... push toward the ostium; past junction + this pull back slowly
+    engage_depth_mm: float = 10.0  # aim at the branch centreline this deep
+    slow_push: float = 0.5
+    avoid_before_mm: float = 18.0  # point away from a non-target ostium from this far before it ...
+    avoid_after_mm: float = 8.0  # ... until this far past it
+    wrong_depth_mm: float = 3.0  # this deep into a non-target branch = wrong vessel
+    overshoot_mm: float = 12.0  # this far past the target junction in the aorta = wrong way
+    retreat_mm: float = 15.0  # pull back until the tip is this far before the ostium it wrongly entered
+    stuck_steps: int = 6  # pushing this many steps without progress = stuck
+    force_backoff_n: float = 1.5
+
+
+class ScriptedExpert:
+    """`reset(target, wire)` after `env.reset(...)`, then `act(observation) -> (2,)` in [-1, 1]."""
+
+    name = "expert"
+
+    def __init__(self, env, config: ExpertConfig | None = None) -> None:
+        self.env = env
+        self.config = config or ExpertConfig()
+        self._tree: VesselTree | None = None
+
+    # --- policy protocol ---------------------------------------------------------------------------------
+    def reset(self, target: str, wire: str) -> None:
+        self.target = target
+        self.wire = wire
+        tree: VesselTree = self.env.tree
+        self._tree = tree
+        aorta = tree["aorta"]
+        self._aorta_cum = cumulative_length(aorta.centerline_mm)
+        # Junction of each branch on the aorta (arc length of the aortic point nearest its ostium).
+        self._junction_s: dict[str, float] = {}
+        self._ostium_dir: dict[str, np.ndarray] = {}
+        for name, vessel in tree.vessels.items():
+            if vessel.parent != "aorta":
+                continue
+            proj = project_points(vessel.centerline_mm[:1], aorta.centerline_mm, aorta.radius_mm)
+            self._junction_s[name] = float(proj.arclength[0])
+            out = vessel.centerline_mm[0] - proj.nearest[0]
+            self._ostium_dir[name] = out / max(np.linalg.norm(out), 1e-9)
+        s_j = self._junction_s[target]
+        keep = self._aorta_cum < s_j
+        branch = tree[target].centerline_mm
+        self._path = np.concatenate([aorta.centerline_mm[keep], branch], axis=0)
+        self._path_r = np.concatenate([aorta.radius_mm[keep], tree[target].radius_mm])
+        self._path_cum = cumulative_length(self._path)
+        self._target_path_s = float(cumulative_length(aorta.centerline_mm[keep])[-1]) if keep.any() else 0.0
+        self._retreat_until: float | None = None
+        self._best_progress = -np.inf
+        self._no_progress = 0
+        self._backoff = 0
+        self._last_rotate_sign = 0.0
+        self._avoid_flag = False
+        cum_b = cumulative_length(branch)
+        depth = min(self.config.engage_depth_mm, cum_b[-1])
+        self._engage_point = np.array([np.interp(depth, cum_b, branch[:, k]) for k in range(3)])
+
+    def act(self, observation) -> np.ndarray:
+        cfg = self.config
+        wire = np.asarray(observation.wire_mm)
+        tip = wire[0]
+        where, depth, aorta_s = self._locate(tip)
+        # Wrong vessel: pull back until well before its ostium.
+        if self._retreat_until is None:
+            if where not in ("aorta", self.target) and depth > cfg.wrong_depth_mm:
+                self._retreat_until = self._junction_s.get(where, aorta_s) - cfg.retreat_mm
+            elif where == "aorta" and aorta_s > self._junction_s[self.target] + cfg.overshoot_mm:
+                self._retreat_until = self._junction_s[self.target] - cfg.retreat_mm
+        if self._retreat_until is not None:
+            if where == "aorta" and aorta_s <= self._retreat_until:
+                self._retreat_until = None
+                self._no_progress = 0
+                self._best_progress = -np.inf
+            else:
+                return np.array([-1.0, 0.0])
+        if self._backoff > 0:
+            self._backoff -= 1
+            return np.array([-1.0, 0.5])
+        if observation.tip_force_n > cfg.force_backoff_n:
+            self._backoff = 2
+            return np.array([-1.0, 0.0])
+
+        tip_dir, shaft_dir, bend_base = self._directions(wire)
+        path_s = self._path_progress(tip)
+        s_j = self._junction_s[self.target]
+        engaging = where == "aorta" and s_j - cfg.engage_before_mm < aorta_s < s_j + cfg.overshoot_mm
+        if engaging:
+            # Point the tip at a spot inside the target branch; push while before the ostium, pull back
+            # slowly when past it so the bent tip drops into the ostium.
+            self._avoid_flag = False
+            goal = self._engage_point
+            desired = goal - tip
+            desired = desired / max(np.linalg.norm(desired), 1e-9)
+        else:
+            desired = self._desired_direction(tip, bend_base, path_s, where, aorta_s)
+        error_deg, rotate = self._steer(tip_dir, shaft_dir, desired, force=engaging or self._avoiding)
+        push = 0.0
+        if abs(error_deg) < cfg.push_angle_deg:
+            push = 1.0
+            if engaging:
+                push = cfg.slow_push if aorta_s < s_j + cfg.engage_pullback_after_mm else -cfg.slow_push
+            elif where == self.target:
+                push = cfg.slow_push
+        # Stuck detection: pushing without progress along the path.
+        if push > 0:
+            if path_s > self._best_progress + 0.5:
+                self._best_progress = path_s
+                self._no_progress = 0
+            else:
+                self._no_progress += 1
+                if self._no_progress >= cfg.stuck_steps:
+                    self._no_progress = 0
+                    self._best_progress = -np.inf
+                    self._backoff = 3
+        return np.array([push, rotate])
+
+    # --- helpers -----------------------------------------------------------------------------------------
+    @property
+    def _avoiding(self) -> bool:
+        return getattr(self, "_avoid_flag", False)
+
+    def _steer(self, tip_dir, shaft_dir, desired, force: bool) -> tuple[float, float]:
+        """Signed angle (deg) from the tip bend to the desired direction about the shaft, and the rotate action."""
+        cfg = self.config
+        bend = tip_dir - shaft_dir * (tip_dir @ shaft_dir)
+        bend_norm = np.linalg.norm(bend)
+        d_perp = desired - shaft_dir * (desired @ shaft_dir)
+        d_norm = np.linalg.norm(d_perp)
+        off_axis_deg = math.degrees(math.atan2(d_norm, desired @ shaft_dir))
+        if bend_norm < 0.15 or not (force or off_axis_deg > cfg.straight_angle_deg):
+            self._last_rotate_sign = 0.0
+            return 0.0, 0.0
+        b = bend / bend_norm
+        d = d_perp / max(d_norm, 1e-9)
+        error_deg = math.degrees(math.atan2(np.cross(b, d) @ shaft_dir, b @ d))
+        if abs(error_deg) > 140.0 and self._last_rotate_sign:
+            # Near 180 degrees the sign is ambiguous: keep turning the way we were.
+            error_deg = abs(error_deg) * self._last_rotate_sign
+        rotate = float(np.clip(cfg.rotate_gain * error_deg / 15.0, -1.0, 1.0))
+        self._last_rotate_sign = float(np.sign(rotate)) if abs(error_deg) > 20.0 else 0.0
+        return error_deg, rotate
+
+    def _directions(self, wire: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Tip direction, shaft direction behind the bend, and the point where the bend starts (~20 mm)."""
+        arc = cumulative_length(wire)
+        tip_dir = wire[0] - wire[min(1, len(wire) - 1)]
+        tip_dir = tip_dir / max(np.linalg.norm(tip_dir), 1e-9)
+        a = int(np.searchsorted(arc, 20.0))
+        b = int(np.searchsorted(arc, 26.0))
+        a = min(a, len(wire) - 2)
+        b = min(max(b, a + 1), len(wire) - 1)
+        shaft = wire[a] - wire[b]
+        norm = np.linalg.norm(shaft)
+        shaft = shaft / norm if norm > 1e-9 else tip_dir
+        return tip_dir, shaft, wire[a]
+
+    def _locate(self, tip: np.ndarray) -> tuple[str, float, float]:
+        """(vessel the tip is in, depth past that branch's ostium (mm), aorta arc length of the tip)."""
+        tree = self._tree
+        aorta = tree["aorta"]
+        a_proj = project_points(tip[None], aorta.centerline_mm, aorta.radius_mm)
+        best_name, best_depth = "aorta", 0.0
+        best_clear = a_proj.radius[0] - a_proj.distance[0]
+        for name, vessel in tree.vessels.items():
+            if name == "aorta":
+                continue
+            proj = project_points(tip[None], vessel.centerline_mm, vessel.radius_mm)
+            depth = float(proj.arclength[0])
+            clear = proj.radius[0] - proj.distance[0]
+            if clear > -1.0 and depth > 1.0 and (clear > best_clear or best_clear < 0 or depth > 4.0):
+                best_name, best_depth, best_clear = name, depth, clear
+        return best_name, best_depth, float(a_proj.arclength[0])
+
+    def _path_progress(self, tip: np.ndarray) -> float:
+        proj = project_points(tip[None], self._path, self._path_r)
+        return float(proj.arclength[0])
+
+    def _desired_direction(self, tip, bend_base, path_s, where, aorta_s) -> np.ndarray:
+        """Unit vector from the bend's base toward where the tip should point."""
+        cfg = self.config
+        self._avoid_flag = False
+        if where == "aorta":
+            for name, s_j in self._junction_s.items():
+                if name == self.target or s_j > self._junction_s[self.target]:
+                    continue
+                if s_j - cfg.avoid_before_mm < aorta_s < s_j + cfg.avoid_after_mm:
+                    self._avoid_flag = True
+                    away = -self._ostium_dir[name]
+                    return away / np.linalg.norm(away)
+        s_look = min(path_s + cfg.lookahead_mm, self._path_cum[-1])
+        point = np.array([np.interp(s_look, self._path_cum, self._path[:, k]) for k in range(3)])
+        d = point - bend_base
+        return d / max(np.linalg.norm(d), 1e-9)

@@ -1,0 +1,112 @@
+"""Tiny stand-ins for the simulator, the shape model and the policy, used only by the console tests while
+(or where) the real parts are not needed. They live in an importable module so `spawn` workers can load them.
+"""
+
+from __future__ import annotations
+
+from types import SimpleNamespace
+
+import numpy as np
+
+from console.control_process import TickResult
+from console.messages import FrameMsg
+
+SIZE = 128
+
+
+class ToyPlant:
+    """A straight 'wire' drawn from the bottom centre upwards; its length is the inserted length."""
+
+    lockstep = False
+    steps = 0
+    default_rate_hz = 20.0
+
+    def __init__(self, config) -> None:
+        self.config = config
+        self.inserted_mm = 0.0
+        self.rotation_deg = 0.0
+        self.frame_id = 0
+        self.target = config.target
+
+    def new_episode(self, seed: int, target: str, wire: str) -> None:
+        self.inserted_mm = 0.0
+        self.rotation_deg = 0.0
+        self.target = target
+
+    def _image(self) -> np.ndarray:
+        image = np.full((SIZE, SIZE), 180, np.uint8)
+        length = int(min(SIZE - 10, 10 + self.inserted_mm))
+        image[SIZE - length:SIZE, SIZE // 2 - 1:SIZE // 2 + 1] = 40
+        return image
+
+    def tick(self, action, source="operator"):
+        import time
+
+        if action is not None:
+            self.inserted_mm = max(0.0, self.inserted_mm + 2.0 * float(action[0]))
+            self.rotation_deg += 15.0 * float(action[1])
+        self.frame_id += 1
+        image = self._image()
+        frame = FrameMsg(self.frame_id, time.monotonic(), {"ap": image, "lat": image.copy()}, target=self.target,
+                         target_px={"ap": np.array([SIZE / 2, 5.0]), "lat": np.array([SIZE / 2, 5.0])},
+                         distance_to_target_mm=max(0.0, 100.0 - self.inserted_mm), inserted_mm=self.inserted_mm,
+                         rotation_deg=self.rotation_deg, tip_force_n=0.0, sim_time_s=self.frame_id * 0.05)
+        return TickResult(connected=True, state="Idle" if action is None else "Jog", advance_mm=self.inserted_mm,
+                          rotate_deg=self.rotation_deg, frame=frame, target=self.target,
+                          distance_to_target_mm=frame.distance_to_target_mm, tip_force_n=0.0)
+
+    def start_frames(self, publish, shutdown) -> None:
+        pass  # frames come with every tick
+
+    def stop_now(self) -> bool:
+        return False
+
+    def stop(self) -> None:
+        pass
+
+    def close(self) -> None:
+        pass
+
+
+def make_toy_plant(config):
+    return ToyPlant(config)
+
+
+class ToyPredictor:
+    """Finds the dark column's top end as the tip."""
+
+    def predict(self, image):
+        rows = np.where((np.asarray(image) < 100).any(axis=1))[0]
+        top = float(rows.min()) if rows.size else float(SIZE - 1)
+        curve = np.stack([np.full(8, SIZE / 2), np.linspace(top, SIZE - 1, 8)], axis=1)
+        att = np.zeros((16, 16), np.float32)
+        att[int(top) * 16 // SIZE, 8] = 1.0
+        return SimpleNamespace(curve_px=curve, control_points_px=curve[::2], tip_px=curve[0], eos_confidence=0.95,
+                               valid=True, encoder_attention=att, cross_attention=np.stack([att, att]),
+                               pooled_features=np.zeros(4, np.float32), latency_ms=0.1)
+
+
+def make_toy_predictor(config):
+    return ToyPredictor()
+
+
+class ToyPolicy:
+    """Always advances at half speed (enough to see the wire move)."""
+
+    views = ("ap",)
+
+    def __init__(self) -> None:
+        self.target = None
+
+    def reset(self, target: str) -> None:
+        self.target = target
+
+    def act(self, frame, predictions, raw, position):
+        return np.array([0.5, 0.0])
+
+
+def make_toy_policy(config):
+    return ToyPolicy()
+
+
+TOY_FACTORIES = {"plant": make_toy_plant, "predictor": make_toy_predictor, "policy": make_toy_policy}

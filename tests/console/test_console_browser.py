@@ -1,0 +1,271 @@
+"""The operator console end to end in a real headless Chromium (Debian chromium + Playwright).
+
+One console per module: the real MuJoCo simulator in its control process; the real shape model and policy
+from static/ when they are shipped, otherwise tiny stand-ins (tests/console/console_standins.py).
+The tests run in order and share the console; the last one closes it and reads the recording back.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import socket
+import tempfile
+import time
+from pathlib import Path
+
+import pytest
+
+pytest.importorskip("playwright.sync_api")
+
+from console_standins import TOY_FACTORIES  # noqa: E402
+
+from console.app import ConsoleApp, ConsoleConfig  # noqa: E402
+from console.modes import Mode  # noqa: E402
+from console.paths import STATIC_DIR  # noqa: E402
+
+CHROMIUM = "/usr/bin/chromium"
+CHROMIUM_ARGS = ["--headless=new", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+                 "--disable-background-networking", "--disable-component-update", "--disable-sync"]
+PASSCODE = "open-sesame"
+SHOTS = Path(os.environ.get("CONSOLE_SCREENSHOTS", tempfile.gettempdir())) / "console-screenshots"
+
+if not Path(CHROMIUM).exists():
+    pytest.skip("Debian chromium is not installed at /usr/bin/chromium", allow_module_level=True)
+
+
+def _factories() -> dict:
+    """Real model and policy when shipped; stand-ins otherwise (the simulator is always real)."""
+    factories = {}
+    if not (STATIC_DIR / "splineformer_small.safetensors").exists():
+        factories["predictor"] = TOY_FACTORIES["predictor"]
+    if not list(STATIC_DIR.glob("policy_splineformer*.json")):
+        factories["policy"] = TOY_FACTORIES["policy"]
+    return factories
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture(scope="module")
+def console(tmp_path_factory):
+    runs = tmp_path_factory.mktemp("runs")
+    config = ConsoleConfig(http_port=_free_port(), passcode=PASSCODE, runs_dir=runs, seed=1000,
+                           control_factories=_factories())
+    app = ConsoleApp(config)
+    app.start()
+    assert app.wait_ready(timeout_s=180), "the console never processed a frame"
+    yield app
+    app.close()
+
+
+@pytest.fixture(scope="module")
+def browser():
+    from playwright.sync_api import sync_playwright
+
+    SHOTS.mkdir(parents=True, exist_ok=True)
+    profiles = []
+    with sync_playwright() as p:
+
+        def launch():
+            profile = tempfile.mkdtemp(prefix="chromium-profile-")
+            profiles.append(profile)
+            return p.chromium.launch_persistent_context(profile, executable_path=CHROMIUM, args=CHROMIUM_ARGS,
+                                                        headless=True, viewport={"width": 1400, "height": 900})
+
+        contexts = []
+
+        def new_page():
+            context = launch()
+            contexts.append(context)
+            return context.pages[0] if context.pages else context.new_page()
+
+        yield new_page
+        for context in contexts:
+            try:
+                context.close()
+            except Exception:  # noqa: BLE001 - already closed by a test
+                pass
+    for profile in profiles:
+        shutil.rmtree(profile, ignore_errors=True)
+
+
+@pytest.fixture(scope="module")
+def pages():
+    return {}
+
+
+def button(page, name):
+    return page.get_by_role("button", name=name, exact=True)
+
+
+def mode_shown(page) -> str:
+    return page.locator("#sf-mode").first.get_attribute("data-mode")
+
+
+def wait_for(predicate, timeout_s=10.0, what="condition"):
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if predicate():
+            return
+        time.sleep(0.05)
+    raise AssertionError(f"timed out waiting for {what}")
+
+
+def unlock(page, passcode):
+    page.locator("xpath=//*[text()='Passcode']/following::input[1]").fill(passcode)
+    button(page, "Unlock").click()
+
+
+def frame_src(page):
+    images = page.locator("img[src^='blob:']")
+    return images.first.get_attribute("src") if images.count() else None
+
+
+def test_page_loads_locked(console, browser, pages):
+    page = browser()
+    pages["a"] = page
+    page.goto(f"http://127.0.0.1:{console.port}")
+    button(page, "Unlock").wait_for(timeout=30000)
+    page.screenshot(path=str(SHOTS / "01_locked.png"))
+    # Nothing but the passcode box before unlocking: no frame, no controls.
+    assert page.locator("img[src^='blob:']").count() == 0
+    assert button(page, "STOP").count() == 0 or not button(page, "STOP").is_visible()
+
+
+def test_wrong_passcode_controls_nothing(console, pages):
+    page = pages["a"]
+    unlock(page, "not-the-passcode")
+    page.get_by_text("Wrong passcode").wait_for(timeout=10000)
+    assert not button(page, "TELEOP").is_visible()
+    assert not button(page, "AUTONOMOUS").is_visible()
+    assert console.controller_id is None
+    assert all(not s.authenticated for s in console.sessions.values())
+    assert console.modes.mode is Mode.IDLE
+
+
+def test_unlocked_browser_holds_control_and_frames_update(console, pages):
+    page = pages["a"]
+    unlock(page, PASSCODE)
+    button(page, "TELEOP").wait_for(timeout=10000)
+    page.get_by_text("This browser holds control.").first.wait_for(timeout=10000)
+    wait_for(lambda: frame_src(page) is not None, 20, "the first frame in the browser")
+    seen = {frame_src(page)}
+    wait_for(lambda: (seen.add(frame_src(page)) or len(seen)) >= 3, 20, "two more frames")
+    assert mode_shown(page) == "IDLE"
+    page.screenshot(path=str(SHOTS / "02_unlocked.png"))
+
+
+def test_teleop_hold_to_jog_advances_the_wire(console, pages):
+    page = pages["a"]
+    button(page, "TELEOP").click()
+    wait_for(lambda: mode_shown(page) == "TELEOP", 10, "TELEOP shown")
+    before = console.latest_status.advance_mm
+    advance = button(page, "Advance")
+    advance.hover()
+    page.mouse.down()
+    page.wait_for_timeout(1500)
+    page.mouse.up()
+    wait_for(lambda: console.latest_status.advance_mm > before + 2.0, 10, "the wire to advance")
+    assert any(s.applied_source == "operator" for s in console.status_history)
+
+
+def test_second_browser_is_view_only(console, browser, pages):
+    viewer = browser()
+    pages["b"] = viewer
+    viewer.goto(f"http://127.0.0.1:{console.port}")
+    button(viewer, "Unlock").wait_for(timeout=30000)
+    unlock(viewer, PASSCODE)
+    viewer.get_by_text("View only").first.wait_for(timeout=10000)
+    wait_for(lambda: frame_src(viewer) is not None, 20, "frames in the watching browser")
+    assert button(viewer, "AUTONOMOUS").is_disabled()
+    assert button(viewer, "Advance").is_disabled()
+    mode = console.modes.mode
+    position = console.latest_status.advance_mm
+    button(viewer, "AUTONOMOUS").click(force=True)
+    button(viewer, "IDLE (hold still)").click(force=True)
+    viewer.wait_for_timeout(800)
+    assert console.modes.mode is mode
+    assert abs(console.latest_status.advance_mm - position) < 0.5
+    viewer.screenshot(path=str(SHOTS / "03_viewer.png"))
+
+
+def test_autonomous_moves_the_simulated_wire(console, pages):
+    page = pages["a"]
+    start = console.latest_status
+    button(page, "AUTONOMOUS").click()
+    wait_for(lambda: mode_shown(page) == "AUTONOMOUS", 10, "AUTONOMOUS shown")
+
+    def moved():
+        now = console.latest_status
+        return abs(now.advance_mm - start.advance_mm) + abs(now.rotate_deg - start.rotate_deg) / 15.0 > 1.0
+
+    wait_for(moved, 20, "the policy to move the wire")
+    assert console.modes.mode is Mode.AUTONOMOUS, console.modes.reason
+    assert any(s.applied_source == "policy" for s in console.status_history)
+    page.screenshot(path=str(SHOTS / "04_autonomous.png"))
+
+
+def test_stop_stops_within_one_tick_and_latches(console, pages):
+    page = pages["a"]
+    if console.modes.mode is not Mode.AUTONOMOUS:
+        button(page, "AUTONOMOUS").click()
+        wait_for(lambda: console.modes.mode is Mode.AUTONOMOUS, 10, "autonomy again")
+    acks = len(console.stop_latency_ms)
+    button(page, "STOP").click()
+    wait_for(lambda: len(console.stop_latency_ms) > acks, 5, "the control process to acknowledge STOP")
+    stop_s = console.channels.stop_time.value
+    wait_for(lambda: mode_shown(page) == "STOPPED", 5, "STOPPED shown")
+    page.wait_for_timeout(1000)
+    # Within one control tick: no tick that started after the STOP moved anything.
+    after = [s for s in console.status_history if s.tick_started_s > stop_s]
+    assert len(after) >= 3
+    assert all(s.applied_source == "none" and s.applied_action == (0.0, 0.0) for s in after)
+    assert all(s.stopped for s in after)
+    # Latched: autonomy and jogging are refused, the wire stays where it is.
+    held = console.latest_status.advance_mm, console.latest_status.rotate_deg
+    button(page, "AUTONOMOUS").click()
+    button(page, "TELEOP").click()
+    page.wait_for_timeout(800)
+    assert console.modes.mode is Mode.STOPPED
+    now = console.latest_status
+    assert abs(now.advance_mm - held[0]) < 0.2 and abs(now.rotate_deg - held[1]) < 1.0
+    page.screenshot(path=str(SHOTS / "05_stopped.png"))
+    button(page, "Reset stop").click()
+    wait_for(lambda: mode_shown(page) == "IDLE", 5, "IDLE after Reset stop")
+    assert not console.channels.stop_event.is_set()
+
+
+def test_controlling_browser_leaving_stops_autonomy(console, pages):
+    page = pages["a"]
+    button(page, "AUTONOMOUS").click()
+    wait_for(lambda: console.modes.mode is Mode.AUTONOMOUS, 10, "autonomy")
+    page.context.close()
+    wait_for(lambda: console.modes.mode is Mode.IDLE, 10, "autonomy to stop")
+    assert "disconnected" in console.modes.reason
+    viewer = pages["b"]
+    button(viewer, "Take control").wait_for(timeout=10000)
+    button(viewer, "Take control").click()
+    viewer.get_by_text("This browser holds control.").first.wait_for(timeout=10000)
+
+
+def test_recording_holds_every_processed_frame(console):
+    from console.recorder import read_columns
+
+    console.close()
+    path = console.run_path
+    assert path is not None and path.exists()
+    columns = read_columns(path)
+    for entity in ("/config", "/ap/image", "/lat/image", "/ap/spline", "/ap/control_points", "/ap/tip",
+                   "/ap/target", "/action/advance", "/action/rotate", "/action/source", "/robot/advance_mm",
+                   "/mode", "/latency/model_ms", "/ap/attention/encoder"):
+        assert entity in columns, f"{entity} missing from {path}"
+    assert len(columns["/ap/image"]["frame"]) == console.frames_processed
+    assert len(set(columns["/ap/image"]["frame"])) == console.frames_processed
+    modes = " ".join(str(t) for t in columns["/mode"]["TextLog:text"])
+    assert "AUTONOMOUS" in modes and "STOPPED" in modes
+    sources = {str(t[0] if isinstance(t, list) else t) for t in columns["/action/source"]["TextLog:text"]}
+    assert {"operator", "policy"} <= sources

@@ -1,0 +1,97 @@
+"""DART / DAgger collection in the real simulator, and the learned agents in the loop (short episodes)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import pytest
+import torch
+
+from model.demos import read_episodes
+from model.policy import PolicyConfig, SplinePolicy, build_network
+from model.policy_agents import SplineAgent
+from model.policy_collect import CollectConfig, collect
+from model.policy_train import FrameStates, cached_states, load_episode_records
+
+torch.set_num_threads(1)
+SEED = 1234
+
+
+@dataclass
+class _Pred:
+    curve_px: np.ndarray
+    tip_px: np.ndarray
+    pooled_features: np.ndarray
+    eos_confidence: float = 0.9
+    valid: bool = True
+
+
+class _DarkestPixelPredictor:
+    """Stands in for the shape model: a short vertical curve from the darkest pixel."""
+
+    def predict_batch(self, images, attention=True):
+        out = []
+        for image in images:
+            y, x = np.unravel_index(int(np.argmin(image)), image.shape)
+            curve = np.stack([np.full(8, float(x)), np.linspace(float(y), float(y) + 40.0, 8)], axis=1)
+            out.append(_Pred(curve, curve[0], np.full(6, float(image.mean()), np.float32)))
+        return out
+
+
+@pytest.fixture(scope="module")
+def env():
+    from hardware.sim.env import EnvConfig, NavigationEnv
+
+    return NavigationEnv(EnvConfig(max_steps=5))
+
+
+def test_config_validation():
+    with pytest.raises(ValueError, match="mode"):
+        CollectConfig(seeds=(1,), mode="nonsense")
+    with pytest.raises(ValueError, match="beta"):
+        CollectConfig(seeds=(1,), mode="dagger", beta=2.0)
+    with pytest.raises(ValueError, match="learned agent"):
+        collect("/tmp/never", CollectConfig(seeds=(1,), mode="dagger"), env=object())
+
+
+def test_dart_episode_labels_expert_and_executes_noise(env, tmp_path):
+    config = CollectConfig(seeds=(SEED,), targets=("lcca",), mode="dart", noise_std=0.5, noise_free_fraction=0.0,
+                           max_steps=5, rng_seed=3)
+    stats = collect(tmp_path, config, env=env, progress=False, log=lambda m: None)
+    assert stats["episodes"] == 1 and stats["steps"] == 5
+    (demo,) = read_episodes(tmp_path)
+    assert demo.seed == SEED and demo.target == "lcca" and demo.meta["source"] == "dart"
+    labels = np.array([s.action for s in demo.steps])
+    executed = np.array(demo.meta["executed_actions"])
+    assert executed.shape == labels.shape == (5, 2)
+    assert not np.allclose(labels, executed)  # noise was executed, the expert's action is the label
+    assert set(demo.meta["target_px"]) == {"ap", "lat"}
+    assert (tmp_path / demo.steps[0].frame_ids["ap"]).exists()
+    records = load_episode_records([tmp_path], ("ap", "lat"))
+    states = cached_states(records, ("ap", "lat"), state="gt")
+    fs = states[tmp_path]
+    assert fs.valid.any()
+
+
+def test_dagger_with_shape_model_in_the_loop_caches_predictions(env, tmp_path):
+    cfg = PolicyConfig(pooled_dim=6, hidden=16, layers=1)
+    net = build_network(cfg)
+    net.eval()
+    agent = SplineAgent(SplinePolicy(cfg, net, {}), _DarkestPixelPredictor())
+    config = CollectConfig(seeds=(SEED,), targets=("bca",), mode="dagger", beta=0.0, max_steps=5)
+    stats = collect(tmp_path, config, env=env, agent=agent, shape_checkpoint_id="fake", progress=False,
+                    log=lambda m: None)
+    assert stats["episodes"] == 1
+    (demo,) = read_episodes(tmp_path)
+    executed = np.array(demo.meta["executed_actions"])
+    labels = np.array([s.action for s in demo.steps])
+    assert not np.allclose(executed, labels)  # the untrained policy drove, the expert labelled
+    cache = FrameStates.load(tmp_path / "cache" / "states_fake.npz")
+    assert len(cache.index) == 10  # 5 steps x 2 views, predicted once in the loop
+    assert cache.pooled.shape == (10, 6)
+    assert agent.last is not None and set(agent.last.curves_px) == {"ap", "lat"}
+    # train-policy finds every frame in the cache: no predictor needed
+    records = load_episode_records([tmp_path], ("ap", "lat"))
+    states = cached_states(records, ("ap", "lat"), state="predicted", predictor=None, checkpoint_id="fake")
+    assert len(states[tmp_path].index) == 10
