@@ -174,6 +174,7 @@ class ConsoleApp:
         self._threads: list[threading.Thread] = []
         self._stopping = threading.Event()
         self.planes: tuple[str, ...] = ()
+        self.joystick = None  # console.joystick_bridge.JoystickBridge with --joystick
 
     # ----------------------------------------------------------------------------------- lifecycle
     def start(self) -> int:
@@ -216,7 +217,11 @@ class ConsoleApp:
             thread.start()
             self._threads.append(thread)
         if cfg.joystick is not None:
-            self._start_joystick(cfg.joystick)
+            try:
+                self._start_joystick(cfg.joystick)
+            except OSError:
+                self.close()
+                raise
         return self.port
 
     def _start_server(self) -> None:
@@ -472,12 +477,18 @@ class ConsoleApp:
                         return
                     self._handle_event(event)
             try:
-                status = status_q.get(timeout=0.02)
+                statuses = [status_q.get(timeout=0.02)]
+                while True:  # take everything waiting: the GUI must never lag behind the robot
+                    try:
+                        statuses.append(status_q.get_nowait())
+                    except queue.Empty:
+                        break
             except queue.Empty:
                 continue
             except (EOFError, OSError):
                 return
-            self._handle_status(status)
+            for status in statuses:
+                self._handle_status(status)
 
     def _handle_status(self, status: ControlStatus) -> None:
         previous = self.latest_status
@@ -543,12 +554,11 @@ class ConsoleApp:
 
     # -------------------------------------------------------------------------------------- joystick
     def _start_joystick(self, name: str) -> None:
-        from console.joystick_bridge import JoystickBridge
+        from console.joystick_bridge import start_bridge
 
-        bridge = JoystickBridge(name, self)
-        thread = threading.Thread(target=bridge.run, name="joystick", daemon=True)
-        thread.start()
+        self.joystick, thread = start_bridge(name, self)  # raises OSError with a clear message if absent
         self._threads.append(thread)
+        self._warn(f"joystick: {self.joystick.device_name} (hold the dead-man button to drive)")
 
     # -------------------------------------------------------------------------------------- browsers
     def _on_connect(self, client) -> None:

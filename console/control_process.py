@@ -544,7 +544,12 @@ class ControlLoop:
                     rate_hz = 0.8 * rate_hz + 0.2 * (1.0 / dt) if rate_hz else 1.0 / dt
                 last_tick_start = start
                 self._check_stop_in_loop()
-                request = None if self.latched else self._take_move(start)
+                if self.latched:
+                    self._drain_commands()  # ResetStop / NewEpisode still count; moves are dropped below
+                    self._pending = None
+                    request = None
+                else:
+                    request = self._take_move(start)
                 self._check_stop_in_loop()
                 action, source = None, "none"
                 if request is not None and not self.latched:

@@ -59,6 +59,7 @@ def build(app, session) -> None:
     h["frames_panel"] = panel
     with panel.add_tab("Fluoroscopy") as tab:
         h["frames_tab"] = tab
+        h["stop_big"] = gui.add_button("STOP", color="red", hint="emergency stop: latches until Reset stop")
         h["mode_big"] = gui.add_html(_mode_html("IDLE", "starting"))
         h["frame_info"] = gui.add_markdown("waiting for the first frame ...")
     with contextlib.suppress(Exception):
@@ -68,6 +69,8 @@ def build(app, session) -> None:
         gui.main_panel.set_width(420)
     with gui.add_folder("Jog (hold)", order=20) as jog:
         h["jog_folder"] = jog
+        if cfg.joystick is not None:
+            h["joystick_reconnect"] = gui.add_button("Reconnect joystick", color="gray")
         h["jog_speed"] = gui.add_slider("Jog speed", min=0.1, max=1.0, step=0.05, initial_value=0.5)
         h["advance"] = gui.add_button("Advance", icon=None)
         h["retract"] = gui.add_button("Retract")
@@ -101,10 +104,12 @@ def build(app, session) -> None:
 
         return wrapper
 
-    @h["stop"].on_click
-    def _(_event) -> None:
+    def on_stop(_event) -> None:
         if app.may_stop(session):
             app.press_stop("STOP pressed in the browser")
+
+    h["stop"].on_click(on_stop)
+    h["stop_big"].on_click(on_stop)
 
     @h["reset"].on_click
     @controlled
@@ -143,6 +148,13 @@ def build(app, session) -> None:
         @controlled
         def _(_event) -> None:
             app.new_episode()
+
+    if "joystick_reconnect" in h:
+        @h["joystick_reconnect"].on_click
+        @controlled
+        def _(_event) -> None:
+            if app.joystick is not None:
+                app.joystick.request_reconnect()
 
     def jog(direction: tuple[float, float]):
         def on_hold(_event) -> None:
@@ -248,12 +260,13 @@ def refresh_mode(app, session) -> None:
         role = "**View only**: another browser holds control."
     h["role"].content = role
     h["take"].visible = session.authenticated and app.controller_id is None
-    for key in ("reset", "teleop", "autonomous", "idle", "target", "episode", "advance", "retract", "rotate_ccw", "rotate_cw", "jog_speed"):
+    for key in ("reset", "teleop", "autonomous", "idle", "target", "episode", "joystick_reconnect", "advance", "retract", "rotate_ccw", "rotate_cw", "jog_speed"):
         handle = h.get(key)
         if handle is not None:
             handle.disabled = not controls
     h["reset"].disabled = not controls or mode is not Mode.STOPPED
     h["stop"].disabled = not session.authenticated
+    h["stop_big"].disabled = not session.authenticated
 
 
 def _fmt(value, spec: str, unit: str = "") -> str:
@@ -288,6 +301,10 @@ def refresh_status(app, session) -> None:
     ]
     if app.source_note:
         lines.append(f"| Source | {html.escape(app.source_note)} |")
+    if app.joystick is not None:
+        js = app.joystick
+        lines.append(f"| Joystick | {html.escape(js.device_name or '?')} · "
+                     f"{'connected' if js.connected else '**LOST**'} |")
     text = "\n".join(lines)
     if session.handles.get("_status_text") != text:
         session.handles["_status_text"] = text

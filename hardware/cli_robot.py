@@ -10,7 +10,9 @@ from console.errors import CommandError
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    robot = subparsers.add_parser("robot", help="check and configure a real GRBL robot (status, jog, configure)")
+    robot = subparsers.add_parser(
+        "robot", help="check and configure a real GRBL robot (status, jog, configure)"
+    )
     commands = robot.add_subparsers(dest="robot_command", metavar="ACTION")
     commands.required = True
 
@@ -23,12 +25,18 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     _port_argument(jog)
     jog.add_argument("--advance-mm", type=float, default=0.0, help="translation in mm (positive = advance)")
     jog.add_argument("--rotate-deg", type=float, default=0.0, help="rotation in degrees")
-    jog.add_argument("--unlock", action="store_true", help="send $X first if GRBL is in alarm (operator decision)")
-    jog.add_argument("--no-check", action="store_true", help="jog even if the $$ settings differ from the config")
+    jog.add_argument(
+        "--unlock", action="store_true", help="send $X first if GRBL is in alarm (operator decision)"
+    )
+    jog.add_argument(
+        "--no-check", action="store_true", help="jog even if the $$ settings differ from the config"
+    )
     jog.add_argument("--json", action="store_true", help="print the final state as JSON")
     jog.set_defaults(handler=_jog)
 
-    configure = commands.add_parser("configure", help="write the recommended GRBL settings for the reference build")
+    configure = commands.add_parser(
+        "configure", help="write the recommended GRBL settings for the reference build"
+    )
     _port_argument(configure)
     configure.add_argument("--dry-run", action="store_true", help="show what would be written, write nothing")
     configure.set_defaults(handler=_configure)
@@ -41,13 +49,15 @@ def _port_argument(parser: argparse.ArgumentParser) -> None:
     )
 
 
-def _connect(args: argparse.Namespace, *, check: bool):
+def _connect(args: argparse.Namespace, *, check: bool, **config: float):
     from hardware.grbl import GrblRobot
     from hardware.grbl_config import GrblConfig
 
     if not (math.isfinite(args.connect_timeout_s) and args.connect_timeout_s > 0):
         raise CommandError(f"--connect-timeout-s must be a positive number, got {args.connect_timeout_s}")
-    robot = GrblRobot(args.port, GrblConfig(banner_timeout_s=args.connect_timeout_s), check_settings=check)
+    robot = GrblRobot(
+        args.port, GrblConfig(banner_timeout_s=args.connect_timeout_s, **config), check_settings=check
+    )
     robot.connect()
     return robot
 
@@ -86,7 +96,9 @@ def _status(args: argparse.Namespace) -> int:
     print(f"port      {record['port']}")
     print(f"firmware  {record['banner']}")
     print(f"state     {record['state']}" + (f"  alarm: {record['alarm']}" if record["alarm"] else ""))
-    print(f"position  X {_fmt(record['advance_mm'])} mm, Y {_fmt(record['rotate_deg'])} deg (machine, not referenced)")
+    print(
+        f"position  X {_fmt(record['advance_mm'])} mm, Y {_fmt(record['rotate_deg'])} deg (machine, not referenced)"
+    )
     for message in record["messages"]:
         print(f"message   {message}")
     print("settings")
@@ -112,7 +124,12 @@ def _fmt(value: float | None) -> str:
 def _jog(args: argparse.Namespace) -> int:
     if not (math.isfinite(args.advance_mm) and math.isfinite(args.rotate_deg)):
         raise CommandError("--advance-mm and --rotate-deg must be finite numbers")
-    robot = _connect(args, check=not args.no_check)
+    # One explicit jog may be long: let the whole of it wait on the host (the pacing still bounds GRBL's queue).
+    backlog = {
+        "max_backlog_mm": max(4.0, abs(args.advance_mm)),
+        "max_backlog_deg": max(30.0, abs(args.rotate_deg)),
+    }
+    robot = _connect(args, check=not args.no_check, **backlog)
     try:
         if robot.status().alarm:
             if not args.unlock:
@@ -166,7 +183,9 @@ def _configure(args: argparse.Namespace) -> int:
             old = robot.settings.get(number)
             label = SETTING_NAMES.get(number, "")
             before = "unset" if old is None else format_number(old)
-            print(f"{'would write' if args.dry_run else 'writing'} {setting_line(number, value):<14} (was {before}) {label}")
+            print(
+                f"{'would write' if args.dry_run else 'writing'} {setting_line(number, value):<14} (was {before}) {label}"
+            )
             if not args.dry_run:
                 robot.write_setting(number, value)  # one at a time: each waits for its ok (EEPROM write)
         if args.dry_run:

@@ -15,6 +15,7 @@ fault, never a hang.
 from __future__ import annotations
 
 import collections
+import errno
 import math
 import os
 import threading
@@ -106,6 +107,7 @@ class GrblRobot(Robot):
         self._position_known = False
         self._banner_seq = 0
         self._expect_reset = False
+        self._needs_reset = False  # "[MSG:Reset to continue]": a critical alarm that only 0x18 clears
         self._ok_count = 0
         self._status_seq_at_reply = 0  # status count when the last ok/error arrived
         self._stop_depth = 0  # stops in progress (the watchdog and the operator may stop at once)
@@ -142,10 +144,14 @@ class GrblRobot(Robot):
 
             factory = serial.serial_for_url
         try:
-            port = factory(self.port, baudrate=BAUD_RATE, timeout=0.05, write_timeout=1.0)
+            # exclusive: a second program on the same robot would interleave commands
+            port = factory(self.port, baudrate=BAUD_RATE, timeout=0.05, write_timeout=1.0, exclusive=True)
         except (OSError, ValueError) as error:
             code = getattr(error, "errno", None)
-            reason = os.strerror(code) if isinstance(code, int) and code > 0 else str(error)
+            if code in (errno.EAGAIN, errno.EWOULDBLOCK, errno.EBUSY):
+                reason = "in use by another program"
+            else:
+                reason = os.strerror(code) if isinstance(code, int) and code > 0 else str(error)
             raise GrblError(f"cannot open serial port {self.port}: {reason}") from error
         try:
             port.reset_input_buffer()
@@ -163,7 +169,9 @@ class GrblRobot(Robot):
             self._reset_and_wait_banner(self.config.banner_timeout_s, raise_on_timeout=True)
             version = banner_version(self.banner or "")
             if not version or not version.startswith("1.1"):
-                raise GrblError(f"{self.port}: unsupported firmware {self.banner!r}; this driver needs GRBL 1.1")
+                raise GrblError(
+                    f"{self.port}: unsupported firmware {self.banner!r}; this driver needs GRBL 1.1"
+                )
             self.settings = self._read_settings_retrying()
             if self.check_settings:
                 self.config.check(self.settings)
@@ -229,7 +237,9 @@ class GrblRobot(Robot):
         except GrblError:
             return False
 
-    def _send_line(self, line: str, *, jog: tuple[int, float] | None = None, timeout: float | None = None) -> _Pending:
+    def _send_line(
+        self, line: str, *, jog: tuple[int, float] | None = None, timeout: float | None = None
+    ) -> _Pending:
         """Queue a line with character counting (waits for buffer room); returns its pending reply."""
         data = encode_line(line)
         timeout = self.config.reply_timeout_s if timeout is None else timeout
@@ -257,7 +267,9 @@ class GrblRobot(Robot):
         if pending.reply == "reset":
             raise GrblResetDuringCommand(f"{self.port}: GRBL reset before answering {pending.line!r}")
         if pending.reply == "disconnected":
-            raise GrblError(f"{self.port}: connection lost before GRBL answered {pending.line!r}: {self._fault}")
+            raise GrblError(
+                f"{self.port}: connection lost before GRBL answered {pending.line!r}: {self._fault}"
+            )
         if pending.reply != "ok":
             raise GrblCommandError(pending.line, pending.code)
         return pending
@@ -330,6 +342,8 @@ class GrblRobot(Robot):
                     self._outstanding[0].collected.append(text)
                 if line.kind is LineKind.MESSAGE:
                     self.messages.append(text)
+                    if "Reset to continue" in text:
+                        self._needs_reset = True
                     self._event(f"GRBL says {text}")
             else:
                 self._garbled += 1
@@ -384,6 +398,7 @@ class GrblRobot(Robot):
     def _on_banner(self, text: str) -> None:
         solicited = self._expect_reset
         self._expect_reset = False
+        self._needs_reset = False
         self.banner = text
         self._banner_seq += 1
         self._fail_outstanding("reset")  # a reset discards GRBL's buffers
@@ -455,7 +470,9 @@ class GrblRobot(Robot):
                 if left <= 0 or self._fault is not None:
                     self._expect_reset = False
                     if raise_on_timeout:
-                        heard = "nothing" if self._garbled == 0 else f"{self._garbled} lines that are not GRBL"
+                        heard = (
+                            "nothing" if self._garbled == 0 else f"{self._garbled} lines that are not GRBL"
+                        )
                         raise GrblTimeout(
                             f"no GRBL banner from {self.port} within {timeout:.1f} s after reset (heard {heard}); "
                             f"is a GRBL 1.1 board connected at {BAUD_RATE} baud?"
@@ -486,7 +503,11 @@ class GrblRobot(Robot):
     def _motion_pending(self) -> bool:
         status = self._grbl_status
         jogs_outstanding = any(p.jog is not None for p in self._outstanding)
-        return bool(self._host_queue) or jogs_outstanding or (status is not None and status.state in ("Jog", "Run"))
+        return (
+            bool(self._host_queue)
+            or jogs_outstanding
+            or (status is not None and status.state in ("Jog", "Run"))
+        )
 
     # ------------------------------------------------------------------ control thread
     def _control_loop(self) -> None:
@@ -497,8 +518,13 @@ class GrblRobot(Robot):
             if now >= next_poll:
                 if not self._write_realtime(STATUS_QUERY):
                     return
-                next_poll = now + (self.config.poll_interval_s if moving else self.config.idle_poll_interval_s)
-            if self._status_time and now - self._status_time > STATUS_TIMEOUT_S + self.config.idle_poll_interval_s:
+                next_poll = now + (
+                    self.config.poll_interval_s if moving else self.config.idle_poll_interval_s
+                )
+            if (
+                self._status_time
+                and now - self._status_time > STATUS_TIMEOUT_S + self.config.idle_poll_interval_s
+            ):
                 self._fail_silent(f"no status report for {now - self._status_time:.1f} s")
                 return
             try:
@@ -528,7 +554,9 @@ class GrblRobot(Robot):
             return False
         self._host_queue.clear()
         self._planned = list(self._mpos)
-        self._event("motion ended short of its target (hold or jog cancel on the board?): rest of the move dropped")
+        self._event(
+            "motion ended short of its target (hold or jog cancel on the board?): rest of the move dropped"
+        )
         return True
 
     def _feed_jogs(self) -> None:
@@ -579,7 +607,9 @@ class GrblRobot(Robot):
     def move(self, advance_mm: float, rotate_deg: float) -> None:
         """Queue a relative move, clamped to the host travel limits; returns at once."""
         if not (math.isfinite(advance_mm) and math.isfinite(rotate_deg)):
-            raise ValueError(f"move needs finite values, got advance_mm={advance_mm}, rotate_deg={rotate_deg}")
+            raise ValueError(
+                f"move needs finite values, got advance_mm={advance_mm}, rotate_deg={rotate_deg}"
+            )
         with self._changed:
             self._raise_if_dead()
             if self._alarm is not None:
@@ -590,9 +620,21 @@ class GrblRobot(Robot):
             if self._planned is None or self._origin is None:
                 raise GrblError(f"{self.port}: no position report from GRBL yet")
             end = list(self._planned)
+            backlog = [0.0, 0.0]
             for axis, distance in self._host_queue:
                 end[axis] += distance
-            requested = (advance_mm, rotate_deg)
+                backlog[axis] += abs(distance)
+            # Bound what waits on the host: a command source that floods moves cannot bank a long run-on.
+            allowed = (
+                max(0.0, self.config.max_backlog_mm - backlog[0]),
+                max(0.0, self.config.max_backlog_deg - backlog[1]),
+            )
+            requested = tuple(
+                math.copysign(min(abs(v), a), v)
+                for v, a in zip((advance_mm, rotate_deg), allowed, strict=True)
+            )
+            if requested != (advance_mm, rotate_deg):
+                self._event(f"move cut to {requested} to keep the host backlog within bounds")
             chunks_per_axis = []
             for axis, (limits, chunk) in enumerate(
                 (
@@ -665,10 +707,12 @@ class GrblRobot(Robot):
                 self._write_realtime(JOG_CANCEL)
             now = time.monotonic()
             if now > deadline:
-                self._event(f"jog cancel did not stop GRBL within {self.config.stop_timeout_s:.1f} s: soft reset")
+                self._event(
+                    f"jog cancel did not stop GRBL within {self.config.stop_timeout_s:.1f} s: soft reset"
+                )
                 self._reset_and_wait_banner(self.config.banner_timeout_s, raise_on_timeout=False)
                 return
-            if fresh or now - last_query > 0.03:
+            if fresh or now - last_query > 0.05:
                 self._write_realtime(STATUS_QUERY)
                 last_query = now
 
@@ -691,8 +735,12 @@ class GrblRobot(Robot):
 
     # ------------------------------------------------------------------ operator actions
     def unlock(self) -> None:
-        """Send `$X` (kill alarm lock). Only on an explicit operator action: the position stays unknown."""
+        """Send `$X` (kill alarm lock), after a soft reset if GRBL asked for one. Only on an explicit operator
+        action: the position stays unknown."""
         self._event("operator unlock ($X)")
+        if self._needs_reset:  # a critical alarm (hard/soft limit) answers nothing until a soft reset
+            self._event("critical alarm: soft reset before unlocking")
+            self._reset_and_wait_banner(self.config.banner_timeout_s, raise_on_timeout=True)
         self.send_command("$X")
         with self._changed:
             self._alarm = None
@@ -712,7 +760,9 @@ class GrblRobot(Robot):
         """Block until everything queued has run and GRBL reports Idle; raise on timeout, alarm or fault."""
         deadline = time.monotonic() + timeout
         while True:
-            status = self._request_status(min(self.config.reply_timeout_s, max(0.1, deadline - time.monotonic())))
+            status = self._request_status(
+                min(self.config.reply_timeout_s, max(0.1, deadline - time.monotonic()))
+            )
             with self._lock:
                 if self._alarm is not None:
                     raise GrblError(f"{self.port}: robot in alarm: {self._alarm}")

@@ -35,7 +35,9 @@ class GrblConfig:
     jog_chunk_deg: float = 3.0
     max_queued_mm: float = 1.0  # ... and no more than this is queued in GRBL at any time
     max_queued_deg: float = 6.0
-    poll_interval_s: float = 0.05  # status polling (`?`) while moving
+    max_backlog_mm: float = 4.0  # moves waiting on the host beyond this are cut short (bounded run-on)
+    max_backlog_deg: float = 30.0
+    poll_interval_s: float = 0.1  # status polling (`?`) while moving (GRBL: 5-10 Hz at most)
     idle_poll_interval_s: float = 0.25  # status polling while idle
     banner_timeout_s: float = 5.0  # wait for `Grbl 1.1x` after reset (the Uno bootloader takes ~2 s)
     reply_timeout_s: float = 3.0  # wait for `ok`/`error:N` to one line
@@ -50,7 +52,7 @@ class GrblConfig:
         positive = (
             "steps_per_mm steps_per_deg max_rate_mm_min max_rate_deg_min accel_mm_s2 accel_deg_s2 "
             "max_travel_mm max_travel_deg jog_feed_mm_min jog_feed_deg_min jog_chunk_mm jog_chunk_deg "
-            "max_queued_mm max_queued_deg poll_interval_s idle_poll_interval_s banner_timeout_s "
+            "max_queued_mm max_queued_deg max_backlog_mm max_backlog_deg poll_interval_s idle_poll_interval_s banner_timeout_s "
             "reply_timeout_s stop_timeout_s check_tolerance"
         ).split()
         for name in positive:
@@ -59,7 +61,9 @@ class GrblConfig:
         for name in ("advance_limits_mm", "rotate_limits_deg"):
             low, high = getattr(self, name)
             if not (low <= 0.0 <= high and low < high):
-                raise ValueError(f"GrblConfig.{name} must be (low <= 0 <= high, low < high), got {(low, high)}")
+                raise ValueError(
+                    f"GrblConfig.{name} must be (low <= 0 <= high, low < high), got {(low, high)}"
+                )
         if self.jog_feed_mm_min > self.max_rate_mm_min:
             raise ValueError("GrblConfig.jog_feed_mm_min exceeds max_rate_mm_min ($110)")
         if self.jog_feed_deg_min > self.max_rate_deg_min:

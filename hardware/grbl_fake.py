@@ -104,7 +104,8 @@ class FakeGrbl:
         self.max_rx_bytes = 0  # the most unprocessed line bytes ever waiting in the RX buffer
         self.rx_overflow = False  # True if the client ever exceeded the 128-byte RX buffer
         self.resets = 0
-        self.reply_delay_s = 0.0  # time to parse each line (a slow board): lines wait in the RX buffer meanwhile
+        # Time to parse each line (a slow board): lines wait in the RX buffer meanwhile.
+        self.reply_delay_s = 0.0
         self._next_line_time = 0.0
         self.ignore_jog_cancel = False  # a board that never honours 0x85 (to test the reset escalation)
         self._lock = threading.RLock()
@@ -119,6 +120,7 @@ class FakeGrbl:
         self._speed = 0.0  # along the current block, units/s
         self._cancelling = False
         self._pending_sync = False  # a G4 waits for the planner to empty before its `ok`
+        self._critical = False  # critical alarm: lines wait unanswered until a soft reset
         self._threads = [
             threading.Thread(target=self._read_loop, name="fake-grbl-rx", daemon=True),
             threading.Thread(target=self._work_loop, name="fake-grbl-cpu", daemon=True),
@@ -157,11 +159,15 @@ class FakeGrbl:
             self._realtime(FEED_HOLD[0])
 
     def trigger_alarm(self, code: int = 1) -> None:
-        """A hard-limit style alarm: motion halts at once, state Alarm, `ALARM:N` pushed."""
+        """An alarm: motion halts at once, state Alarm, `ALARM:N` pushed. Hard and soft limits (1, 2) are
+        critical, as in GRBL 1.1: nothing but status and reset is served until a soft reset."""
         with self._lock:
             self._halt()
             self.state = "Alarm"
             self._write_line(f"ALARM:{code}")
+            if code in (1, 2):
+                self._critical = True
+                self._write_line("[MSG:Reset to continue]")
 
     def power_cycle(self) -> None:
         """The board resets by itself (brown-out, DTR): position lost, unsolicited banner."""
@@ -304,6 +310,7 @@ class FakeGrbl:
         self._halt()
         self._rx.clear()
         self._pending_sync = False
+        self._critical = False
         self.resets += 1
         if in_motion:
             self._write_line("ALARM:3")
@@ -401,6 +408,8 @@ class FakeGrbl:
             self.mpos[axis] += block.unit[axis] * distance
 
     def _process_lines(self) -> None:
+        if self._critical:
+            return
         if self._pending_sync:
             if self._planner:
                 return
@@ -535,7 +544,10 @@ class FakeGrbl:
             return "error:22"
         if not target:
             return "error:26"
-        start = [self.mpos[axis] + sum(b.unit[axis] * (b.length - b.done) for b in self._planner) for axis in range(3)]
+        start = [
+            self.mpos[axis] + sum(b.unit[axis] * (b.length - b.done) for b in self._planner)
+            for axis in range(3)
+        ]
         end = list(start)
         for axis, value in target.items():
             end[axis] = start[axis] + value * scale if relative else value * scale
@@ -554,7 +566,9 @@ class FakeGrbl:
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m hardware.grbl_fake", description=__doc__.split("\n")[0])
-    parser.add_argument("--factory", action="store_true", help="start with GRBL factory settings (unconfigured)")
+    parser.add_argument(
+        "--factory", action="store_true", help="start with GRBL factory settings (unconfigured)"
+    )
     parser.add_argument("--homing", action="store_true", help="homing enabled: boots in Alarm until $X or $H")
     args = parser.parse_args(argv)
     settings = dict(FACTORY_SETTINGS) if args.factory else configured_settings()

@@ -319,7 +319,9 @@ def jog_line(axis: str, distance: float, feed_per_min: float) -> str:
         raise ValueError(f"jog distance must be finite, got {distance!r}")
     if not (math.isfinite(feed_per_min) and feed_per_min > 0):
         raise ValueError(f"jog feed must be positive, got {feed_per_min!r}")
-    return f"$J=G91 G21 {axis}{format_number(distance)} F{format_number(feed_per_min).rstrip('0').rstrip('.')}"
+    return (
+        f"$J=G91 G21 {axis}{format_number(distance)} F{format_number(feed_per_min).rstrip('0').rstrip('.')}"
+    )
 
 
 def encode_line(line: str) -> bytes:

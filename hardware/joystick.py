@@ -109,13 +109,16 @@ class Joystick:
     def __init__(self, config: JoystickConfig | None = None):
         self.config = config or JoystickConfig()
         os.environ.setdefault("PYGAME_HIDE_SUPPORT_PROMPT", "1")
+        os.environ.setdefault("SDL_JOYSTICK_ALLOW_BACKGROUND_EVENTS", "1")  # no window has focus here
         import pygame
         from pygame._sdl2 import controller
 
         self._pygame = pygame
         self._controller_api = controller
         if not pygame.display.get_init():
-            pygame.display.init()  # the event pump needs the video subsystem (SDL_VIDEODRIVER=dummy is fine)
+            # The event pump needs the video subsystem; no window is ever opened, so SDL's dummy driver does.
+            os.environ.setdefault("SDL_VIDEODRIVER", "dummy")
+            pygame.display.init()
         pygame.joystick.init()
         controller.init()
         self._device = None  # a pygame._sdl2.controller.Controller or a pygame.joystick.Joystick
@@ -156,7 +159,9 @@ class Joystick:
         for name in (cfg.advance_axis, cfg.rotate_axis):
             index = self._raw_index(name, "axis", device, raw)
             if index is not None and index >= raw.get_numaxes():
-                raise JoystickError(f"controller {raw.get_name()!r} has no axis {name!r} ({raw.get_numaxes()} axes)")
+                raise JoystickError(
+                    f"controller {raw.get_name()!r} has no axis {name!r} ({raw.get_numaxes()} axes)"
+                )
         for name in (cfg.enable_button, cfg.estop_button):
             if name is None:
                 continue
@@ -197,7 +202,8 @@ class Joystick:
             if self._is_controller():
                 return bool(self._device.attached())
             return bool(self._raw.get_init()) and self._instance_id in {
-                self._pygame.joystick.Joystick(i).get_instance_id() for i in range(self._pygame.joystick.get_count())
+                self._pygame.joystick.Joystick(i).get_instance_id()
+                for i in range(self._pygame.joystick.get_count())
             }
         except self._pygame.error:
             return False

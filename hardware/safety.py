@@ -30,9 +30,9 @@ class SafetyConfig:
     max_rotate_deg_per_command: float = MAX_ROTATE_DEG_PER_STEP
     max_advance_speed_mm_s: float = 10.0  # sustained translation speed (token-bucket refill)
     max_rotate_speed_deg_s: float = 90.0  # sustained rotation speed
-    advance_limits_mm: tuple[float, float] = (-300.0, 300.0)  # travel window, applied when the position is known
+    advance_limits_mm: tuple[float, float] = (-300.0, 300.0)  # travel window (when the position is known)
     rotate_limits_deg: tuple[float, float] = (-720.0, 720.0)
-    watchdog_timeout_s: float = 0.5  # stop the robot when no command arrives for this long while moving
+    watchdog_timeout_s: float = 1.0  # stop the robot when no command arrives for this long while moving
     watchdog_check_s: float = 0.05  # how often the watchdog thread looks
 
     def __post_init__(self) -> None:
@@ -50,13 +50,15 @@ class SafetyConfig:
         for name in ("advance_limits_mm", "rotate_limits_deg"):
             low, high = getattr(self, name)
             if not low < high:
-                raise ValueError(f"SafetyConfig.{name} must be (low, high) with low < high, got {(low, high)}")
+                raise ValueError(
+                    f"SafetyConfig.{name} must be (low, high) with low < high, got {(low, high)}"
+                )
 
 
 @dataclass(frozen=True)
 class SafetyEvent:
     time_s: float  # clock time of the event
-    kind: str  # "clamped", "rate_limited", "limit", "dropped", "watchdog", "stop", "estop", "estop_reset"
+    kind: str  # clamped, rate_limited, limit, dropped, watchdog, stop, estop, estop_reset, unlock, set_origin
     source: str  # who sent the command ("joystick", "console", "policy", ...)
     detail: str
 
@@ -157,7 +159,9 @@ class SafetyLayer(Robot):
         advance = max(-cfg.max_advance_mm_per_command, min(cfg.max_advance_mm_per_command, advance_mm))
         rotate = max(-cfg.max_rotate_deg_per_command, min(cfg.max_rotate_deg_per_command, rotate_deg))
         if (advance, rotate) != requested:
-            self._record("clamped", source, f"({advance_mm:+.3f} mm, {rotate_deg:+.3f} deg) -> per-command maximum")
+            self._record(
+                "clamped", source, f"({advance_mm:+.3f} mm, {rotate_deg:+.3f} deg) -> per-command maximum"
+            )
         # 2. travel window (only where the robot knows where it is)
         status = self.robot.status()
         if status.position_known and status.advance_mm is not None and status.rotate_deg is not None:
@@ -224,6 +228,23 @@ class SafetyLayer(Robot):
             self._tokens = [self.config.max_advance_mm_per_command, self.config.max_rotate_deg_per_command]
             self._token_time = self._clock()
         self._record("estop_reset", source, "emergency stop released")
+
+    # ------------------------------------------------------------------ operator actions on the robot
+    def unlock(self, source: str = "operator") -> None:
+        """Explicit operator action: clear the robot's own alarm lock (GRBL `$X`). The latch here stays."""
+        self._record("unlock", source, "robot unlock requested")
+        self._robot_action("unlock")
+
+    def set_origin(self, source: str = "operator") -> None:
+        """Explicit operator action: the robot's current position becomes 0 mm, 0 deg (position known)."""
+        self._record("set_origin", source, "origin set")
+        self._robot_action("set_origin")
+
+    def _robot_action(self, name: str) -> None:
+        action = getattr(self.robot, name, None)
+        if action is None:
+            return  # this robot has no such lock (the simulator always knows its position)
+        action()
 
     # ------------------------------------------------------------------ watchdog
     def check_watchdog(self) -> bool:

@@ -31,6 +31,8 @@ def register(subparsers) -> None:
     p.add_argument("--state", choices=("predicted", "gt"), default="predicted",
                    help="spline state source: the shape model's predictions (default) or, for pipeline "
                    "development only, the simulator's ground truth from annotations.xml")
+    p.add_argument("--frame-stride", type=int, default=1,
+                   help="train on every N-th step of each episode (fewer shape-model predictions to compute)")
     p.add_argument("--image-px", type=int, default=96, help="image-bc: frame size fed to the CNN")
     p.add_argument("--threads", type=int, default=1, help="torch CPU threads")
     p.add_argument("--json", action="store_true", help="print a JSON summary")
@@ -81,13 +83,14 @@ def _train_spline(args, train, log) -> dict:
     predictor, checkpoint_id = (None, "gt") if args.state == "gt" else load_shape_model(args.checkpoint)
     if args.state == "gt":
         print("train-policy: WARNING --state gt trains on ground truth; for development only", file=sys.stderr)
-    states = cached_states(records, base.views, state=args.state, predictor=predictor, checkpoint_id=checkpoint_id)
+    states = cached_states(records, base.views, state=args.state, predictor=predictor, checkpoint_id=checkpoint_id,
+                           stride=args.frame_stride)
     pooled_dim = 0
     if not args.no_pooled and args.state == "predicted":
         first = next(iter(states.values()))
         pooled_dim = 0 if first.pooled is None else int(first.pooled.shape[1])
     config = PolicyConfig(pooled_dim=pooled_dim)
-    arrays = build_policy_arrays(records, states, config)
+    arrays = build_policy_arrays(records, states, config, stride=args.frame_stride)
     meta = _meta(args, records, checkpoint_id)
     policy, info = train_spline_policy(arrays, config, train, out_dir=args.out, meta=meta, log=log)
     return _summary(args, policy, info)
@@ -144,6 +147,7 @@ def _meta(args, records, checkpoint_id) -> dict:
         "shape_checkpoint": None if args.checkpoint is None else str(args.checkpoint),
         "train_seed": args.seed,
         "epochs": args.epochs,
+        "frame_stride": getattr(args, "frame_stride", 1),
     }
 
 

@@ -38,7 +38,8 @@ class PolicyConfig:
     tip_points: int = 10  # curve points sampled from the tip at fixed arc-length spacing (per view)
     tip_spacing: float = 0.02  # spacing of those points as a fraction of the image width
     body_points: int = 6  # points spread evenly over the whole predicted curve (per view)
-    history: int = 4  # previous steps whose executed move and tip displacement are appended
+    history: int = 4  # previous steps whose executed move (read off the encoders) is appended
+    tip_history: bool = False  # also append the predicted tip displacement of those steps (needs every frame)
     pooled_dim: int = 0  # length of the shape model's pooled features per view (0 = not used)
     pooled_proj: int = 32  # pooled features (all views) are projected to this many values
     hidden: int = 256  # width of the MLP layers
@@ -70,7 +71,7 @@ class PolicyConfig:
     @property
     def compact_dim(self) -> int:
         """Length of the compact state vector (everything except the pooled features)."""
-        per_history = 2 + 2 * len(self.views)  # executed (advance, rotate) + tip displacement per view
+        per_history = 2 + (2 * len(self.views) if self.tip_history else 0)  # move (+ tip displacement per view)
         return (
             len(self.views) * self.per_view_dim
             + len(self.targets)
@@ -196,6 +197,22 @@ class PolicyStateBuilder:
         self._last_robot = None
         self._last_valid = None
 
+    def observe_robot(self, inserted_mm: float, rotation_deg: float, tips: np.ndarray | None = None) -> None:
+        """Advance the history by one control step. `build` calls it; call it alone for steps whose frames
+        are skipped (training on a subsample of frames; only without `tip_history`)."""
+        if self.config.history and self._last_robot is not None:
+            move = np.array(
+                [(inserted_mm - self._last_robot[0]) / MAX_ADVANCE_MM_PER_STEP,
+                 (rotation_deg - self._last_robot[1]) / MAX_ROTATE_DEG_PER_STEP],
+                np.float32,
+            )
+            self._moves.append(np.clip(move, -3.0, 3.0))
+            if tips is not None and self._last_tips is not None:
+                self._tip_deltas.append(np.clip((tips - self._last_tips) * 10.0, -3.0, 3.0).astype(np.float32))
+        if tips is not None:
+            self._last_tips = tips
+        self._last_robot = (float(inserted_mm), float(rotation_deg))
+
     def build(
         self, views: list[ViewState], target: str, inserted_mm: float, rotation_deg: float
     ) -> tuple[np.ndarray, np.ndarray]:
@@ -215,17 +232,7 @@ class PolicyStateBuilder:
         tips = np.concatenate(
             [(np.asarray(v.curve_px[0], np.float64) / max(v.image_size_px)) * 2.0 for v in views]
         )
-        if cfg.history:
-            if self._last_robot is not None:
-                move = np.array(
-                    [(inserted_mm - self._last_robot[0]) / MAX_ADVANCE_MM_PER_STEP,
-                     (rotation_deg - self._last_robot[1]) / MAX_ROTATE_DEG_PER_STEP],
-                    np.float32,
-                )
-                self._moves.append(np.clip(move, -3.0, 3.0))
-                self._tip_deltas.append(np.clip((tips - self._last_tips) * 10.0, -3.0, 3.0).astype(np.float32))
-        self._last_tips = tips
-        self._last_robot = (float(inserted_mm), float(rotation_deg))
+        self.observe_robot(inserted_mm, rotation_deg, tips)
 
         one_hot = np.zeros(len(cfg.targets), np.float32)
         one_hot[cfg.targets.index(target)] = 1.0
@@ -235,7 +242,8 @@ class PolicyStateBuilder:
         parts.append(np.array([math.sin(rot), math.cos(rot), inserted_mm / INSERTED_SCALE_MM], np.float32))
         if cfg.history:
             parts.extend(list(self._moves))
-            parts.extend(list(self._tip_deltas))
+            if cfg.tip_history:
+                parts.extend(list(self._tip_deltas))
         compact = np.concatenate(parts).astype(np.float32)
         assert compact.shape == (cfg.compact_dim,), (compact.shape, cfg.compact_dim)
         if cfg.pooled_dim:

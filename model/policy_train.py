@@ -178,13 +178,19 @@ class FrameStates:
                                data["valid"].astype(bool), data["pooled"] if "pooled" in data.files else None)
 
 
-def frame_names(records: list[EpisodeRecord], folder: Path, views: tuple[str, ...]) -> list[str]:
+def used_steps(record: EpisodeRecord, stride: int) -> list[int]:
+    """Indices of the steps trained on: every `stride`-th (all with stride 1)."""
+    return list(range(0, len(record.steps), max(1, int(stride))))
+
+
+def frame_names(records: list[EpisodeRecord], folder: Path, views: tuple[str, ...], stride: int = 1) -> list[str]:
     names = []
     seen = set()
     for r in records:
         if r.folder != folder:
             continue
-        for s in r.steps:
+        for k in used_steps(r, stride):
+            s = r.steps[k]
             for v in views:
                 n = s.frame_names[v]
                 if n not in seen:
@@ -246,17 +252,19 @@ def predicted_states(folder: Path, names: list[str], predictor, *, batch_size: i
 
 
 def cached_states(records: list[EpisodeRecord], views: tuple[str, ...], *, state: str, predictor=None,
-                  checkpoint_id: str = "", progress: bool = True) -> dict[Path, FrameStates]:
+                  checkpoint_id: str = "", progress: bool = True, stride: int = 1) -> dict[Path, FrameStates]:
     """FrameStates per folder; predictions are cached in DIR/cache/states_<checkpoint>.npz and extended."""
     out = {}
     for folder in sorted({r.folder for r in records}):
-        names = frame_names(records, folder, views)
+        names = frame_names(records, folder, views, stride)
         if state == "gt":
             out[folder] = ground_truth_states(folder, names)
             continue
         cache_path = folder / "cache" / f"states_{checkpoint_id}.npz"
         cached = FrameStates.load(cache_path) if cache_path.exists() else None
         todo = names if cached is None else [n for n in names if n not in cached.index]
+        if todo and predictor is None:
+            raise ValueError(f"{folder}: {len(todo)} frames have no cached prediction and no shape model was given")
         if todo:
             fresh = predicted_states(folder, todo, predictor, progress=progress)
             cached = fresh if cached is None else merge_states(cached, fresh)
@@ -284,14 +292,21 @@ class PolicyArrays:
 
 
 def build_policy_arrays(records: list[EpisodeRecord], states: dict[Path, FrameStates],
-                        config: PolicyConfig) -> PolicyArrays:
-    """Runs PolicyStateBuilder over every episode in order (the same code path as in the loop)."""
+                        config: PolicyConfig, stride: int = 1) -> PolicyArrays:
+    """Runs PolicyStateBuilder over every episode in order (the same code path as in the loop); with
+    stride > 1 only every stride-th step is a training sample (the history still sees every step)."""
+    if stride > 1 and config.tip_history:
+        raise ValueError("training on a frame subsample (stride > 1) needs PolicyConfig.tip_history=False")
     compact, pooled, actions, episode, seeds = [], [], [], [], []
     builder = PolicyStateBuilder(config)
     for e, record in enumerate(records):
         builder.reset()
         fs = states[record.folder]
-        for step in record.steps:
+        used = set(used_steps(record, stride))
+        for k, step in enumerate(record.steps):
+            if k not in used:
+                builder.observe_robot(step.inserted_mm, step.rotation_deg)
+                continue
             views = [fs.view_state(step.frame_names[v], record.target_px[v]) for v in config.views]
             if not config.pooled_dim:
                 views = [ViewState(v.curve_px, v.image_size_px, v.target_px, v.eos_confidence, v.valid, None)

@@ -38,7 +38,7 @@ class SplineFormerConfig:
     encoder_layers: int = 3  # N_e post-LN encoder layers
     decoder_layers: int = 3  # N_D post-LN decoder layers
     ffn_dim: int = 512  # hidden width of the GELU feed-forward blocks
-    dropout: float = 0.1  # dropout in attention outputs and FFNs
+    dropout: float = 0.0  # dropout in attention outputs and FFNs (0 for the small CPU model: few epochs, no overfitting)
     max_tokens: int = 23  # longest token sequence (control points)
     tip_channels: int = 32  # width of the CNN tip predictor
     eos_threshold: float = 0.5  # stop when sigmoid(EOS) exceeds this ...
@@ -87,7 +87,7 @@ def paper_config() -> SplineFormerConfig:
     """The paper's size: 1024 px, patch 32, d 512, 8 heads, 6 + 6 layers, FFN 4d, 23 tokens."""
     return SplineFormerConfig(
         image_size_px=1024, patch_size_px=32, d_model=512, num_heads=8, encoder_layers=6, decoder_layers=6,
-        ffn_dim=2048, max_tokens=23, tip_channels=32,
+        ffn_dim=2048, max_tokens=23, tip_channels=32, dropout=0.1,
     )
 
 
@@ -226,6 +226,37 @@ class DecoderLayer(nn.Module):
         x = self.norm2(x + self.dropout(attended))
         x = self.norm3(x + self.dropout(self.ffn(x)))
         return x, weights
+
+    def step_cached(
+        self,
+        x: torch.Tensor,  # (B, 1, d) the newest position
+        cache: torch.Tensor,  # (2, B, h, L, dh) this layer's self-attention keys/values; row `step` is written
+        step: int,
+        cross_kv: tuple[torch.Tensor, torch.Tensor],  # (B, h, N, dh) each
+        need_weights: bool = False,
+    ) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """One decoding step in eval mode, the same maths as forward() in fewer, functional calls."""
+        sa, ca = self.self_attn, self.cross_attn
+        batch, _, d = x.shape
+        heads, head_dim = sa.num_heads, sa.head_dim
+        q = F.linear(x, sa.q_proj.weight, sa.q_proj.bias).view(batch, heads, 1, head_dim)
+        kv = F.linear(x, sa.kv_proj.weight, sa.kv_proj.bias).view(batch, 2, heads, head_dim)
+        cache[:, :, :, step] = kv.transpose(0, 1)
+        att = F.scaled_dot_product_attention(q, cache[0, :, :, : step + 1], cache[1, :, :, : step + 1])
+        att = F.linear(att.reshape(batch, 1, d), sa.out_proj.weight, sa.out_proj.bias)
+        x = F.layer_norm(x + att, (d,), self.norm1.weight, self.norm1.bias, self.norm1.eps)
+        q = F.linear(x, ca.q_proj.weight, ca.q_proj.bias).view(batch, heads, 1, head_dim)
+        weights = None
+        if need_weights:
+            weights = (q @ cross_kv[0].transpose(-2, -1) / math.sqrt(head_dim)).softmax(dim=-1)  # (B, h, 1, N)
+            att = weights @ cross_kv[1]
+        else:
+            att = F.scaled_dot_product_attention(q, cross_kv[0], cross_kv[1])
+        att = F.linear(att.reshape(batch, 1, d), ca.out_proj.weight, ca.out_proj.bias)
+        x = F.layer_norm(x + att, (d,), self.norm2.weight, self.norm2.bias, self.norm2.eps)
+        hidden = F.gelu(F.linear(x, self.ffn.fc1.weight, self.ffn.fc1.bias))
+        x = x + F.linear(hidden, self.ffn.fc2.weight, self.ffn.fc2.bias)
+        return F.layer_norm(x, (d,), self.norm3.weight, self.norm3.bias, self.norm3.eps), weights
 
 
 # ---------------------------------------------------------------- tip predictor
@@ -424,12 +455,8 @@ class SplineFormer(nn.Module):
             x = self.embed_tokens(current, start=step)  # (B, 1, d)
             weights = None
             for index, layer in enumerate(self.decoder):
-                k, v = layer.self_attn.project_kv(x)  # (B, h, 1, dh)
-                cache[index, 0, :, :, step] = k[:, :, 0]
-                cache[index, 1, :, :, step] = v[:, :, 0]
-                self_kv = (cache[index, 0, :, :, : step + 1], cache[index, 1, :, :, : step + 1])
                 last = index == len(self.decoder) - 1
-                x, weights = layer(x, self_kv, cross_kv[index], need_weights=need_weights and last)
+                x, weights = layer.step_cached(x, cache[index], step, cross_kv[index], need_weights=need_weights and last)
             next_token, eos_logit = self.heads(x, current)
             prob = torch.sigmoid(eos_logit[:, 0])
             eos_prob[:, step] = torch.where(done, eos_prob[:, step], prob)

@@ -163,6 +163,7 @@ def run_episode(config: SimulateConfig, spec: EpisodeSpec) -> EpisodeResult:
 
     cv2.setNumThreads(1)
     started = time.perf_counter()
+    cpu_started = time.process_time()
     timings = {"physics_s": 0.0, "render_s": 0.0, "png_s": 0.0, "setup_s": 0.0}
     out = Path(config.out_dir)
     (out / "images" / f"{spec.index:05d}").mkdir(parents=True, exist_ok=True)
@@ -223,6 +224,7 @@ def run_episode(config: SimulateConfig, spec: EpisodeSpec) -> EpisodeResult:
         step += 1
         reason = info.reason
         success = bool(info.success)
+    target_mm = env.target_point_mm(spec.target)
     demo = DemoEpisode(
         episode=spec.index,
         target=spec.target,
@@ -232,8 +234,11 @@ def run_episode(config: SimulateConfig, spec: EpisodeSpec) -> EpisodeResult:
         seed=spec.anatomy_seed,
         meta={"contrast": spec.contrast, "reason": reason, "views": list(config.views),
               "size_px": config.size_px, "every": config.every, "sim_time_s": float(obs.time_s),
+              "target_mm": [float(v) for v in target_mm],
+              "target_px": {v: [float(c) for c in renderer.target_px(v, target_mm)] for v in config.views},
               "final_frame_ids": render_frames(obs, step)},
     )
+    timings["cpu_s"] = time.process_time() - cpu_started
     return EpisodeResult(spec, annotations, demo, written, skipped, reason, float(obs.time_s),
                          time.perf_counter() - started, timings)
 
@@ -319,8 +324,9 @@ def simulate(config: SimulateConfig, *, workers: int = 1, progress: bool = True,
         "success_rate": float(np.mean([r.demo.success for r in results])),
         "wall_s": round(wall, 2),
         "frames_per_s": round(frames / wall, 1) if wall > 0 else None,
-        "cpu_s": {k: round(sum(r.timings_s.get(k, 0.0) for r in results), 2)
-                  for k in ("setup_s", "physics_s", "render_s", "png_s")},
+        "worker_wall_s": {k: round(sum(r.timings_s.get(k, 0.0) for r in results), 2)
+                          for k in ("setup_s", "physics_s", "render_s", "png_s")},
+        "worker_cpu_s": round(sum(r.timings_s.get("cpu_s", 0.0) for r in results), 2),
     }
     (out / "simulate.json").write_text(json.dumps(summary, indent=2))
     return summary

@@ -30,15 +30,19 @@ class ExpertConfig:
     push_angle_deg: float = 35.0  # push only when the bend is within this of the desired direction
     straight_angle_deg: float = 12.0  # desired direction this close to the shaft: just push
     rotate_gain: float = 0.8
+    bend_base_mm: float = 18.0  # the wire direction just proximal to the tip bend is measured from here
     engage_before_mm: float = 12.0  # from this far before the target junction (aorta arc length) ...
     engage_pullback_after_mm: float = 3.0  # ... push toward the ostium; past junction + this pull back slowly
     engage_depth_mm: float = 10.0  # aim at the branch centreline this deep
     slow_push: float = 0.5
     avoid_before_mm: float = 18.0  # point away from a non-target ostium from this far before it ...
     avoid_after_mm: float = 8.0  # ... until this far past it
-    wrong_depth_mm: float = 3.0  # this deep into a non-target branch = wrong vessel
+    avoid_lookahead_mm: float = 30.0  # while avoiding, aim this far ahead along the path ...
+    avoid_weight: float = 1.0  # ... plus this much of the unit vector pointing away from the ostium
+    wrong_depth_mm: float = 8.0  # this deep into a non-target branch = wrong vessel
     overshoot_mm: float = 12.0  # this far past the target junction in the aorta = wrong way
     retreat_mm: float = 15.0  # pull back until the tip is this far before the ostium it wrongly entered
+    retreat_rotate: float = 0.5  # rotate while pulling back so the next attempt differs
     stuck_steps: int = 6  # pushing this many steps without progress = stuck
     force_backoff_n: float = 1.5
 
@@ -105,7 +109,7 @@ class ScriptedExpert:
                 self._no_progress = 0
                 self._best_progress = -np.inf
             else:
-                return np.array([-1.0, 0.0])
+                return np.array([-1.0, cfg.retreat_rotate])
         if self._backoff > 0:
             self._backoff -= 1
             return np.array([-1.0, 0.5])
@@ -125,14 +129,14 @@ class ScriptedExpert:
             desired = goal - tip
             desired = desired / max(np.linalg.norm(desired), 1e-9)
         else:
-            desired = self._desired_direction(tip, bend_base, path_s, where, aorta_s)
+            desired = self._desired_direction(tip, bend_base, path_s, where, aorta_s, depth)
         error_deg, rotate = self._steer(tip_dir, shaft_dir, desired, force=engaging or self._avoiding)
         push = 0.0
         if abs(error_deg) < cfg.push_angle_deg:
             push = 1.0
             if engaging:
                 push = cfg.slow_push if aorta_s < s_j + cfg.engage_pullback_after_mm else -cfg.slow_push
-            elif where == self.target:
+            elif where == self.target or self._avoiding:
                 push = cfg.slow_push
         # Stuck detection: pushing without progress along the path.
         if push > 0:
@@ -178,8 +182,8 @@ class ScriptedExpert:
         arc = cumulative_length(wire)
         tip_dir = wire[0] - wire[min(1, len(wire) - 1)]
         tip_dir = tip_dir / max(np.linalg.norm(tip_dir), 1e-9)
-        a = int(np.searchsorted(arc, 20.0))
-        b = int(np.searchsorted(arc, 26.0))
+        a = int(np.searchsorted(arc, self.config.bend_base_mm))
+        b = int(np.searchsorted(arc, self.config.bend_base_mm + 4.0))
         a = min(a, len(wire) - 2)
         b = min(max(b, a + 1), len(wire) - 1)
         shaft = wire[a] - wire[b]
@@ -208,19 +212,32 @@ class ScriptedExpert:
         proj = project_points(tip[None], self._path, self._path_r)
         return float(proj.arclength[0])
 
-    def _desired_direction(self, tip, bend_base, path_s, where, aorta_s) -> np.ndarray:
+    def _desired_direction(self, tip, bend_base, path_s, where, aorta_s, depth) -> np.ndarray:
         """Unit vector from the bend's base toward where the tip should point."""
         cfg = self.config
         self._avoid_flag = False
-        if where == "aorta":
+        lookahead = cfg.lookahead_mm
+        away = None
+        if where == "aorta" or (where != self.target and depth < cfg.wrong_depth_mm):
             for name, s_j in self._junction_s.items():
                 if name == self.target or s_j > self._junction_s[self.target]:
                     continue
                 if s_j - cfg.avoid_before_mm < aorta_s < s_j + cfg.avoid_after_mm:
+                    # Passing a non-target ostium: aim further along the arch and away from the ostium
+                    # (perpendicular to the wire, in the lumen's cross-section).
                     self._avoid_flag = True
-                    away = -self._ostium_dir[name]
-                    return away / np.linalg.norm(away)
-        s_look = min(path_s + cfg.lookahead_mm, self._path_cum[-1])
+                    lookahead = cfg.avoid_lookahead_mm
+                    ostium = self._tree[name].centerline_mm[0]
+                    away = bend_base - ostium
+                    break
+        s_look = min(path_s + lookahead, self._path_cum[-1])
         point = np.array([np.interp(s_look, self._path_cum, self._path[:, k]) for k in range(3)])
         d = point - bend_base
+        d = d / max(np.linalg.norm(d), 1e-9)
+        if away is not None:
+            axis = d
+            away = away - axis * (away @ axis)
+            norm = np.linalg.norm(away)
+            if norm > 1e-6:
+                d = d + cfg.avoid_weight * away / norm
         return d / max(np.linalg.norm(d), 1e-9)

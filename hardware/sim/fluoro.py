@@ -101,6 +101,19 @@ class RenderedView:
     tip_in_view: bool
 
 
+def view_geometries(tree: VesselTree, views: Sequence[str] = ("ap", "lat"), size_px: int = 256,
+                    config: FluoroConfig | None = None) -> dict[str, ViewGeometry]:
+    """The cone-beam views a FluoroRenderer uses for `tree` (no rendering set-up): project points with
+    `geometries[view].project(points_mm)` exactly as the renderer does."""
+    cfg = config or FluoroConfig()
+    iso = np.asarray(cfg.isocentre_mm if cfg.isocentre_mm is not None else arch_isocentre_mm(tree), float)
+    return {
+        name: make_view(name, iso, int(size_px), source_to_isocentre_mm=cfg.source_to_isocentre_mm,
+                        source_to_detector_mm=cfg.source_to_detector_mm, detector_fov_mm=cfg.detector_fov_mm)
+        for name in views
+    }
+
+
 class FluoroRenderer:
     """Renders bi-planar fluoroscopy frames of a guidewire inside one anatomy."""
 
@@ -125,13 +138,9 @@ class FluoroRenderer:
         self.size_px = int(size_px)
         self.tree = tree
         self.seed = int(seed)
-        iso = np.asarray(cfg.isocentre_mm if cfg.isocentre_mm is not None else arch_isocentre_mm(tree), float)
+        self.views: dict[str, ViewGeometry] = view_geometries(tree, views, self.size_px, cfg)
+        iso = np.asarray(next(iter(self.views.values())).isocentre_mm, float)
         self.isocentre_mm = iso
-        self.views: dict[str, ViewGeometry] = {
-            name: make_view(name, iso, self.size_px, source_to_isocentre_mm=cfg.source_to_isocentre_mm,
-                            source_to_detector_mm=cfg.source_to_detector_mm, detector_fov_mm=cfg.detector_fov_mm)
-            for name in views
-        }
         any_view = next(iter(self.views.values()))
         reach = 0.5 * any_view.fov_mm_at_isocentre * 1.25 + 20.0
         volume = build_lumen_volume(tree, voxel_mm=cfg.voxel_mm, region_min_mm=iso - reach,

@@ -99,7 +99,7 @@ def pages():
 
 
 def button(page, name):
-    return page.get_by_role("button", name=name, exact=True)
+    return page.get_by_role("button", name=name, exact=True).first  # STOP is shown twice
 
 
 def mode_shown(page) -> str:
@@ -219,10 +219,9 @@ def test_stop_stops_within_one_tick_and_latches(console, pages):
     wait_for(lambda: len(console.stop_latency_ms) > acks, 5, "the control process to acknowledge STOP")
     stop_s = console.channels.stop_time.value
     wait_for(lambda: mode_shown(page) == "STOPPED", 5, "STOPPED shown")
-    page.wait_for_timeout(1000)
+    wait_for(lambda: sum(s.tick_started_s > stop_s for s in console.status_history) >= 5, 10, "ticks after STOP")
     # Within one control tick: no tick that started after the STOP moved anything.
     after = [s for s in console.status_history if s.tick_started_s > stop_s]
-    assert len(after) >= 3
     assert all(s.applied_source == "none" and s.applied_action == (0.0, 0.0) for s in after)
     assert all(s.stopped for s in after)
     # Latched: autonomy and jogging are refused, the wire stays where it is.

@@ -60,7 +60,9 @@ def test_status_reports_an_alarm(fake):
 
 
 def test_jog_moves_and_waits_until_idle(fake):
-    result = splineformer("robot", "jog", "--port", fake.port, "--advance-mm", "1.5", "--rotate-deg", "-6", "--json")
+    result = splineformer(
+        "robot", "jog", "--port", fake.port, "--advance-mm", "1.5", "--rotate-deg", "-6", "--json"
+    )
     assert result.returncode == 0, result.stderr
     record = json.loads(result.stdout)
     assert record["state"] == "Idle"
@@ -74,6 +76,13 @@ def test_jog_moves_and_waits_until_idle(fake):
         "$J=G91 G21 Y-3.000 F3600",
         "$J=G91 G21 X0.500 F600",
     ]
+
+
+def test_long_jog_runs_to_the_end(fake):
+    result = splineformer("robot", "jog", "--port", fake.port, "--advance-mm", "-6", "--json")
+    assert result.returncode == 0, result.stderr
+    assert json.loads(result.stdout)["moved_advance_mm"] == pytest.approx(-6.0, abs=1e-3)
+    assert fake.mpos[0] == pytest.approx(-6.0, abs=1e-3)
 
 
 def test_jog_in_alarm_needs_an_explicit_unlock(fake):
@@ -117,7 +126,9 @@ def test_missing_port_is_one_clear_line():
     result = splineformer("robot", "status", "--port", "/dev/no-such-grbl")
     assert result.returncode == 2
     lines = result.stderr.strip().splitlines()
-    assert lines == ["splineformer robot: error: cannot open serial port /dev/no-such-grbl: No such file or directory"]
+    assert lines == [
+        "splineformer robot: error: cannot open serial port /dev/no-such-grbl: No such file or directory"
+    ]
 
 
 def test_silent_device_is_one_clear_line():

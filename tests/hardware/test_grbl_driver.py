@@ -115,13 +115,13 @@ def test_character_counting_never_overflows_the_rx_buffer(fake):
 
 
 def test_queued_distance_stays_small_during_a_long_move(fake, robot):
-    robot.move(6.0, 0.0)
+    robot.move(4.0, 0.0)
     worst = 0.0
     while robot._motion_pending() or not jog_lines(fake):
         worst = max(worst, fake.queued_distance(0))
         time.sleep(0.005)
     robot.wait_idle(timeout=10.0)
-    assert robot.machine_position()[0] == pytest.approx(6.0, abs=1e-3)
+    assert robot.machine_position()[0] == pytest.approx(4.0, abs=1e-3)
     assert 0.0 < worst <= robot.config.max_queued_mm + 1e-6
 
 
@@ -189,8 +189,26 @@ def test_alarm_is_reported_and_blocks_motion_until_unlock(fake, robot):
     time.sleep(0.3)  # a few status polls later the alarm is still latched: GRBL still says Alarm
     assert robot.status().state == "Alarm" and robot.status().alarm is not None
     assert "$X" not in fake.received_lines()
-    robot.unlock()
+    resets = fake.received.count(b"\x18")
+    robot.unlock()  # a hard limit is a critical alarm: reset first, then $X
+    assert fake.received.count(b"\x18") == resets + 1 and fake.received_lines()[-1] == "$X"
     assert robot.status().alarm is None and robot.status().state == "Idle"
+
+
+def test_non_critical_alarm_unlocks_without_reset(fake, robot):
+    fake.trigger_alarm(9)  # homing fail: plain Alarm state
+    eventually(lambda: robot.status().alarm is not None)
+    resets = fake.received.count(b"\x18")
+    robot.unlock()
+    assert fake.received.count(b"\x18") == resets
+    assert robot.status().alarm is None
+
+
+def test_second_program_on_the_same_port_is_refused(fake, robot):
+    other = GrblRobot(fake.port, GrblConfig(**FAST))
+    with pytest.raises(GrblError, match="cannot open serial port .*: in use by another program"):
+        other.connect()
+    assert robot.status().connected
 
 
 def test_unsolicited_banner_makes_position_unknown_and_drops_motion(fake, robot):
@@ -317,7 +335,9 @@ def test_set_origin_makes_position_known(fake, robot):
     robot.wait_idle(timeout=5.0)
     status = robot.status()
     assert status.position_known
-    assert status.advance_mm == pytest.approx(1.0, abs=1e-3) and status.rotate_deg == pytest.approx(-3.0, abs=1e-3)
+    assert status.advance_mm == pytest.approx(1.0, abs=1e-3) and status.rotate_deg == pytest.approx(
+        -3.0, abs=1e-3
+    )
 
 
 def test_hold_on_the_board_drops_the_rest_of_the_move(fake, robot):
@@ -347,3 +367,12 @@ def test_write_failure_is_a_fault_not_a_deadlock(fake, robot):
     assert results[0].state == "Disconnected" and "Input/output error" in results[0].alarm
     robot.stop()
     robot.emergency_stop()  # neither raises on a dead port
+
+
+def test_host_backlog_is_bounded(fake, robot):
+    for _ in range(10):  # a flood of moves: only max_backlog_mm may wait on the host
+        robot.move(2.0, 0.0)
+    robot.wait_idle(timeout=10.0)
+    x = robot.machine_position()[0]
+    assert robot.config.max_backlog_mm <= x <= robot.config.max_backlog_mm + robot.config.max_queued_mm + 1e-6
+    assert any("backlog" in event for event in robot.events)

@@ -119,7 +119,11 @@ def test_estop_button_zeroes_motion(pad):
 
 def test_mapping_by_name(pad):
     config = JoystickConfig(
-        advance_axis="right_y", rotate_axis="left_x", enable_button="a", estop_button="start", invert_advance=False
+        advance_axis="right_y",
+        rotate_axis="left_x",
+        enable_button="a",
+        estop_button="start",
+        invert_advance=False,
     )
     joystick = Joystick(config)
     pad.axis(RIGHT_Y, 0.6)
@@ -144,7 +148,9 @@ def test_unplug_mid_run_gives_zero_and_a_fault_until_reconnect(pad):
     assert joystick.read().advance == pytest.approx(1.0)
     pad.unplug()
     command = joystick.read()
-    assert command == JoystickCommand(0.0, 0.0, enabled=False, estop=False, connected=False, fault="controller unplugged")
+    assert command == JoystickCommand(
+        0.0, 0.0, enabled=False, estop=False, connected=False, fault="controller unplugged"
+    )
     replacement = VirtualPad()
     try:
         replacement.button(RIGHT_SHOULDER)
@@ -161,14 +167,18 @@ def test_unplug_mid_run_gives_zero_and_a_fault_until_reconnect(pad):
 def test_raw_joystick_without_sdl_mapping():
     virtual = VirtualPad(kind=SDL_JOYSTICK_TYPE_UNKNOWN, axes=4, buttons=6)
     try:
-        joystick = Joystick(JoystickConfig(rotate_axis="axis3", enable_button="button5", estop_button="button1"))
+        joystick = Joystick(
+            JoystickConfig(rotate_axis="axis3", enable_button="button5", estop_button="button1")
+        )
         virtual.axis(1, -1.0)
         virtual.axis(3, 1.0)
         virtual.button(5)
         command = joystick.read()
         assert command.advance == pytest.approx(1.0) and command.rotate == pytest.approx(1.0)
         with pytest.raises(JoystickError, match="has no axis 'right_y'"):
-            Joystick(JoystickConfig(rotate_axis="right_y"))  # the XInput layout puts it on axis 4; this pad has 4
+            Joystick(
+                JoystickConfig(rotate_axis="right_y")
+            )  # the XInput layout puts it on axis 4; this pad has 4
     finally:
         virtual.unplug()
 
@@ -212,7 +222,9 @@ def test_teleop_driver_acts_on_edges():
     driver = TeleopDriver(robot, TeleopConfig(max_advance_speed_mm_s=5.0, max_rotate_speed_deg_s=40.0))
     live = JoystickCommand(1.0, -0.5, enabled=True, estop=False, connected=True)
     assert driver.apply(live, dt_s=0.1).advance_mm == pytest.approx(0.5)
-    driver.apply(JoystickCommand(0.0, 0.0, enabled=False, estop=False, connected=True), 0.1)  # dead-man released
+    driver.apply(
+        JoystickCommand(0.0, 0.0, enabled=False, estop=False, connected=True), 0.1
+    )  # dead-man released
     driver.apply(JoystickCommand(0.0, 0.0, enabled=False, estop=False, connected=True), 0.1)
     driver.apply(live, 0.1)
     driver.apply(JoystickCommand(0.0, 0.0, False, False, connected=False, fault="controller unplugged"), 0.1)

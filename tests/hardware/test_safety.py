@@ -63,7 +63,9 @@ class Clock:
 
 
 def layer(robot=None, clock=None, **config):
-    return SafetyLayer(robot or RecordingRobot(), SafetyConfig(**config), clock=clock or Clock(), watchdog_thread=False)
+    return SafetyLayer(
+        robot or RecordingRobot(), SafetyConfig(**config), clock=clock or Clock(), watchdog_thread=False
+    )
 
 
 def test_commands_are_clamped_to_one_step():
@@ -189,3 +191,21 @@ def test_context_manager_stops_and_disconnects():
     with layer(robot) as safety:
         safety.move(0.5, 0.0)
     assert robot.kinds() == ["connect", "move", "stop", "disconnect"]
+
+
+def test_operator_actions_pass_through_to_the_robot():
+    class LockedRobot(RecordingRobot):
+        def unlock(self):
+            self.calls.append(("unlock",))
+
+        def set_origin(self):
+            self.calls.append(("set_origin",))
+
+    robot = LockedRobot()
+    safety = layer(robot)
+    safety.emergency_stop()
+    safety.unlock(source="console")
+    assert safety.estop_latched  # unlocking the robot does not release the safety latch
+    safety.set_origin(source="console")
+    assert robot.kinds()[-2:] == ["unlock", "set_origin"]
+    layer(RecordingRobot()).unlock()  # robots without a lock: nothing to do

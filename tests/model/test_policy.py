@@ -74,7 +74,7 @@ def test_from_prediction_orders_the_curve_tip_first():
 
 
 def test_builder_history_reads_moves_off_the_encoders():
-    cfg = PolicyConfig(history=2)
+    cfg = PolicyConfig(history=2, tip_history=True)
     builder = PolicyStateBuilder(cfg)
     c0, _ = builder.build(_views(), "lcca", inserted_mm=10.0, rotation_deg=0.0)
     c1, _ = builder.build(_views(), "lcca", inserted_mm=11.0, rotation_deg=-15.0)

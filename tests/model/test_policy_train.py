@@ -147,3 +147,18 @@ def test_train_policy_cli_reports_bad_input(tmp_path, capsys):
     code = main(["train-policy", "--data", str(tmp_path / "missing"), "--out", str(tmp_path / "o"), "--state", "gt"])
     assert code == 2
     assert "not found" in capsys.readouterr().err
+
+
+def test_frame_stride_keeps_the_full_move_history(dataset):
+    from model.policy import PolicyConfig
+    from model.policy_train import build_policy_arrays
+
+    records = load_episode_records([dataset], ("ap", "lat"))
+    states = cached_states(records, ("ap", "lat"), state="gt")
+    cfg = PolicyConfig(history=3)
+    full = build_policy_arrays(records, states, cfg)
+    half = build_policy_arrays(records, states, cfg, stride=2)
+    assert len(half.actions) == len(full.actions) // 2
+    np.testing.assert_allclose(half.compact, full.compact[::2])  # same inputs at the kept steps
+    with pytest.raises(ValueError, match="tip_history"):
+        build_policy_arrays(records, states, PolicyConfig(tip_history=True), stride=2)

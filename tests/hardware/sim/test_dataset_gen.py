@@ -101,6 +101,7 @@ def test_demonstrations_reference_written_frames(push_dataset):
     for demo in demos:
         assert len(demo.steps) == 10
         assert demo.meta["contrast"] in (True, False)
+        assert set(demo.meta["target_px"]) == {"ap", "lat"} and len(demo.meta["target_mm"]) == 3
         for step in demo.steps:
             assert -1.0 <= step.action[0] <= 1.0 and -1.0 <= step.action[1] <= 1.0
             assert set(step.frame_ids) == {"ap", "lat"}

@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 
 from hardware.sim.fixtures import simple_arch_tree, wire_along
-from hardware.sim.fluoro import FluoroConfig, FluoroRenderer, FrameParams
+from hardware.sim.fluoro import FluoroConfig, FluoroRenderer, FrameParams, view_geometries
 from hardware.sim.fluoro_lumen import build_lumen_volume, path_length_map
 from hardware.sim.projection import make_view
 from hardware.sim.vessels import Vessel, VesselTree
@@ -217,9 +217,11 @@ def test_bad_wire_input_raises(renderer):
 
 def test_target_marker_projects_a_point(renderer, tree):
     ostium = tree["lcca"].centerline_mm[0]
+    geometries = view_geometries(tree, ("ap", "lat"), 256)
     for name in ("ap", "lat"):
         px = renderer.target_px(name, ostium)
         assert px.shape == (2,) and (0 < px).all() and (px < 256).all()
+        np.testing.assert_array_equal(geometries[name].project(ostium[None])[0], px)
 
 
 def test_real_phantom_has_arch_branches_and_descending_aorta_in_view():

@@ -1,0 +1,180 @@
+"""The control loop's rules (moves used once, stale moves dropped, STOP latch) and worker failure handling.
+
+The loop runs in a thread here with the toy plant; the app-level tests start the real worker processes
+(spawn) with the toy plant / model / policy so they stay fast.
+"""
+
+from __future__ import annotations
+
+import json
+import threading
+import time
+
+import pytest
+from console_standins import TOY_FACTORIES, ToyPlant
+
+from console.app import ConsoleApp, ConsoleConfig
+from console.cli import main as cli_main
+from console.control_process import ControlConfig, ControlLoop, make_channels
+from console.messages import ControlStatus, MoveRequest, ResetStop, StopAck
+from console.modes import Mode
+
+
+def wait_for(predicate, timeout_s=10.0, what="condition"):
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if predicate():
+            return
+        time.sleep(0.01)
+    raise AssertionError(f"timed out waiting for {what}")
+
+
+class LoopHarness:
+    def __init__(self):
+        self.channels = make_channels()
+        config = ControlConfig(rate_hz=50.0, plant_factory=ToyPlant)
+        self.loop = ControlLoop(config, self.channels)
+        self.thread = threading.Thread(target=self.loop.run, daemon=True)
+        self.statuses: list[ControlStatus] = []
+        self.events = []
+
+    def __enter__(self):
+        self.thread.start()
+        wait_for(lambda: self.loop.plant is not None, 5, "the plant")
+        return self
+
+    def __exit__(self, *exc):
+        self.channels.shutdown.set()
+        self.thread.join(timeout=5)
+
+    def pump(self, seconds):
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            try:
+                self.statuses.append(self.channels.status.get(timeout=0.01))
+            except Exception:  # noqa: BLE001 - queue.Empty
+                pass
+            while not self.channels.events.empty():
+                self.events.append(self.channels.events.get())
+
+    def move(self, action, age_s=0.0):
+        self.channels.commands.put(MoveRequest(action, "operator", time.monotonic() - age_s))
+
+
+def test_a_move_is_used_once_and_stale_moves_are_dropped():
+    with LoopHarness() as h:
+        h.pump(0.1)
+        h.move((0.5, 0.0))
+        h.pump(0.3)
+        assert h.loop.plant.inserted_mm == pytest.approx(1.0)  # one step of 0.5 * 2 mm, not one per tick
+        h.move((1.0, 0.0), age_s=5.0)  # too old: the watchdog drops it
+        h.pump(0.3)
+        assert h.loop.plant.inserted_mm == pytest.approx(1.0)
+        assert sum(s.applied_source == "operator" for s in h.statuses) == 1
+
+
+def test_stop_latches_until_event_cleared_and_reset_sent():
+    with LoopHarness() as h:
+        h.pump(0.1)
+        h.channels.stop_time.value = time.monotonic()
+        h.channels.stop_event.set()
+        h.pump(0.2)
+        assert any(isinstance(e, StopAck) for e in h.events)
+        ack = next(e for e in h.events if isinstance(e, StopAck))
+        assert ack.event_set_s <= ack.seen_s <= ack.robot_stopped_s
+        for _ in range(5):
+            h.move((1.0, 0.0))
+            h.pump(0.05)
+        assert h.loop.plant.inserted_mm == 0.0
+        h.channels.commands.put(ResetStop())  # the Event is still set: the latch holds
+        h.pump(0.1)
+        h.move((1.0, 0.0))
+        h.pump(0.1)
+        assert h.loop.plant.inserted_mm == 0.0 and h.statuses[-1].stopped
+        h.channels.stop_event.clear()
+        h.channels.commands.put(ResetStop())
+        h.pump(0.1)
+        h.move((1.0, 0.0))
+        h.pump(0.1)
+        assert h.loop.plant.inserted_mm == pytest.approx(2.0)
+        assert not h.statuses[-1].stopped
+
+
+@pytest.fixture
+def toy_console(tmp_path):
+    app = ConsoleApp(ConsoleConfig(http_port=0, runs_dir=tmp_path / "runs", control_factories=TOY_FACTORIES))
+    app.start()
+    assert app.wait_ready(60)
+    yield app
+    app.close()
+
+
+def test_dead_control_process_stops_and_says_so(toy_console):
+    app = toy_console
+    app.modes.request_teleop()
+    app.control_proc.kill()
+    wait_for(lambda: app.worker_dead is not None, 10, "the console to notice")
+    assert "control process died" in app.worker_dead
+    assert app.modes.mode is Mode.STOPPED
+    assert app.reset_stop().accepted is False  # not while a worker is dead
+    assert any("control process" in w for _, w in app.warnings)
+
+
+def test_dead_inference_worker_stops_the_robot(toy_console):
+    app = toy_console
+    app.modes.request_teleop()
+    app.inference_proc.kill()
+    wait_for(lambda: app.worker_dead is not None, 10, "the console to notice")
+    assert app.channels.stop_event.is_set()  # the robot is told to stop
+    wait_for(lambda: app.latest_status is not None and app.latest_status.stopped, 5, "the loop to latch")
+    assert app.modes.mode is Mode.STOPPED
+
+
+def test_autonomy_refused_without_fresh_frames_and_overridden_by_jog(toy_console):
+    app = toy_console
+    assert app.request_autonomy().accepted
+    wait_for(lambda: app.latest_status.advance_mm > 2.0, 10, "the policy to advance the toy wire")
+    assert app.operator_move((0.0, 0.5), "jog button")
+    assert app.modes.mode is Mode.TELEOP and "override" in app.modes.reason
+
+
+def test_recording_and_export_as_demonstrations(tmp_path):
+    from console.recorder import read_columns
+    from model.demos import read_episodes
+
+    app = ConsoleApp(ConsoleConfig(http_port=0, runs_dir=tmp_path / "runs", control_factories=TOY_FACTORIES))
+    app.start()
+    try:
+        assert app.wait_ready(60)
+        app.modes.request_teleop()
+        for _ in range(15):
+            app.operator_move((0.5, 0.1))
+            time.sleep(0.05)
+        app.request_autonomy()
+        time.sleep(0.5)
+    finally:
+        app.close()
+    columns = read_columns(app.run_path)
+    assert len(columns["/ap/image"]["frame"]) == app.frames_processed
+    assert json.loads(columns["/config"]["TextDocument:text"][0][0] if isinstance(
+        columns["/config"]["TextDocument:text"][0], list) else columns["/config"]["TextDocument:text"][0])[
+        "robot"] == "sim"
+    out = tmp_path / "demos"
+    assert cli_main(["review", str(app.run_path), "--export-demos", str(out)]) == 0
+    (episode,) = read_episodes(out)
+    assert episode.steps and {s.source for s in episode.steps} <= {"operator", "policy"}
+    assert "operator" in {s.source for s in episode.steps}
+    first = episode.steps[0]
+    assert (out / first.frame_ids["ap"]).exists() and (out / first.frame_ids["lat"]).exists()
+    assert all(-1.0 <= a <= 1.0 for s in episode.steps for a in s.action)
+
+
+def test_cli_errors_are_one_clear_line(tmp_path, capsys):
+    assert cli_main(["console", "--host", "0.0.0.0"]) == 2
+    assert "--passcode is required" in capsys.readouterr().err
+    assert cli_main(["review", str(tmp_path / "nope.rrd")]) == 2
+    assert "recording not found" in capsys.readouterr().err
+    assert cli_main(["console", "--robot", "grbl"]) == 2
+    assert "--serial-port" in capsys.readouterr().err
+    assert cli_main(["console", "--source", str(tmp_path / "missing.mp4")]) == 2
+    assert "missing.mp4" in capsys.readouterr().err
