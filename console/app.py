@@ -31,6 +31,7 @@ import numpy as np
 
 from console.control_process import ControlConfig, control_main, make_channels
 from console.inference_worker import (
+    AttentionWanted,
     InferenceConfig,
     PolicyPoke,
     PolicyTarget,
@@ -156,6 +157,8 @@ class ConsoleApp:
         self.fps = 0.0
         self._frame_times: deque = deque(maxlen=30)
         self.display_latency_ms: deque = deque(maxlen=200)
+        self.frame_wall_s: dict[int, float] = {}  # frame_id -> wall-clock acquisition time (benchmark)
+        self.model_latency_ms: deque = deque(maxlen=200)
         self.stop_latency_ms: deque = deque(maxlen=50)
         self.warnings: deque = deque(maxlen=8)
         self.bad_predictions = 0
@@ -265,6 +268,11 @@ class ConsoleApp:
                     proc.join(timeout=2.0)
         for thread in self._threads:
             thread.join(timeout=2.0)
+        for q in (self.channels.commands, self.inference_channels.commands, self.channels.status,
+                  self.channels.events, self.channels.frames, self.inference_channels.results,
+                  self.inference_channels.events):
+            with contextlib.suppress(Exception):
+                q.cancel_join_thread()  # never hang at exit on a pipe nobody reads any more
         if self.recorder is not None:
             self.recorder.close()
         if self.server is not None:
@@ -274,8 +282,7 @@ class ConsoleApp:
     # ------------------------------------------------------------------------------------ commands
     def press_stop(self, reason: str = "STOP pressed") -> None:
         """Emergency stop: the Event first (the fast path to the robot), then the mode and the display."""
-        self.channels.stop_time.value = time.monotonic()
-        self.channels.stop_event.set()
+        self.channels.stop_event.set()  # stores the time, wakes the control process's stop watcher
         self.modes.stop(reason)
 
     def reset_stop(self) -> Transition:
@@ -394,6 +401,11 @@ class ConsoleApp:
         if result.policy_ran:
             self.last_policy = (result.policy_action, result.policy_note, result.policy_latency_ms)
         self.frames_dropped += result.dropped_frames
+        self.model_latency_ms.append(result.model_latency_ms)
+        self.frame_wall_s[result.frame.frame_id] = time.time() - (now - result.frame.acquired_s)
+        if len(self.frame_wall_s) > 2000:
+            for key in sorted(self.frame_wall_s)[:1000]:
+                del self.frame_wall_s[key]
         self._frame_times.append(now)
         if len(self._frame_times) >= 2:
             span = self._frame_times[-1] - self._frame_times[0]
@@ -572,12 +584,21 @@ class ConsoleApp:
             self._grant_control_if_free(session)
         self._refresh_mode_widgets()
 
+    def attention_overlay_changed(self) -> None:
+        """Ask the worker for attention maps on every frame only while some browser shows them."""
+        wanted = any(s.authenticated and s.overlay.show_attention for s in list(self.sessions.values()))
+        if wanted != getattr(self, "_attention_wanted", False):
+            self._attention_wanted = wanted
+            with contextlib.suppress(queue.Full):
+                self.inference_channels.commands.put_nowait(AttentionWanted(wanted))
+
     def _on_disconnect(self, client) -> None:
         with self.lock:
             self.sessions.pop(client.client_id, None)
             was_controller = self.controller_id == client.client_id
             if was_controller:
                 self.controller_id = None
+        self.attention_overlay_changed()
         if was_controller:
             self.modes.fault("controlling browser disconnected")
             self._warn("the controlling browser disconnected: motion stopped")

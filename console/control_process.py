@@ -35,6 +35,7 @@ from console.messages import (
     StopAck,
     WorkerEvent,
 )
+from console.signals import SharedFlag, StopSignal
 
 ROBOT_KINDS = ("sim", "grbl")
 
@@ -398,23 +399,24 @@ class ControlChannels:
     status: object  # mp.Queue of ControlStatus (bounded, oldest dropped)
     events: object  # mp.Queue of StopAck / WorkerEvent (bounded, never dropped while there is room)
     frames: object  # mp.Queue of FrameMsg to the inference worker (bounded, oldest dropped)
-    stop_event: object  # mp.Event: STOP requested (latched until the GUI clears it)
-    stop_time: object  # mp.Value("d"): monotonic time STOP was requested
-    shutdown: object  # mp.Event: leave the loop
-    position: object  # mp.Array("d", 3): advance_mm, rotate_deg, known (read by the inference worker)
+    stop_event: object  # console.signals.StopSignal: STOP requested (latched until the GUI clears it)
+    stop_time: object  # RawValue("d"): monotonic time STOP was requested (= stop_event.set_time)
+    shutdown: object  # console.signals.SharedFlag: leave the loop
+    position: object  # RawArray("d", 3): advance_mm, rotate_deg, known (read by the inference worker)
 
 
 def make_channels(ctx=None, frame_queue_size: int = 2) -> ControlChannels:
     ctx = ctx or mp.get_context("spawn")
+    stop = StopSignal(ctx)
     return ControlChannels(
         commands=ctx.Queue(maxsize=64),
         status=ctx.Queue(maxsize=32),
         events=ctx.Queue(maxsize=256),
         frames=ctx.Queue(maxsize=frame_queue_size),
-        stop_event=ctx.Event(),
-        stop_time=ctx.Value("d", 0.0),
-        shutdown=ctx.Event(),
-        position=ctx.Array("d", 3),
+        stop_event=stop,
+        stop_time=stop.set_time,
+        shutdown=SharedFlag(ctx),
+        position=ctx.RawArray("d", 3),
     )
 
 
@@ -537,8 +539,12 @@ class ControlLoop:
         rate_hz = 0.0
         last_tick_start = None
         try:
+            parent = mp.parent_process()
             while not self.shutdown_event.is_set():
                 start = time.monotonic()
+                if parent is not None and not parent.is_alive():
+                    _put_nowait(self.events_out, WorkerEvent("control", "error", "the console process died"))
+                    break  # the finally block stops the robot
                 if last_tick_start is not None:
                     dt = start - last_tick_start
                     rate_hz = 0.8 * rate_hz + 0.2 * (1.0 / dt) if rate_hz else 1.0 / dt

@@ -175,6 +175,7 @@ def build(app, session) -> None:
             session.overlay, show_spline=bool(h["show_spline"].value), show_attention=bool(h["show_attention"].value),
             attention_map=str(h["attention_map"].value), attention_opacity=float(h["opacity"].value),
         )
+        app.attention_overlay_changed()
 
     for key in ("show_spline", "show_attention", "attention_map", "opacity"):
         h[key].on_update(overlay_changed)

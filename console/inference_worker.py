@@ -19,6 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from console.messages import FrameMsg, InferenceResult, PlanePrediction, WorkerEvent
+from console.signals import SharedFlag
 
 
 @dataclass(frozen=True)
@@ -30,6 +31,7 @@ class InferenceConfig:
     use_policy: bool = True  # load a policy (AUTONOMOUS needs one)
     source: str = "sim"  # "sim" (frames from the control process) or a source spec (see console.sources)
     attention_size_px: int = 64  # attention maps are sent to the GUI at this coarse size (uint8)
+    attention_every: int = 5  # attention maps on every Nth frame for the recording (every frame while shown)
     torch_threads: int = 1  # CPU threads for torch in this worker
     predictor_factory: object = None  # tests only: picklable callable(InferenceConfig) -> predictor
     policy_factory: object = None  # tests only: picklable callable(InferenceConfig) -> policy runner
@@ -49,6 +51,13 @@ class PolicyTarget:
 
 
 @dataclass(frozen=True)
+class AttentionWanted:
+    """GUI -> worker: a browser shows the attention overlay (maps on every frame) or none does."""
+
+    wanted: bool
+
+
+@dataclass(frozen=True)
 class PolicyPoke:
     """GUI -> worker: answer the current step again (autonomy starts while the wire is still)."""
 
@@ -59,8 +68,8 @@ class InferenceChannels:
     results: object  # mp.Queue of InferenceResult out (bounded, oldest dropped)
     events: object  # mp.Queue of WorkerEvent out
     commands: object  # mp.Queue of PolicyTarget in
-    shutdown: object  # mp.Event
-    position: object  # mp.Array("d", 3) written by the control process: advance_mm, rotate_deg, known
+    shutdown: object  # console.signals.SharedFlag
+    position: object  # RawArray("d", 3) written by the control process: advance_mm, rotate_deg, known
 
 
 def make_inference_channels(ctx, frames) -> InferenceChannels:
@@ -69,7 +78,7 @@ def make_inference_channels(ctx, frames) -> InferenceChannels:
         results=ctx.Queue(maxsize=2),
         events=ctx.Queue(maxsize=256),
         commands=ctx.Queue(maxsize=16),
-        shutdown=ctx.Event(),
+        shutdown=SharedFlag(ctx),
         position=None,
     )
 
@@ -253,6 +262,8 @@ class InferenceLoop:
         self.policy = None
         self.target: str | None = None
         self.policy_step: int | None = None  # step_index of the frame the policy last answered
+        self.attention_wanted = False
+        self.frames_seen = 0
 
     def _next_frame(self, reader: _SourceReader | None) -> tuple[FrameMsg | None, int]:
         """The newest frame (waiting up to 0.1 s) and how many older ones were dropped."""
@@ -283,6 +294,8 @@ class InferenceLoop:
                 self.policy_step = None
             elif isinstance(command, PolicyPoke):
                 self.policy_step = None
+            elif isinstance(command, AttentionWanted):
+                self.attention_wanted = command.wanted
 
     def run(self) -> None:
         import torch
@@ -299,7 +312,10 @@ class InferenceLoop:
         if self.config.source != "sim":
             reader = _SourceReader(self.config.source, self.channels)
             reader.start()
+        parent = __import__("multiprocessing").parent_process()
         while not self.channels.shutdown.is_set():
+            if parent is not None and not parent.is_alive():
+                return
             self._drain_commands()
             frame, dropped = self._next_frame(reader)
             if frame is None:
@@ -312,10 +328,13 @@ class InferenceLoop:
         error = None
         t0 = time.perf_counter()
         planes = list(frame.images)
+        # Attention maps cost as much as the decoding: only while shown, else every Nth frame (recording).
+        attention = self.attention_wanted or self.frames_seen % self.config.attention_every == 0
+        self.frames_seen += 1
         try:
             batch = getattr(self.predictor, "predict_batch", None)
             if batch is not None:  # all planes in one batch: one encoder pass, one decoding loop
-                answers = batch([frame.images[p] for p in planes])
+                answers = batch([frame.images[p] for p in planes], attention=attention)
             else:
                 answers = [self.predictor.predict(frame.images[p]) for p in planes]
             for plane, answer in zip(planes, answers, strict=True):

@@ -7,8 +7,9 @@ Entities (per plane P, e.g. "ap", "lat"):
     P/control_points             Points2D: the B-spline control points (px)
     P/tip                        Points2D: the predicted tip (px)
     P/target                     Points2D: the target site, when known
-    P/attention/encoder          Image (coarse, uint8): encoder attention, every `attention_every` frames
-    P/attention/cross            Tensor (n, h, w) uint8: decoder cross-attention per token, same cadence
+    P/attention/encoder          Image (coarse, uint8): encoder attention, on the frames the worker made maps for
+    P/attention/cross            Tensor (n, h, w) uint8: decoder cross-attention per token, same frames
+                                 (every 5th frame, every frame while a browser shows the overlay)
     P/eos_confidence             Scalars
     action/advance, action/rotate   Scalars: the command sent after this frame (normalised)
     action/source                TextLog: "operator", "policy" or "none"
@@ -166,7 +167,7 @@ class RunRecorder:
                                                            radii=2.0))
                 log(f"{plane}/tip", rr.Points2D([prediction.tip_px], colors=[(255, 40, 40)], radii=4.0))
                 log(f"{plane}/eos_confidence", rr.Scalars(prediction.eos_confidence))
-                if record.index % self.attention_every == 0:
+                if prediction.encoder_attention is not None or prediction.cross_attention is not None:
                     if prediction.encoder_attention is not None:
                         log(f"{plane}/attention/encoder", rr.Image(prediction.encoder_attention))
                     if prediction.cross_attention is not None:

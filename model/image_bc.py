@@ -3,7 +3,7 @@
 Both views are downscaled to `image_px` square, read by one shared convolutional trunk, pooled, and
 concatenated with the same non-image inputs the spline policy gets (chosen target, target site in each view,
 the robot's encoders and the last few executed moves), so the comparison isolates "raw pixels" against
-"the SplineFormer spline state". Output: tanh -> `a in [-1,1]^2`.
+"the SplineFormer spline state". Output: the same action head as the spline policy (model/action_head.py).
 """
 
 from __future__ import annotations
@@ -32,6 +32,9 @@ class ImageBCConfig:
     history: int = 4  # previous executed moves appended to the side inputs
     hidden: int = 256  # width of the MLP after the CNN
     dropout: float = 0.1
+    head: str = "bins"  # see model/action_head.py
+    translation_bins: int = 5
+    rotation_bins: int = 9
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "views", tuple(self.views))
@@ -134,6 +137,9 @@ def build_network(config: ImageBCConfig):
     import torch
     from torch import nn
 
+    from model.action_head import decode, output_size
+    from model.action_head import loss as head_loss
+
     class ImageBCNet(nn.Module):
         def __init__(self, cfg: ImageBCConfig) -> None:
             super().__init__()
@@ -150,15 +156,23 @@ def build_network(config: ImageBCConfig):
             self.mlp = nn.Sequential(
                 nn.Linear(width, cfg.hidden), nn.ReLU(inplace=True), nn.Dropout(cfg.dropout),
                 nn.Linear(cfg.hidden, cfg.hidden), nn.ReLU(inplace=True), nn.Dropout(cfg.dropout),
-                nn.Linear(cfg.hidden, 2),
+                nn.Linear(cfg.hidden, output_size(cfg.head, cfg.translation_bins, cfg.rotation_bins)),
             )
 
-        def forward(self, frames, side):  # frames (B, V, S, S), side (B, side_dim) -> (B, 2)
+        def forward(self, frames, side):  # frames (B, V, S, S), side (B, side_dim) -> raw head output (B, O)
             b, v, s, _ = frames.shape
             feats = self.trunk(frames.reshape(b * v, 1, s, s))  # (B*V, C, s', s')
             pooled = torch.cat([feats.mean(dim=(2, 3)), feats.amax(dim=(2, 3))], dim=1).reshape(b, -1)
             x = torch.cat([pooled, (side - self.side_mean) / self.side_std], dim=1)
-            return torch.tanh(self.mlp(x))
+            return self.mlp(x)
+
+        def actions(self, frames, side):  # -> (B, 2) in [-1, 1]
+            cfg = self.config
+            return decode(self.forward(frames, side), cfg.head, cfg.translation_bins, cfg.rotation_bins)
+
+        def loss(self, raw, targets, rotation_weight: float = 1.0):
+            cfg = self.config
+            return head_loss(raw, targets, cfg.head, cfg.translation_bins, cfg.rotation_bins, rotation_weight)
 
         def set_normalisation(self, side: np.ndarray) -> None:
             self.side_mean.copy_(torch.as_tensor(side.mean(0), dtype=torch.float32))
@@ -194,4 +208,4 @@ class ImageBCPolicy:
         with torch.no_grad():
             f = torch.as_tensor(frames, dtype=torch.float32)[None]
             s = torch.as_tensor(side, dtype=torch.float32)[None]
-            return self.network(f, s)[0].numpy().astype(np.float64)
+            return self.network.actions(f, s)[0].numpy().astype(np.float64)

@@ -8,7 +8,8 @@ tip displacements). `PolicyStateBuilder` turns a stream of those into fixed-size
 same way for training (over recorded demonstrations) and at test time (in the loop), so inputs match.
 
 `PolicyNet` is an MLP on the normalised compact vector plus a small projection of the pooled features,
-with a tanh head giving the action `a in [-1,1]^2` (translation, rotation; hardware.robot units).
+with an action head (model/action_head.py: binned classification by default, or tanh regression) giving
+`a in [-1,1]^2` (translation, rotation; hardware.robot units).
 Checkpoints are `NAME.safetensors` (weights and normalisation) plus `NAME.json` (config and metadata).
 """
 
@@ -45,8 +46,17 @@ class PolicyConfig:
     hidden: int = 256  # width of the MLP layers
     layers: int = 3  # number of hidden layers
     dropout: float = 0.1  # dropout after each hidden layer (training only)
+    head: str = "bins"  # "bins" (classification over action bins, commits to one mode) or "tanh" (regression)
+    translation_bins: int = 5  # bins of the translation action (centres -1, -0.5, 0, 0.5, 1)
+    rotation_bins: int = 9  # bins of the rotation action
 
     def __post_init__(self) -> None:
+        from model.action_head import HEADS
+
+        if self.head not in HEADS:
+            raise ValueError(f"PolicyConfig.head must be one of {HEADS}, got {self.head!r}")
+        if self.translation_bins < 2 or self.rotation_bins < 2:
+            raise ValueError("PolicyConfig.translation_bins and rotation_bins must be >= 2")
         object.__setattr__(self, "views", tuple(self.views))
         object.__setattr__(self, "targets", tuple(self.targets))
         if not self.views:
@@ -277,7 +287,10 @@ def _torch():
 
 
 def build_network(config: PolicyConfig):
-    """The policy network: normalise -> MLP -> tanh. Normalisation statistics are buffers (saved with it)."""
+    """The policy network: normalise -> MLP -> action head. Normalisation statistics are buffers (saved with it)."""
+    from model.action_head import decode, output_size
+    from model.action_head import loss as head_loss
+
     torch = _torch()
     nn = torch.nn
 
@@ -298,16 +311,24 @@ def build_network(config: PolicyConfig):
                 layers += [nn.Linear(width_in if i == 0 else cfg.hidden, cfg.hidden), nn.GELU(),
                            nn.Dropout(cfg.dropout)]
             self.mlp = nn.Sequential(*layers)
-            self.head = nn.Linear(cfg.hidden, 2)
+            self.head = nn.Linear(cfg.hidden, output_size(cfg.head, cfg.translation_bins, cfg.rotation_bins))
 
-        def forward(self, compact, pooled=None):  # compact (B, C), pooled (B, P) -> action (B, 2)
+        def forward(self, compact, pooled=None):  # compact (B, C), pooled (B, P) -> raw head output (B, O)
             x = (compact - self.compact_mean) / self.compact_std
             if self.config.pooled_dim:
                 if pooled is None:
                     raise ValueError("this policy needs pooled features")
                 p = (pooled - self.pooled_mean) / self.pooled_std
                 x = torch.cat([x, self.pooled(p)], dim=1)
-            return torch.tanh(self.head(self.mlp(x)))
+            return self.head(self.mlp(x))
+
+        def actions(self, compact, pooled=None):  # -> (B, 2) in [-1, 1]
+            cfg = self.config
+            return decode(self.forward(compact, pooled), cfg.head, cfg.translation_bins, cfg.rotation_bins)
+
+        def loss(self, raw, targets, rotation_weight: float = 1.0):
+            cfg = self.config
+            return head_loss(raw, targets, cfg.head, cfg.translation_bins, cfg.rotation_bins, rotation_weight)
 
         def set_normalisation(self, compact: np.ndarray, pooled: np.ndarray | None = None) -> None:
             """Set input statistics from training inputs compact (N, C), pooled (N, P)."""
@@ -422,4 +443,4 @@ class SplinePolicy:
         with torch.no_grad():
             c = torch.as_tensor(compact, dtype=torch.float32).reshape(1, -1)
             p = torch.as_tensor(pooled, dtype=torch.float32).reshape(1, -1) if self.config.pooled_dim else None
-            return self.network(c, p)[0].numpy().astype(np.float64)
+            return self.network.actions(c, p)[0].numpy().astype(np.float64)

@@ -79,8 +79,9 @@ class SplineAgent:
             predictor = ShapePredictor.load(shape_checkpoint)
         return SplineAgent(policy, predictor, state=state)
 
-    def reset(self, target: str) -> None:
+    def reset(self, target: str, wire: str = "angled") -> None:
         self.target = target
+        self.wire = wire
         self.builder.reset()
         self.last = None
 
@@ -102,7 +103,11 @@ class SplineAgent:
         else:
             for v in views:
                 h, w = images[v].shape[:2]
-                states.append(ViewState(_ground_truth_curve(obs, v), (w, h), _target_px(obs, v)))
+                curve = _ground_truth_curve(obs, v)
+                ok = len(curve) >= 2
+                if not ok:  # the wire is out of view: an invalid state (the builder keeps the last valid one)
+                    curve = np.array([[w / 2.0, h / 2.0]])
+                states.append(ViewState(curve, (w, h), _target_px(obs, v), 1.0, ok))
                 pooled[v] = np.zeros(0, np.float32)
         for v, s in zip(views, states, strict=True):
             curves[v], tips[v], eos[v], valid[v] = s.curve_px, s.curve_px[0], s.eos_confidence, s.valid
@@ -135,8 +140,9 @@ class ImageBCAgent:
 
         return ImageBCAgent(ImageBCPolicy.load(Path(policy_checkpoint) if policy_checkpoint else DEFAULT_IMAGE_BC_POLICY))
 
-    def reset(self, target: str) -> None:
+    def reset(self, target: str, wire: str = "angled") -> None:
         self.target = target
+        self.wire = wire
         self.builder.reset()
         self.last = None
 

@@ -97,7 +97,7 @@ def collect(out_dir: Path, config: CollectConfig, *, env=None, agent=None, shape
         obs = env.reset(seed=seed, target=target, wire=config.wire)
         expert.reset(target, config.wire)
         if agent is not None:
-            agent.reset(target)
+            agent.reset(target, config.wire)
         noisy = config.mode == "dart" and rng.random() >= config.noise_free_fraction
         noise = np.zeros(2)
         steps, executed = [], []

@@ -350,11 +350,8 @@ class TrainConfig:
             raise ValueError(f"val_fraction must be in [0, 1), got {self.val_fraction}")
 
 
-def _loss(pred, target, rotation_weight: float):
-    import torch
-
-    weights = torch.tensor([1.0, rotation_weight], dtype=pred.dtype)
-    return ((pred - target) ** 2 * weights).mean()
+def _action_mse(actions, target) -> float:
+    return float(((actions - target) ** 2).mean())
 
 
 def train_spline_policy(arrays: PolicyArrays, config: PolicyConfig, train: TrainConfig, *, out_dir: Path,
@@ -383,8 +380,8 @@ def train_spline_policy(arrays: PolicyArrays, config: PolicyConfig, train: Train
         net.train()
         total, count = 0.0, 0
         for b in np.array_split(rng.permutation(idx_train), max(1, len(idx_train) // train.batch_size)):
-            pred = net(tc[b], tp[b] if config.pooled_dim else None)
-            loss = _loss(pred, ta[b], train.rotation_weight)
+            raw = net(tc[b], tp[b] if config.pooled_dim else None)
+            loss = net.loss(raw, ta[b], train.rotation_weight)
             opt.zero_grad()
             loss.backward()
             torch.nn.utils.clip_grad_norm_(net.parameters(), 1.0)
@@ -410,6 +407,7 @@ def train_spline_policy(arrays: PolicyArrays, config: PolicyConfig, train: Train
 
 
 def _evaluate(net, tc, tp, ta, idx, use_pooled: bool, rotation_weight: float) -> float:
+    """Validation: mean squared error of the decoded actions against the expert's (comparable across heads)."""
     import torch
 
     if idx.size == 0:
@@ -418,7 +416,7 @@ def _evaluate(net, tc, tp, ta, idx, use_pooled: bool, rotation_weight: float) ->
     with torch.no_grad():
         total = 0.0
         for b in np.array_split(idx, max(1, idx.size // 2048)):
-            total += float(_loss(net(tc[b], tp[b] if use_pooled else None), ta[b], rotation_weight)) * len(b)
+            total += _action_mse(net.actions(tc[b], tp[b] if use_pooled else None), ta[b]) * len(b)
     return total / idx.size
 
 
@@ -527,7 +525,7 @@ def train_image_bc(frames: np.ndarray, side: np.ndarray, actions: np.ndarray, se
             f, s, a = batch(b)
             if rng.random() < 0.5:  # brightness/contrast jitter: the frames are noisy anyway
                 f = f * float(rng.uniform(0.9, 1.1)) + float(rng.uniform(-0.1, 0.1))
-            loss = _loss(net(f, s), a, train.rotation_weight)
+            loss = net.loss(net(f, s), a, train.rotation_weight)
             opt.zero_grad()
             loss.backward()
             torch.nn.utils.clip_grad_norm_(net.parameters(), 1.0)
@@ -542,7 +540,7 @@ def train_image_bc(frames: np.ndarray, side: np.ndarray, actions: np.ndarray, se
                 acc = 0.0
                 for b in np.array_split(idx_val, max(1, idx_val.size // 512)):
                     f, s, a = batch(b)
-                    acc += float(_loss(net(f, s), a, train.rotation_weight)) * len(b)
+                    acc += _action_mse(net.actions(f, s), a) * len(b)
                 val_loss = acc / idx_val.size
         history.append({"epoch": epoch + 1, "train_loss": total / max(count, 1), "val_loss": val_loss})
         log(f"epoch {epoch + 1}/{train.epochs} train {total / max(count, 1):.4f} val {val_loss:.4f}")

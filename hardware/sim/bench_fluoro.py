@@ -34,17 +34,19 @@ def run(sizes: tuple[int, ...], frames: int, repeats: int = 3) -> list[dict]:
         setup_s = time.perf_counter() - t0
         rng = np.random.default_rng(0)
         n = max(20, int(frames * (256 / size) ** 2))
-        best = 0.0
+        best = best_cpu = 0.0
         for _ in range(repeats):  # best of a few runs: the machine is shared
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             for i in range(n):
                 renderer.render(wire, contrast=bool(i % 2), rng=rng, views=("ap",))
             best = max(best, n / (time.perf_counter() - t0))
+            best_cpu = max(best_cpu, n / max(1e-9, time.process_time() - c0))
         t0 = time.perf_counter()
         for i in range(n // 2):
             renderer.render(wire, contrast=bool(i % 2), rng=rng)
         pair_fps = (n // 2) / (time.perf_counter() - t0)
         rows.append({"size_px": size, "one_view_frames_per_s": round(best, 1),
+                     "one_view_frames_per_cpu_s": round(best_cpu, 1),
                      "biplane_pairs_per_s": round(pair_fps, 1), "setup_s_two_views": round(setup_s, 2),
                      "frames_timed": n})
     return rows
@@ -98,10 +100,10 @@ def main(argv: list[str] | None = None) -> int:
     if args.json:
         print(json.dumps(rows))
     else:
-        print(f"{'size':>6} {'1 view fps':>11} {'AP+LAT pairs/s':>15} {'setup s':>8}")
+        print(f"{'size':>6} {'1 view fps':>11} {'per CPU-s':>10} {'AP+LAT pairs/s':>15} {'setup s':>8}")
         for r in rows:
-            print(f"{r['size_px']:>6} {r['one_view_frames_per_s']:>11} {r['biplane_pairs_per_s']:>15} "
-                  f"{r['setup_s_two_views']:>8}")
+            print(f"{r['size_px']:>6} {r['one_view_frames_per_s']:>11} {r['one_view_frames_per_cpu_s']:>10} "
+                  f"{r['biplane_pairs_per_s']:>15} {r['setup_s_two_views']:>8}")
     return 0
 
 

@@ -239,11 +239,11 @@ class FluoroRenderer:
         s = (limit - arc[k - 1]) / max(1e-12, arc[k] - arc[k - 1])
         return k, wire[k - 1] + s * (wire[k] - wire[k - 1])
 
-    def _wire_attenuation(self, view: ViewGeometry, wire: np.ndarray, split: tuple[int, np.ndarray],
+    def _wire_attenuation(self, view: ViewGeometry, px: np.ndarray, split: tuple[int, np.ndarray],
                           params: FrameParams) -> tuple[np.ndarray, tuple[int, int]] | None:
-        """Anti-aliased wire attenuation patch (h, w) float32 and its top-left corner (x0, y0), or None."""
+        """Anti-aliased wire attenuation patch (h, w) float32 and its top-left corner (x0, y0), or None.
+        `px` (N, 2) is the projected wire, tip first."""
         size = self.size_px
-        px = view.project(wire)  # (N, 2)
         k, p_split = split
         p_split_px = view.project(p_split[None])[0]
         finite = np.isfinite(px).all(axis=1)
@@ -286,7 +286,8 @@ class FluoroRenderer:
         att = self.background[name] + np.float32(params.vignette) * self._radius2  # (H, W) float32
         if contrast:
             att += np.float32(params.contrast_per_mm) * self.lumen_mm[name]
-        patch = self._wire_attenuation(view, wire, split, params)
+        wire_px = view.project(wire)  # (N, 2)
+        patch = self._wire_attenuation(view, wire_px, split, params)
         if patch is not None:
             values, (x0, y0) = patch
             att[y0:y0 + values.shape[0], x0:x0 + values.shape[1]] += values
@@ -317,5 +318,5 @@ class FluoroRenderer:
         image += np.float32(_KNEE_GREY ** 2) / low
         np.clip(image, 0.0, 255.0, out=image)
         image = image.astype(np.uint8)
-        gt = cut_polyline_to_image(view.project(wire), (size, size))
+        gt = cut_polyline_to_image(wire_px, (size, size))
         return RenderedView(image, gt, bool(len(gt) > 0))

@@ -54,7 +54,8 @@ class WireConfig:
     tip_region_mm: float = 40.0  # distal length built from tip segments
     ei_shaft_nm2: float = 2e-4
     ei_tip_nm2: float = 5e-6
-    taper_mm: float = 100.0  # EI tapers linearly over this distal length
+    taper_mm: float = 100.0  # EI tapers over this distal length ...
+    taper: str = "log"  # ... "log" (log-linear, a floppy distal few cm) or "linear"
     damping_s: float = 0.02  # joint damping = damping_s * stiffness
     density_kg_m3: float = 6450.0 * 100.0  # nitinol x100 for a quasi-static, stable chain
     bend_deg: float = 45.0
@@ -208,8 +209,11 @@ def _wire_segments(wire: WireConfig) -> np.ndarray:
 
 
 def _ei_at(distance_from_tip_mm: float, wire: WireConfig) -> float:
+    """Bending stiffness at a distance from the tip: log-linear from ei_tip to ei_shaft over taper_mm."""
     w = min(max(distance_from_tip_mm / wire.taper_mm, 0.0), 1.0)
-    return wire.ei_tip_nm2 + (wire.ei_shaft_nm2 - wire.ei_tip_nm2) * w
+    if wire.taper == "linear":
+        return wire.ei_tip_nm2 + (wire.ei_shaft_nm2 - wire.ei_tip_nm2) * w
+    return wire.ei_tip_nm2 * (wire.ei_shaft_nm2 / wire.ei_tip_nm2) ** w
 
 
 def build_scene(tree: VesselTree, config: SceneConfig = SceneConfig()) -> SceneInfo:

@@ -46,6 +46,8 @@ class LoopHarness:
     def __exit__(self, *exc):
         self.channels.shutdown.set()
         self.thread.join(timeout=5)
+        for q in (self.channels.commands, self.channels.status, self.channels.events, self.channels.frames):
+            q.cancel_join_thread()  # frames nobody read must not block the interpreter's exit
 
     def pump(self, seconds):
         end = time.monotonic() + seconds

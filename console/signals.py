@@ -1,0 +1,79 @@
+"""Cross-process flags that never hang when the other process dies.
+
+`multiprocessing.Event.set()` blocks forever when a process died while waiting on that Event (its
+condition variable counts the dead sleeper), which would freeze the STOP button. These flags are plain
+shared memory (no locks): setting one is a single store, reading one is a single load. The STOP flag
+also writes a byte into a pipe so the control process's stop watcher wakes at once instead of polling.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import time
+
+POLL_S = 0.002  # how often a waiting SharedFlag looks again
+
+
+class SharedFlag:
+    """A set/clear flag in shared memory; `wait()` polls every 2 ms."""
+
+    def __init__(self, ctx) -> None:
+        self._value = ctx.RawValue("b", 0)
+
+    def is_set(self) -> bool:
+        return bool(self._value.value)
+
+    def set(self) -> None:
+        self._value.value = 1
+
+    def clear(self) -> None:
+        self._value.value = 0
+
+    def wait(self, timeout: float | None = None) -> bool:
+        """True as soon as the flag is set, False after `timeout` seconds."""
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while not self._value.value:
+            if deadline is not None:
+                remaining = deadline - time.monotonic()
+                if remaining <= 0:
+                    return False
+                time.sleep(min(POLL_S, remaining))
+            else:
+                time.sleep(POLL_S)
+        return True
+
+
+class StopSignal(SharedFlag):
+    """The STOP latch shared by the GUI and the control process, with the time it was set and a wake-up pipe.
+
+    `set()` (GUI) stores the flag and the time, then nudges the pipe; `wait()` (control process) sleeps on
+    the pipe, so a STOP is seen within microseconds, and falls back to the flag if the pipe is gone.
+    """
+
+    def __init__(self, ctx) -> None:
+        super().__init__(ctx)
+        self.set_time = ctx.RawValue("d", 0.0)  # monotonic time of the last set()
+        self._reader, self._writer = ctx.Pipe(duplex=False)
+        self._writer_ready = False
+
+    def set(self) -> None:
+        self.set_time.value = time.monotonic()
+        self._value.value = 1
+        if not self._writer_ready:
+            with contextlib.suppress(OSError, ValueError):
+                os.set_blocking(self._writer.fileno(), False)  # a full or dead pipe must never block STOP
+            self._writer_ready = True
+        with contextlib.suppress(OSError, ValueError):
+            self._writer.send_bytes(b"s")
+
+    def wait(self, timeout: float | None = None) -> bool:
+        if self._value.value:
+            return True
+        try:
+            if self._reader.poll(timeout):
+                while self._reader.poll(0):
+                    self._reader.recv_bytes()
+        except (EOFError, OSError):
+            return super().wait(timeout)  # the GUI side is gone: poll the flag
+        return bool(self._value.value)
