@@ -160,6 +160,7 @@ class ConsoleApp:
         self.frame_wall_s: dict[int, float] = {}  # frame_id -> wall-clock acquisition time (benchmark)
         self.model_latency_ms: deque = deque(maxlen=200)
         self.stop_latency_ms: deque = deque(maxlen=50)
+        self.stop_acks: deque = deque(maxlen=100)  # StopAck from the control process
         self.warnings: deque = deque(maxlen=8)
         self.bad_predictions = 0
         self.last_policy: tuple | None = None  # (action or None, note, latency_ms) of the policy's last answer
@@ -506,6 +507,8 @@ class ConsoleApp:
         previous = self.latest_status
         self.latest_status = status
         self.status_history.append(status)
+        if self.recorder is not None and status.applied_source != "none":
+            self.recorder.record_tick(self.frames_processed, status)
         if not status.connected and (previous is None or previous.connected):
             self.modes.fault(f"robot lost: {status.state}{' ' + status.alarm if status.alarm else ''}")
             self._warn(f"robot not connected ({status.state})")
@@ -520,7 +523,8 @@ class ConsoleApp:
 
     def _handle_event(self, event) -> None:
         if isinstance(event, StopAck):
-            self.stop_latency_ms.append((event.robot_stopped_s - event.event_set_s) * 1e3)
+            self.stop_acks.append(event)
+            self.stop_latency_ms.append((event.seen_s - event.event_set_s) * 1e3)
             return
         if not isinstance(event, WorkerEvent):
             return

@@ -589,7 +589,7 @@ class ControlLoop:
                     rate_hz=rate_hz, target=result.target, distance_to_target_mm=result.distance_to_target_mm,
                     tip_force_n=result.tip_force_n, episode_done=result.episode_done,
                     episode_success=result.episode_success, warning=result.warning,
-                    tick_started_s=work_start,
+                    tick_started_s=work_start, step_index=getattr(self.plant, "steps", None),
                 ))
                 next_tick += period_s
                 delay = next_tick - time.monotonic()

@@ -71,6 +71,7 @@ class ControlStatus:
     episode_success: bool = False
     warning: str | None = None
     tick_started_s: float = 0.0  # monotonic time the tick's robot work began (STOP checks: moves after a STOP)
+    step_index: int | None = None  # simulator: physics steps done after this tick (frames carry the same count)
 
 
 @dataclass(frozen=True)

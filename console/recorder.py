@@ -13,6 +13,9 @@ Entities (per plane P, e.g. "ap", "lat"):
     P/eos_confidence             Scalars
     action/advance, action/rotate   Scalars: the command sent after this frame (normalised)
     action/source                TextLog: "operator", "policy" or "none"
+    control/applied              AnyValues per control tick that moved the robot: advance, rotate (normalised),
+                                 source, step_index (simulator physics steps after the tick), advance_mm, rotate_deg
+                                 (also on a "tick" timeline)
     policy/advance, policy/rotate   Scalars: what the policy proposed (also in teleop)
     robot/advance_mm, robot/rotate_deg   Scalars; robot/state TextLog
     sim/distance_to_target_mm, sim/tip_force_n, sim/inserted_mm, sim/rotation_deg   Scalars (simulator)
@@ -98,6 +101,10 @@ class RunRecorder:
     def record_frame(self, record: FrameRecord) -> None:
         self._put(("frame", record))
 
+    def record_tick(self, frame_index: int, status) -> None:
+        """A control tick that moved the robot (ControlStatus): what was applied, from which source."""
+        self._put(("tick", frame_index, time.time(), status))
+
     def record_mode(self, frame_index: int, text: str) -> None:
         self._put(("mode", frame_index, time.time(), text))
 
@@ -145,6 +152,17 @@ class RunRecorder:
             _, index, wall, text = item
             self._times(index, wall)
             self.rec.log("mode", rr.TextLog(text, level="INFO"))
+            return
+        if kind == "tick":
+            _, index, wall, status = item
+            self._times(index, wall)
+            self.rec.set_time("tick", sequence=int(status.tick))
+            self.rec.log("control/applied", rr.AnyValues(
+                advance=float(status.applied_action[0]), rotate=float(status.applied_action[1]),
+                source=str(status.applied_source), step_index=int(-1 if status.step_index is None else status.step_index),
+                advance_mm=float("nan") if status.advance_mm is None else float(status.advance_mm),
+                rotate_deg=float("nan") if status.rotate_deg is None else float(status.rotate_deg)))
+            self.rec.reset_time()
             return
         if kind == "warning":
             _, index, wall, text = item
@@ -196,7 +214,8 @@ class RunRecorder:
         if record.display_latency_ms is not None:
             log("latency/frame_to_display_ms", rr.Scalars(record.display_latency_ms))
         log("meta/frame", rr.AnyValues(frame_id=int(frame.frame_id), target=str(frame.target or ""),
-                                       sim_time_s=float(frame.sim_time_s or 0.0)))
+                                       sim_time_s=float(frame.sim_time_s or 0.0),
+                                       step_index=int(-1 if frame.step_index is None else frame.step_index)))
         self.frames_recorded += 1
 
     def close(self) -> None:
@@ -266,13 +285,20 @@ def _text_by_frame(columns: dict, entity: str) -> dict[int, str]:
     return {int(f): str(v[0] if isinstance(v, list) else v) for f, v in zip(col["frame"], values, strict=False)}
 
 
+def _any_values(columns: dict, entity: str, field: str) -> list:
+    col = columns.get(entity, {})
+    return [v[0] if isinstance(v, list) and len(v) == 1 else v for v in col.get(field, [])]
+
+
 def export_demonstrations(rrd_path: Path, out_dir: Path, *, episode: int | None = None, target: str | None = None,
                           include_sources: tuple[str, ...] = ("operator", "policy")) -> Path:
     """Write one recorded run as a demonstration episode (model.demos format) plus its frames as PNG.
 
-    Steps are the recorded frames whose command came from `include_sources`; the images go to
-    OUT/images/<episode>/<plane>_<step>.png (the names the CVAT files of the simulator use), and the
-    predicted splines are written as OUT/annotations.xml so `train-policy` and `dataset stats` read it.
+    Simulator runs: one step per physics step that an operator or policy command moved (the applied action
+    recorded by the control loop, the first frame showing the state before it, the position then).
+    Live sources (no step counter): one step per frame that had a command. Images go to
+    OUT/images/<episode>/<plane>_<step>.png; `meta.target_px` holds the target site per plane, as
+    `splineformer train-policy` needs.
     """
     import cv2
 
@@ -283,38 +309,60 @@ def export_demonstrations(rrd_path: Path, out_dir: Path, *, episode: int | None 
                     key=lambda p: (p != "ap", p))
     if not planes:
         raise ValueError(f"{rrd_path}: no frames recorded (no */image entity)")
-    advance = _scalar_by_frame(columns, "/action/advance")
-    rotate = _scalar_by_frame(columns, "/action/rotate")
-    source = _text_by_frame(columns, "/action/source")
     inserted = _scalar_by_frame(columns, "/sim/inserted_mm") or _scalar_by_frame(columns, "/robot/advance_mm")
     rotation = _scalar_by_frame(columns, "/sim/rotation_deg") or _scalar_by_frame(columns, "/robot/rotate_deg")
     force = _scalar_by_frame(columns, "/sim/tip_force_n")
     distance = _scalar_by_frame(columns, "/sim/distance_to_target_mm")
-    meta_col = columns.get("/meta/frame", {})
-    meta_target = {int(f): t[0] if isinstance(t, list) else t
-                   for f, t in zip(meta_col.get("frame", []), meta_col.get("target", []), strict=False)}
+    meta_frames = [int(f) for f in columns.get("/meta/frame", {}).get("frame", [])]
+    meta_target = dict(zip(meta_frames, _any_values(columns, "/meta/frame", "target"), strict=False))
+    meta_step = dict(zip(meta_frames, _any_values(columns, "/meta/frame", "step_index"), strict=False))
     images: dict[str, dict[int, bytes]] = {}
     for plane in planes:
         col = columns[f"/{plane}/image"]
         images[plane] = {int(f): bytes(b[0] if isinstance(b, list) and b and isinstance(b[0], list) else b)
                          for f, b in zip(col["frame"], col["EncodedImage:blob"], strict=False)}
-    frames = sorted(set.intersection(*(set(images[p]) for p in planes)) & set(advance))
-    frames = [f for f in frames if source.get(f, "none") in include_sources and f in inserted and f in rotation]
-    if not frames:
-        raise ValueError(f"{rrd_path}: no recorded frame has an operator or policy command to export")
+    with_images = set.intersection(*(set(images[p]) for p in planes))
+    # (frame index, action, source) per demonstration step.
+    chosen: list[tuple[int, tuple[float, float], str]] = []
+    applied_steps = _any_values(columns, "/control/applied", "step_index")
+    if applied_steps and any(int(k) >= 0 for k in applied_steps) and any(int(k) >= 0 for k in meta_step.values()):
+        first_frame_of_step: dict[int, int] = {}
+        for f in sorted(meta_step):
+            k = int(meta_step[f])
+            if k >= 0 and f in with_images and f in inserted and f in rotation:
+                first_frame_of_step.setdefault(k, f)
+        adv = _any_values(columns, "/control/applied", "advance")
+        rot = _any_values(columns, "/control/applied", "rotate")
+        src = _any_values(columns, "/control/applied", "source")
+        taken = set()
+        for k_after, a0, a1, source in zip(applied_steps, adv, rot, src, strict=False):
+            k = int(k_after) - 1  # the tick moved the wire from step k to step k + 1
+            if k in taken or str(source) not in include_sources or k not in first_frame_of_step:
+                continue
+            taken.add(k)
+            chosen.append((first_frame_of_step[k], (float(a0), float(a1)), str(source)))
+        chosen.sort()
+    else:
+        advance = _scalar_by_frame(columns, "/action/advance")
+        rotate = _scalar_by_frame(columns, "/action/rotate")
+        source = _text_by_frame(columns, "/action/source")
+        for f in sorted(with_images & set(advance)):
+            if source.get(f, "none") in include_sources and f in inserted and f in rotation:
+                chosen.append((f, (advance[f], rotate[f]), source[f]))
+    if not chosen:
+        raise ValueError(f"{rrd_path}: no recorded step has an operator or policy command to export")
     out_dir = Path(out_dir)
     if episode is None:
         existing = sorted((out_dir / "demonstrations").glob("episode_*.json"))
         episode = int(existing[-1].stem.split("_")[1]) + 1 if existing else 0
+    times = _times_by_frame(columns, f"/{planes[0]}/image")
     steps = []
     t0 = None
-    times = _times_by_frame(columns, f"/{planes[0]}/image")
-    for step, f in enumerate(frames):
+    for step, (f, action, source) in enumerate(chosen):
         frame_ids = {}
         for plane in planes:
             name = f"images/{episode:05d}/{plane}_{step:04d}.png"
-            blob = np.frombuffer(images[plane][f], np.uint8)
-            image = cv2.imdecode(blob, cv2.IMREAD_GRAYSCALE)
+            image = cv2.imdecode(np.frombuffer(images[plane][f], np.uint8), cv2.IMREAD_GRAYSCALE)
             if image is None:
                 raise ValueError(f"{rrd_path}: frame {f} plane {plane}: cannot decode the recorded JPEG")
             (out_dir / name).parent.mkdir(parents=True, exist_ok=True)
@@ -322,14 +370,23 @@ def export_demonstrations(rrd_path: Path, out_dir: Path, *, episode: int | None 
             frame_ids[plane] = name
         t = times.get(f, float(step))
         t0 = t if t0 is None else t0
-        steps.append(DemoStep(time_s=float(t - t0), frame_ids=frame_ids, action=(advance[f], rotate[f]),
-                              inserted_mm=inserted[f], rotation_deg=rotation[f], tip_force_n=force.get(f, 0.0),
-                              source=source.get(f, "operator")))
-    last = frames[-1]
-    chosen = target or (meta_target.get(last) or "bca")
-    success = bool(distance) and distance.get(last, float("inf")) <= 4.0
-    demo = DemoEpisode(episode=episode, target=str(chosen), wire="angled", success=success, steps=steps,
-                       meta={"recording": str(rrd_path), "frames": len(frames)})
+        steps.append(DemoStep(time_s=float(t - t0), frame_ids=frame_ids, action=action, inserted_mm=inserted[f],
+                              rotation_deg=rotation[f], tip_force_n=force.get(f, 0.0), source=source))
+    first, last = chosen[0][0], chosen[-1][0]
+    target_px = {}
+    for plane in planes:
+        col = columns.get(f"/{plane}/target", {})
+        points = dict(zip((int(x) for x in col.get("frame", [])), col.get("Points2D:positions", []), strict=False))
+        point = points.get(first) or (next(iter(points.values())) if points else None)
+        if point:
+            xy = point[0] if isinstance(point[0], (list, tuple)) else point
+            target_px[plane] = [float(xy[0]), float(xy[1])]
+    name = target or (meta_target.get(last) or "bca")
+    success = bool(distance) and distance.get(max(distance), float("inf")) <= 4.0
+    meta = {"recording": str(rrd_path), "frames": len(chosen), "exported_by": "splineformer review --export-demos"}
+    if len(target_px) == len(planes):
+        meta["target_px"] = target_px
+    demo = DemoEpisode(episode=episode, target=str(name), wire="angled", success=success, steps=steps, meta=meta)
     return write_episode(out_dir, demo)
 
 

@@ -39,8 +39,9 @@ class PolicyConfig:
     tip_points: int = 10  # curve points sampled from the tip at fixed arc-length spacing (per view)
     tip_spacing: float = 0.02  # spacing of those points as a fraction of the image width
     body_points: int = 6  # points spread evenly over the whole predicted curve (per view)
-    history: int = 4  # previous steps whose executed move (read off the encoders) is appended
+    history: int = 6  # previous steps whose executed move (read off the encoders) is appended
     tip_history: bool = False  # also append the predicted tip displacement of those steps (needs every frame)
+    angle_features: bool = True  # per view: tip/shaft/to-target directions and their signed angles
     pooled_dim: int = 0  # length of the shape model's pooled features per view (0 = not used)
     pooled_proj: int = 32  # pooled features (all views) are projected to this many values
     hidden: int = 256  # width of the MLP layers
@@ -76,7 +77,8 @@ class PolicyConfig:
     @property
     def per_view_dim(self) -> int:
         # tip (2) + tip points rel. tip (2*T) + body points (2*B) + target rel. tip (2) + target (2) + eos, valid
-        return 2 + 2 * self.tip_points + 2 * self.body_points + 2 + 2 + 2
+        # (+ angle features: tip dir (2), shaft dir (2), target dir (2), 3 x (cross, dot), target distance)
+        return 2 + 2 * self.tip_points + 2 * self.body_points + 2 + 2 + 2 + (13 if self.angle_features else 0)
 
     @property
     def compact_dim(self) -> int:
@@ -158,6 +160,36 @@ def resample_even(curve_px: np.ndarray, count: int) -> np.ndarray:
     return np.stack([np.interp(s, cum, curve[:, 0]), np.interp(s, cum, curve[:, 1])], axis=1)  # (count, 2)
 
 
+def _unit(v: np.ndarray) -> np.ndarray:
+    n = float(np.linalg.norm(v))
+    return v / n if n > 1e-9 else np.zeros(2)
+
+
+def _cross(a: np.ndarray, b: np.ndarray) -> float:
+    return float(a[0] * b[1] - a[1] * b[0])
+
+
+def angle_features(near_px: np.ndarray, target_px: np.ndarray, scale_px: float) -> np.ndarray:
+    """(13,) from the tip-sampled points (T, 2): directions of the tip (first segment), of the shaft (the
+    farthest sampled segment) and from the tip to the target, the signed sine / cosine between each pair
+    (tip-shaft = the bend as seen in this view; target-shaft; target-tip) and the tip-target distance."""
+    tip = near_px[0]
+    tip_dir = _unit(near_px[0] - near_px[1])
+    k = len(near_px)
+    shaft_dir = _unit(near_px[max(k - 3, 0)] - near_px[k - 1])
+    if not shaft_dir.any():
+        shaft_dir = tip_dir
+    to_target = target_px - tip
+    target_dir = _unit(to_target)
+    return np.array([
+        *tip_dir, *shaft_dir, *target_dir,
+        _cross(shaft_dir, tip_dir), float(shaft_dir @ tip_dir),
+        _cross(shaft_dir, target_dir), float(shaft_dir @ target_dir),
+        _cross(tip_dir, target_dir), float(tip_dir @ target_dir),
+        float(np.linalg.norm(to_target)) / scale_px * 2.0,
+    ])
+
+
 def encode_view(view: ViewState, config: PolicyConfig) -> np.ndarray:
     """(per_view_dim,) features of one view; positions in image-width units, centred on the image."""
     w, h = view.image_size_px
@@ -176,6 +208,8 @@ def encode_view(view: ViewState, config: PolicyConfig) -> np.ndarray:
         (target - centre) / scale * 2.0,
         [float(view.eos_confidence), 1.0 if view.valid else 0.0],
     ]
+    if config.angle_features:
+        parts.append(angle_features(near, target, scale))
     return np.concatenate([np.asarray(p, dtype=np.float64).reshape(-1) for p in parts]).astype(np.float32)
 
 

@@ -7,6 +7,15 @@ Layout (model/demos.py):
     DIR/demonstrations/episode_<episode:05d>.json
     DIR/simulate.json                        settings, seeds and counts of this run
 
+Frames: one PNG per view at every `every`-th control step and after the last step. A frame goes into the
+CVAT file only when the wire tip is in the view and the visible ground truth is >= 2 px long (earlier
+frames, with the tip still below the field of view, are written but not annotated). Task names follow
+the real data: `{contrast 0|1}-{target}-{wire}-{episode}-{view}`.
+Imaging settings (FrameParams) are drawn once per episode and jittered slightly per frame.
+Demonstrations: one DemoStep per control step (frame_ids empty on steps without frames); episode meta
+holds contrast, reason, views, size_px, every, sim_time_s, target_mm, target_px (view -> [x, y]) and
+final_frame_ids (the frames after the last action).
+
 Seeds: episode i (0-based) uses anatomy seed `seed + i` for the phantom, the wire's initial twist, the
 background anatomy and the frame noise. A run with --seed S --episodes N therefore uses anatomy seeds
 S .. S+N-1; keep training and test runs apart by choosing disjoint ranges (e.g. train --seed 0, test
@@ -157,7 +166,7 @@ def run_episode(config: SimulateConfig, spec: EpisodeSpec) -> EpisodeResult:
     import cv2
 
     from hardware.sim.env import EnvConfig, NavigationEnv
-    from hardware.sim.fluoro import FluoroRenderer
+    from hardware.sim.fluoro import FluoroRenderer, FrameParams
     from model.cvat import Annotation
     from model.demos import DemoEpisode, DemoStep
 
@@ -174,6 +183,7 @@ def run_episode(config: SimulateConfig, spec: EpisodeSpec) -> EpisodeResult:
     expert = make_policy(config.policy, env)
     expert.reset(spec.target, spec.wire)
     rng = np.random.default_rng(np.random.SeedSequence([spec.anatomy_seed, 0xDA7A5E7]))
+    base_params = FrameParams.sample(rng)  # imaging settings of this episode's run, jittered per frame
     timings["setup_s"] = time.perf_counter() - started
     annotations, steps = [], []
     written = skipped = 0
@@ -185,7 +195,7 @@ def run_episode(config: SimulateConfig, spec: EpisodeSpec) -> EpisodeResult:
     def render_frames(observation, step_index: int) -> dict[str, str]:
         nonlocal written, skipped
         t0 = time.perf_counter()
-        views = renderer.render(observation.wire_mm, spec.contrast, rng)
+        views = renderer.render(observation.wire_mm, spec.contrast, rng, params=base_params.jittered(rng))
         t1 = time.perf_counter()
         ids = {}
         for view_name, view in views.items():

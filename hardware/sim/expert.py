@@ -42,6 +42,7 @@ class ExpertConfig:
     wrong_depth_mm: float = 8.0  # this deep into a non-target branch = wrong vessel
     overshoot_mm: float = 12.0  # this far past the target junction in the aorta = wrong way
     retreat_mm: float = 15.0  # pull back until the tip is this far before the ostium it wrongly entered
+    avoid_offsets_deg: tuple[float, ...] = (0.0, 60.0, -60.0, 120.0, -120.0)
     retreat_rotate: float = 0.5  # rotate while pulling back so the next attempt differs
     stuck_steps: int = 6  # pushing this many steps without progress = stuck
     force_backoff_n: float = 1.5
@@ -88,6 +89,7 @@ class ScriptedExpert:
         self._backoff = 0
         self._last_rotate_sign = 0.0
         self._avoid_flag = False
+        self._attempts = 0
         cum_b = cumulative_length(branch)
         depth = min(self.config.engage_depth_mm, cum_b[-1])
         self._engage_point = np.array([np.interp(depth, cum_b, branch[:, k]) for k in range(3)])
@@ -100,6 +102,7 @@ class ScriptedExpert:
         # Wrong vessel: pull back until well before its ostium.
         if self._retreat_until is None:
             if where not in ("aorta", self.target) and depth > cfg.wrong_depth_mm:
+                self._attempts += 1
                 self._retreat_until = self._junction_s.get(where, aorta_s) - cfg.retreat_mm
             elif where == "aorta" and aorta_s > self._junction_s[self.target] + cfg.overshoot_mm:
                 self._retreat_until = self._junction_s[self.target] - cfg.retreat_mm
@@ -152,6 +155,12 @@ class ScriptedExpert:
         return np.array([push, rotate])
 
     # --- helpers -----------------------------------------------------------------------------------------
+    def _avoid_offset_deg(self) -> float:
+        """Angle added to the 'away from the ostium' direction; changes with every pull-back so that a retry
+        approaches the ostium differently."""
+        offsets = self.config.avoid_offsets_deg
+        return float(offsets[self._attempts % len(offsets)])
+
     @property
     def _avoiding(self) -> bool:
         return getattr(self, "_avoid_flag", False)
@@ -239,5 +248,9 @@ class ScriptedExpert:
             away = away - axis * (away @ axis)
             norm = np.linalg.norm(away)
             if norm > 1e-6:
-                d = d + cfg.avoid_weight * away / norm
+                away = away / norm
+                offset = math.radians(self._avoid_offset_deg())
+                if offset:
+                    away = math.cos(offset) * away + math.sin(offset) * np.cross(axis, away)
+                d = d + cfg.avoid_weight * away
         return d / max(np.linalg.norm(d), 1e-9)

@@ -13,6 +13,7 @@ first, cut where it first leaves the image. It is the very polyline the wire is 
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -91,6 +92,17 @@ class FrameParams:
             vignette=float(rng.uniform(0.1, 0.4)),
             window_offset=float(rng.uniform(-0.08, 0.08)),
             window_gain=float(rng.uniform(0.85, 1.2)),
+        )
+
+
+    def jittered(self, rng: np.random.Generator) -> FrameParams:
+        """Small frame-to-frame variation around these settings (one acquisition run: the automatic dose
+        control and the contrast bolus drift a little, the imaging chain stays the same)."""
+        return dataclasses.replace(
+            self,
+            dose_photons=float(self.dose_photons * np.exp(rng.normal(0.0, 0.08))),
+            contrast_per_mm=float(self.contrast_per_mm * np.exp(rng.normal(0.0, 0.05))),
+            window_offset=float(self.window_offset + rng.normal(0.0, 0.01)),
         )
 
 

@@ -25,6 +25,14 @@ def _axis_extent(view: ViewGeometry, semi_axes_mm: np.ndarray) -> tuple[float, f
                                                                                view.beam_axis))
 
 
+def _rotation(angle_deg: float, axis) -> np.ndarray:
+    """(3, 3) rotation by angle_deg about a unit axis (Rodrigues)."""
+    k = np.asarray(axis, float) / np.linalg.norm(axis)
+    a = np.deg2rad(angle_deg)
+    kx = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
+    return np.eye(3) + np.sin(a) * kx + (1.0 - np.cos(a)) * (kx @ kx)
+
+
 def _pixel_grid(size: int) -> tuple[np.ndarray, np.ndarray]:
     c = np.arange(size, dtype=np.float32) + 0.5
     return c[None, :], c[:, None]  # x (1, W), y (H, 1)
@@ -156,6 +164,12 @@ def background_attenuation(tree: VesselTree, views: dict[str, ViewGeometry], see
         end = np.array([spine_x + side * 150.0, chest_y - 20.0, top[2] + 95.0])
         tubes.append((start + s * (end - start), 12.0, 0.3))
 
+    # Tilt the rib cage a little (patient posture), about the spine at the arch level.
+    pivot = np.array([spine_x, spine_y, top[2]])
+    tilt = _rotation(rng.uniform(-6.0, 6.0), (0.0, 1.0, 0.0)) @ _rotation(rng.uniform(-5.0, 5.0), (1.0, 0.0, 0.0))
+    tubes = [((pts - pivot) @ tilt.T + pivot, d, rho) for pts, d, rho in tubes]
+    trabecular = rng.uniform(0.1, 0.2)
+
     out = {}
     for name, view in views.items():
         size = view.size_px
@@ -167,8 +181,12 @@ def background_attenuation(tree: VesselTree, views: dict[str, ViewGeometry], see
         att += smooth_noise(rng, size, 5, 0.05)
         for centre, axes, density in ellipsoids:
             add_ellipsoid(att, view, centre, axes, density)
+        bone = np.zeros_like(att)
         for centre, half, density in boxes:
-            add_box(att, view, centre, half, density)
+            add_box(bone, view, centre, half, density)
+        # Trabecular texture inside the vertebral bodies.
+        bone *= 1.0 + smooth_noise(rng, size, max(12, size // 6), trabecular)
+        att += bone
         for pts, diameter, density in tubes:
             add_tube(att, view, pts, diameter, density)
         blur = 0.9 * view.mm_to_px_at(view.source_to_isocentre_mm)

@@ -29,6 +29,7 @@ class ToyPlant:
         self.target = config.target
 
     def new_episode(self, seed: int, target: str, wire: str) -> None:
+        self.steps = 0
         self.inserted_mm = 0.0
         self.rotation_deg = 0.0
         self.target = target
@@ -45,12 +46,14 @@ class ToyPlant:
         if action is not None:
             self.inserted_mm = max(0.0, self.inserted_mm + 2.0 * float(action[0]))
             self.rotation_deg += 15.0 * float(action[1])
+            self.steps += 1
         self.frame_id += 1
         image = self._image()
         frame = FrameMsg(self.frame_id, time.monotonic(), {"ap": image, "lat": image.copy()}, target=self.target,
                          target_px={"ap": np.array([SIZE / 2, 5.0]), "lat": np.array([SIZE / 2, 5.0])},
                          distance_to_target_mm=max(0.0, 100.0 - self.inserted_mm), inserted_mm=self.inserted_mm,
-                         rotation_deg=self.rotation_deg, tip_force_n=0.0, sim_time_s=self.frame_id * 0.05)
+                         rotation_deg=self.rotation_deg, tip_force_n=0.0, sim_time_s=self.frame_id * 0.05,
+                         step_index=self.steps)
         return TickResult(connected=True, state="Idle" if action is None else "Jog", advance_mm=self.inserted_mm,
                           rotate_deg=self.rotation_deg, frame=frame, target=self.target,
                           distance_to_target_mm=frame.distance_to_target_mm, tip_force_n=0.0)

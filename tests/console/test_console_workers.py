@@ -165,7 +165,16 @@ def test_recording_and_export_as_demonstrations(tmp_path):
     assert cli_main(["review", str(app.run_path), "--export-demos", str(out)]) == 0
     (episode,) = read_episodes(out)
     assert episode.steps and {s.source for s in episode.steps} <= {"operator", "policy"}
-    assert "operator" in {s.source for s in episode.steps}
+    assert {"operator", "policy"} <= {s.source for s in episode.steps}
+    applied = {(round(s.applied_action[0], 6), round(s.applied_action[1], 6), s.applied_source)
+               for s in app.status_history if s.applied_source != "none"}
+    moved = [s for s in app.status_history if s.applied_source != "none"]
+    assert len(moved) // 2 <= len(episode.steps) <= len(moved)  # a step whose frame was dropped is skipped
+    for step in episode.steps:
+        assert (round(step.action[0], 6), round(step.action[1], 6), step.source) in applied
+    inserted = [s.inserted_mm for s in episode.steps]
+    assert inserted == sorted(inserted)  # the toy wire only advances: positions before each step grow
+    assert set(episode.meta["target_px"]) == {"ap", "lat"}
     first = episode.steps[0]
     assert (out / first.frame_ids["ap"]).exists() and (out / first.frame_ids["lat"]).exists()
     assert all(-1.0 <= a <= 1.0 for s in episode.steps for a in s.action)
@@ -180,3 +189,37 @@ def test_cli_errors_are_one_clear_line(tmp_path, capsys):
     assert "--serial-port" in capsys.readouterr().err
     assert cli_main(["console", "--source", str(tmp_path / "missing.mp4")]) == 2
     assert "missing.mp4" in capsys.readouterr().err
+
+
+def test_grbl_robot_behind_the_control_loop_jogs_and_stops():
+    """The real GRBL driver + safety layer on a fake GRBL 1.1 board (pseudo-terminal)."""
+    from hardware.grbl_fake import FakeGrbl
+    from hardware.grbl_protocol import JOG_CANCEL
+
+    with FakeGrbl() as board:
+        channels = make_channels()
+        loop = ControlLoop(ControlConfig(robot="grbl", serial_port=board.port, rate_hz=20.0), channels)
+        thread = threading.Thread(target=loop.run, daemon=True)
+        thread.start()
+        try:
+            wait_for(lambda: loop.plant is not None, 20, "the GRBL connection")
+            for _ in range(10):
+                channels.commands.put(MoveRequest((0.5, 0.0), "operator", time.monotonic()))
+                time.sleep(0.05)
+            wait_for(lambda: board.mpos[0] > 0.5, 10, "the board to move")
+            assert any(line.startswith("$J=") for line in board.received_lines())
+            board.clear_received()
+            channels.stop_event.set()
+            wait_for(lambda: JOG_CANCEL in board.received_realtime(), 5, "jog cancel on the wire")
+            wait_for(lambda: not board.moving, 5, "the board to stop")
+            held = board.mpos[0]
+            for _ in range(5):
+                channels.commands.put(MoveRequest((1.0, 0.0), "operator", time.monotonic()))
+                time.sleep(0.05)
+            time.sleep(0.3)
+            assert board.mpos[0] == pytest.approx(held, abs=1e-6)  # latched: nothing reaches the board
+        finally:
+            channels.shutdown.set()
+            thread.join(timeout=5)
+            for q in (channels.commands, channels.status, channels.events, channels.frames):
+                q.cancel_join_thread()

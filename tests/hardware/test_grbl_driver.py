@@ -376,3 +376,26 @@ def test_host_backlog_is_bounded(fake, robot):
     x = robot.machine_position()[0]
     assert robot.config.max_backlog_mm <= x <= robot.config.max_backlog_mm + robot.config.max_queued_mm + 1e-6
     assert any("backlog" in event for event in robot.events)
+
+
+def test_second_banner_during_settings_read_is_retried():
+    # Opening a real Uno's port resets it; our 0x18 can then reset GRBL again while `$$` is on its way.
+    class DoubleBootGrbl(FakeGrbl):
+        booted_twice = False
+
+        def _system_command(self, line):
+            if line == "$$" and not self.booted_twice:
+                self.booted_twice = True
+                self.power_cycle()  # discards the line, like a real reset
+                return "reset"
+            return super()._system_command(line)
+
+        def _write_line(self, text):
+            if text != "reset":
+                super()._write_line(text)
+
+    with DoubleBootGrbl() as board:
+        with GrblRobot(board.port, GrblConfig(**FAST)) as robot:
+            assert robot.settings[100] == 100.0
+            assert board.received_lines() == ["$$", "$$"]
+            assert robot.status().connected

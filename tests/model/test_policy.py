@@ -96,7 +96,7 @@ def test_builder_falls_back_to_last_valid_view():
     bad_views = [ViewState(_curve((10.0, 10.0)), (256, 256), np.array([150.0, 20.0]), 0.1, False) for _ in range(2)]
     stale = builder.build(bad_views, "bca", 0.0, 0.0)[0]
     np.testing.assert_allclose(stale[:2], good[:2])  # tip from the last valid prediction
-    valid_flag = cfg.per_view_dim - 1
+    valid_flag = 2 + 2 * cfg.tip_points + 2 * cfg.body_points + 4 + 1  # after eos, before the angle features
     assert stale[valid_flag] == 0.0 and good[valid_flag] == 1.0
 
 

@@ -239,3 +239,12 @@ def test_real_phantom_has_arch_branches_and_descending_aorta_in_view():
             px = r.project(name, descending)
             assert (px[:, 1] > 64).any() or px[0, 1] > 0.8 * 64  # the access side reaches the bottom
             assert r.lumen_mm[name].max() > 15.0
+
+
+def test_jittered_params_vary_a_little_around_the_episode_settings():
+    rng = np.random.default_rng(3)
+    base = FrameParams.sample(rng)
+    frames = [base.jittered(rng) for _ in range(50)]
+    doses = np.array([f.dose_photons for f in frames]) / base.dose_photons
+    assert 0.6 < doses.min() < 1.0 < doses.max() < 1.6
+    assert all(f.blur_px == base.blur_px and f.wire_attenuation == base.wire_attenuation for f in frames)
