@@ -142,6 +142,7 @@ class ConsoleApp:
         self.config = config
         self.ctx = mp.get_context("spawn")
         self.modes = ModeMachine()
+        self._mode_events: queue.Queue = queue.Queue()
         self.modes.add_listener(self._on_mode_change)
         self.lock = threading.RLock()
         self.sessions: dict[int, ClientSession] = {}
@@ -216,7 +217,7 @@ class ConsoleApp:
         self.inference_channels.commands.put(PolicyTarget(self.target))
         self._start_server()
         for target, name in ((self._result_loop, "results"), (self._status_loop, "status"),
-                             (self._supervisor_loop, "supervisor")):
+                             (self._supervisor_loop, "supervisor"), (self._mode_event_loop, "mode-events")):
             thread = threading.Thread(target=target, name=name, daemon=True)
             thread.start()
             self._threads.append(thread)
@@ -308,6 +309,11 @@ class ConsoleApp:
             return False, "no fresh frame"
         if result.error:
             return False, result.error
+        bad = [f"{p.upper()} {'invalid' if not pred.valid else 'low confidence'}"
+               for p, pred in result.predictions.items()
+               if not pred.valid or pred.eos_confidence < self.config.min_confidence]
+        if bad:
+            return False, "the shape model does not see the wire well: " + ", ".join(bad)
         if self.last_policy is not None and self.last_policy[1]:
             return False, f"the policy cannot act: {self.last_policy[1]}"
         status = self.latest_status
@@ -363,6 +369,18 @@ class ConsoleApp:
 
     # ---------------------------------------------------------------------------------- mode events
     def _on_mode_change(self, transition: Transition) -> None:
+        """Called inside the mode machine's lock: only enqueue (the mode-events thread does the work)."""
+        self._mode_events.put(transition)
+
+    def _mode_event_loop(self) -> None:
+        while not self._stopping.is_set() or not self._mode_events.empty():
+            try:
+                transition = self._mode_events.get(timeout=0.1)
+            except queue.Empty:
+                continue
+            self._show_mode_change(transition)
+
+    def _show_mode_change(self, transition: Transition) -> None:
         text = (f"{transition.previous.value} -> {transition.mode.value}: {transition.reason}"
                 if transition.accepted else transition.reason)
         if self.recorder is not None:
@@ -456,11 +474,7 @@ class ConsoleApp:
         if age_s > self.config.stale_frame_s:
             self.modes.autonomy_fault(f"autonomy stopped: stale frame ({age_s * 1e3:.0f} ms old)")
             return
-        if not result.policy_ran:
-            return  # the policy answers once per simulator step; this frame shows the same step
-        if result.policy_note or result.policy_action is None:
-            self.modes.autonomy_fault(f"autonomy stopped: {result.policy_note or result.error or 'no policy action'}")
-            return
+        # Every frame is checked (not only those the policy answers): the model must keep seeing the wire.
         bad = [p for p, pred in result.predictions.items()
                if not pred.valid or pred.eos_confidence < self.config.min_confidence]
         if result.error or bad:
@@ -472,8 +486,17 @@ class ConsoleApp:
                        else f"low confidence ({result.predictions[p].eos_confidence:.2f})")
                     for p in bad)
                 self.modes.autonomy_fault(f"autonomy stopped: prediction {detail}")
-            return  # hold still on this frame
+            elif result.policy_ran:
+                # Hold still on this frame and let the policy answer the same step again on a better frame.
+                with contextlib.suppress(queue.Full):
+                    self.inference_channels.commands.put_nowait(PolicyPoke())
+            return
         self.bad_predictions = 0
+        if not result.policy_ran:
+            return  # the policy answers once per simulator step; this frame shows the same step
+        if result.policy_note or result.policy_action is None:
+            self.modes.autonomy_fault(f"autonomy stopped: {result.policy_note or 'no policy action'}")
+            return
         self._send_move(result.policy_action, "policy", result.frame.frame_id, result.frame.step_index)
 
     def _status_loop(self) -> None:

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import contextlib
 import multiprocessing as mp
+import os
 import queue
 import threading
 import time
@@ -613,5 +614,6 @@ def control_main(config: ControlConfig, channels: ControlChannels) -> None:
         detail = "".join(traceback.format_exception_only(type(error), error)).strip()
         with contextlib.suppress(Exception):
             status_out.put(WorkerEvent("control", "error", f"control process failed: {detail}"), timeout=1.0)
-        traceback.print_exc()
+        if os.environ.get("SPLINEFORMER_DEBUG"):
+            traceback.print_exc()
         raise SystemExit(1) from None

@@ -46,6 +46,8 @@ def build(app, session) -> None:
     h["mode"] = gui.add_html(_mode_html("IDLE", "starting"), order=2)
     h["role"] = gui.add_markdown("", order=3)
     h["take"] = gui.add_button("Take control", order=4, visible=False)
+    h["release"] = gui.add_button("Release control", order=4.5, visible=False, color="gray",
+                                  hint="let another browser take control (motion stops)")
     h["stop"] = gui.add_button("STOP", color="red", order=5, hint="emergency stop: latches until Reset stop")
     h["reset"] = gui.add_button("Reset stop", order=6, color="gray")
     h["teleop"] = gui.add_button("TELEOP", color="green", order=7.1, hint="operator drives (jog buttons, joystick)")
@@ -120,6 +122,10 @@ def build(app, session) -> None:
     def _(_event) -> None:
         app.take_control(session)
 
+    @h["release"].on_click
+    def _(_event) -> None:
+        app.release_control(session)
+
     @h["teleop"].on_click
     @controlled
     def _(_event) -> None:
@@ -186,8 +192,7 @@ def build(app, session) -> None:
 
 def _set_visible(session, visible: bool) -> None:
     for key in ("mode", "role", "stop", "reset", "teleop", "autonomous", "idle", "target", "episode", "frames_panel",
-                "jog_folder",
-                "overlay_folder", "status_folder", "warn_folder", "runs_folder"):
+                "jog_folder", "overlay_folder", "status_folder", "warn_folder", "runs_folder"):
         handle = session.handles.get(key)
         if handle is not None:
             handle.visible = visible
@@ -261,6 +266,7 @@ def refresh_mode(app, session) -> None:
         role = "**View only**: another browser holds control."
     h["role"].content = role
     h["take"].visible = session.authenticated and app.controller_id is None
+    h["release"].visible = controls
     for key in ("reset", "teleop", "autonomous", "idle", "target", "episode", "joystick_reconnect", "advance", "retract", "rotate_ccw", "rotate_cw", "jog_speed"):
         handle = h.get(key)
         if handle is not None:

@@ -10,6 +10,7 @@ control loop, and the GUI never shows an old frame as if it were new.
 from __future__ import annotations
 
 import contextlib
+import os
 import queue
 import threading
 import time
@@ -188,17 +189,12 @@ def load_policy(config: InferenceConfig):
 
 
 def default_policy_checkpoint() -> str:
-    """The policy shipped in static/ (its JSON config names the kind)."""
-    from console.paths import STATIC_DIR
-    from model import policy as policy_module
+    """The spline policy shipped in static/ (the same default as `splineformer navigate`)."""
+    from model.policy_agents import DEFAULT_SPLINE_POLICY
 
-    default = getattr(policy_module, "DEFAULT_CHECKPOINT", None)
-    if default:
-        return str(default)
-    candidates = sorted(STATIC_DIR.glob("*policy*.json"))
-    if not candidates:
-        raise FileNotFoundError(f"{STATIC_DIR}: no shipped policy checkpoint (*policy*.json); pass --policy-checkpoint")
-    return str(candidates[0])
+    if not DEFAULT_SPLINE_POLICY.with_suffix(".json").exists():
+        raise FileNotFoundError(f"{DEFAULT_SPLINE_POLICY}.json: no shipped navigation policy; pass --policy-checkpoint")
+    return str(DEFAULT_SPLINE_POLICY)
 
 
 # ------------------------------------------------------------------------------------------- the worker
@@ -383,5 +379,6 @@ def inference_main(config: InferenceConfig, channels: InferenceChannels) -> None
         detail = "".join(traceback.format_exception_only(type(error), error)).strip()
         with contextlib.suppress(Exception):
             channels.events.put(WorkerEvent("inference", "error", f"inference worker failed: {detail}"), timeout=1.0)
-        traceback.print_exc()
+        if os.environ.get("SPLINEFORMER_DEBUG"):
+            traceback.print_exc()
         raise SystemExit(1) from None

@@ -263,11 +263,15 @@ def curve_to_polyline(curve: BSplineCurve, num: int = 100) -> np.ndarray:
 
 
 def rasterize_curve(points_px: np.ndarray, size_px: tuple[int, int], thickness_px: int = 1) -> np.ndarray:
-    """(H, W) uint8 mask (0/255) of a polyline drawn with the given thickness."""
+    """(H, W) uint8 mask (0/255) of a polyline drawn with the given thickness.
+
+    Coordinates follow the CVAT convention of the annotations: pixel (col, row) covers [col, col + 1), so its
+    centre is at col + 0.5 (OpenCV draws with pixel centres at integers, hence the half-pixel shift).
+    """
     width, height = size_px
     mask = np.zeros((height, width), dtype=np.uint8)
     shift = 4  # sub-pixel precision for cv2
-    pts = np.round(np.asarray(points_px, dtype=np.float64) * (1 << shift)).astype(np.int32).reshape(-1, 1, 2)
+    pts = np.round((np.asarray(points_px, dtype=np.float64) - 0.5) * (1 << shift)).astype(np.int32).reshape(-1, 1, 2)
     cv2.polylines(mask, [pts], isClosed=False, color=255, thickness=int(thickness_px), lineType=cv2.LINE_8, shift=shift)
     return mask
 

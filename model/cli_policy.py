@@ -33,6 +33,9 @@ def register(subparsers) -> None:
                    "development only, the simulator's ground truth from annotations.xml")
     p.add_argument("--frame-stride", type=int, default=1,
                    help="train on every N-th step of each episode (fewer shape-model predictions to compute)")
+    p.add_argument("--mix-gt", action="store_true",
+                   help="spline policy: add the ground-truth state of every frame to the predicted-state samples "
+                   "(more data, robustness to the shape model's errors; implies --no-pooled)")
     p.add_argument("--image-px", type=int, default=96, help="image-bc: frame size fed to the CNN")
     p.add_argument("--threads", type=int, default=1, help="torch CPU threads")
     p.add_argument("--json", action="store_true", help="print a JSON summary")
@@ -74,6 +77,7 @@ def _train_spline(args, train, log) -> dict:
     from model.policy_train import (
         build_policy_arrays,
         cached_states,
+        concat_arrays,
         load_episode_records,
         train_spline_policy,
     )
@@ -86,11 +90,14 @@ def _train_spline(args, train, log) -> dict:
     states = cached_states(records, base.views, state=args.state, predictor=predictor, checkpoint_id=checkpoint_id,
                            stride=args.frame_stride)
     pooled_dim = 0
-    if not args.no_pooled and args.state == "predicted":
+    if not args.no_pooled and not args.mix_gt and args.state == "predicted":
         first = next(iter(states.values()))
         pooled_dim = 0 if first.pooled is None else int(first.pooled.shape[1])
     config = PolicyConfig(pooled_dim=pooled_dim)
     arrays = build_policy_arrays(records, states, config, stride=args.frame_stride)
+    if args.mix_gt and args.state == "predicted":
+        gt_states = cached_states(records, base.views, state="gt")
+        arrays = concat_arrays(arrays, build_policy_arrays(records, gt_states, config))
     meta = _meta(args, records, checkpoint_id)
     policy, info = train_spline_policy(arrays, config, train, out_dir=args.out, meta=meta, log=log)
     return _summary(args, policy, info)
@@ -148,6 +155,7 @@ def _meta(args, records, checkpoint_id) -> dict:
         "train_seed": args.seed,
         "epochs": args.epochs,
         "frame_stride": getattr(args, "frame_stride", 1),
+        "mix_gt": bool(getattr(args, "mix_gt", False)),
     }
 
 

@@ -321,6 +321,13 @@ def build_policy_arrays(records: list[EpisodeRecord], states: dict[Path, FrameSt
                         np.asarray(episode), np.asarray(seeds))
 
 
+def concat_arrays(a: PolicyArrays, b: PolicyArrays) -> PolicyArrays:
+    """Samples of both (e.g. predicted-state and ground-truth-state samples of the same episodes)."""
+    return PolicyArrays(np.concatenate([a.compact, b.compact]), np.concatenate([a.pooled, b.pooled]),
+                        np.concatenate([a.actions, b.actions]), np.concatenate([a.episode, b.episode]),
+                        np.concatenate([a.seeds, b.seeds]))
+
+
 def split_by_seed(seeds: np.ndarray, val_fraction: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
     """Boolean (train, val) masks: whole anatomies go to one side."""
     unique = np.unique(seeds)

@@ -165,5 +165,5 @@ def mask_to_polyline(prob: np.ndarray, threshold: float = 0.5, min_fragment_px: 
 
         if border(path[0]) < border(path[-1]):
             path = path[::-1].copy()
-    # The target masks are drawn with OpenCV, whose pixel i is centred on coordinate i: no offset.
-    return MaskPolyline(polyline_px=path, fragments=fragments)
+    # Skeleton pixels are (col, row) indices; annotations use the CVAT convention (pixel centre at index + 0.5).
+    return MaskPolyline(polyline_px=path + 0.5 if len(path) else path, fragments=fragments)

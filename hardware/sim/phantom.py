@@ -131,7 +131,7 @@ def _branch_centerline(ostium: np.ndarray, d0: np.ndarray, d1: np.ndarray, lengt
 # Per branch: (theta range / pi, base radius mm, take-off lean toward the ascending side deg, lateral tilt of
 # the distal direction (+ = patient left, along +x)).
 _BRANCH_SPECS = {
-    "lsa": ((0.36, 0.44), 5.0, (-10.0, 10.0), (0.25, 0.5)),
+    "lsa": ((0.36, 0.44), 5.0, (-35.0, -15.0), (0.25, 0.5)),
     "lcca": ((0.48, 0.57), 4.0, (-5.0, 15.0), (-0.1, 0.15)),
     "bca": ((0.60, 0.72), 6.0, (5.0, 30.0), (-0.5, -0.25)),
 }

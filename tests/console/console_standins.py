@@ -55,7 +55,7 @@ class ToyPlant:
                          rotation_deg=self.rotation_deg, tip_force_n=0.0, sim_time_s=self.frame_id * 0.05,
                          step_index=self.steps)
         return TickResult(connected=True, state="Idle" if action is None else "Jog", advance_mm=self.inserted_mm,
-                          rotate_deg=self.rotation_deg, frame=frame, target=self.target,
+                          rotate_deg=self.rotation_deg, frame=frame if self.config.publish_frames else None, target=self.target,
                           distance_to_target_mm=frame.distance_to_target_mm, tip_force_n=0.0)
 
     def start_frames(self, publish, shutdown) -> None:

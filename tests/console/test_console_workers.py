@@ -223,3 +223,30 @@ def test_grbl_robot_behind_the_control_loop_jogs_and_stops():
             thread.join(timeout=5)
             for q in (channels.commands, channels.status, channels.events, channels.frames):
                 q.cancel_join_thread()
+
+
+def test_a_video_source_that_ends_is_reported_not_fatal(tmp_path):
+    import cv2
+    import numpy as np
+
+    video = tmp_path / "clip.avi"
+    writer = cv2.VideoWriter(str(video), cv2.VideoWriter_fourcc(*"MJPG"), 25.0, (96, 96))
+    for i in range(10):
+        frame = np.full((96, 96, 3), 180, np.uint8)
+        frame[40 + i:, 47:49] = 30
+        writer.write(frame)
+    writer.release()
+    app = ConsoleApp(ConsoleConfig(source=str(video), http_port=0, runs_dir=tmp_path / "runs",
+                                   control_factories=TOY_FACTORIES))
+    app.start()
+    try:
+        assert app.wait_ready(60)
+        wait_for(lambda: app.source_note is not None and "ended" in app.source_note, 20, "the end of the video")
+        assert app.planes == ("ap",)
+        assert 1 <= app.frames_processed <= 10
+        assert any("ended" in w for _, w in app.warnings)
+        assert app.worker_dead is None and app.inference_proc.is_alive() and app.control_proc.is_alive()
+        app.modes.request_teleop()
+        assert app.operator_move((0.5, 0.0))  # the robot still answers the operator
+    finally:
+        app.close()

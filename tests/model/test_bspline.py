@@ -158,8 +158,8 @@ def test_pad_tokens_masks_and_eos():
 
 
 def test_rasterize_curve_thickness():
-    line = np.array([[10.0, 50.0], [90.0, 50.0]])
+    line = np.array([[10.0, 50.5], [90.0, 50.5]])  # CVAT convention: row 50 is centred on y = 50.5
     thin = rasterize_curve(line, (100, 100), thickness_px=1)
     thick = rasterize_curve(line, (100, 100), thickness_px=5)
-    assert thin[50, 50] == 255 and thin[45, 50] == 0
+    assert thin[50, 50] == 255 and thin[49, 50] == 0 and thin[51, 50] == 0 and thin[45, 50] == 0
     assert thick[48, 50] == 255 and thick.sum() > 3 * thin.sum()

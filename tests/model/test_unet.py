@@ -15,12 +15,15 @@ def test_forward_shape():
 
 
 def test_mask_to_polyline_orders_tip_first_and_counts_fragments():
-    line = np.array([[40.0, 30.0], [40.0, 63.0]])  # tip at (40, 30), leaves the 64 px frame at the bottom
+    # Tip at the centre of pixel (40, 30) (CVAT convention), leaves the 64 px frame at the bottom.
+    line = np.array([[40.5, 30.5], [40.5, 63.5]])
     mask = rasterize_curve(line, (64, 64), 3).astype(np.float32) / 255
     result = mask_to_polyline(mask)
     assert result.fragments == 1
-    assert np.linalg.norm(result.polyline_px[0] - [40, 30]) <= 2.0
-    assert np.linalg.norm(result.polyline_px[-1] - [40, 63]) <= 2.0
+    assert abs(result.polyline_px[0][0] - 40.5) < 1e-9  # no half-pixel offset across the line
+    # Skeletonising a 3 px wide line shortens it by about its half width at each end.
+    assert np.linalg.norm(result.polyline_px[0] - [40.5, 30.5]) <= 2.0
+    assert np.linalg.norm(result.polyline_px[-1] - [40.5, 63.5]) <= 2.0
     mask[45:47] = 0  # break the wire: two fragments; the longest piece is the lower one
     broken = mask_to_polyline(mask)
     assert broken.fragments == 2
