@@ -214,7 +214,7 @@ class ConsoleApp:
                                                name="splineformer-inference", daemon=True)
         self.control_proc.start()
         self.inference_proc.start()
-        self.inference_channels.commands.put(PolicyTarget(self.target))
+        self._put(self.inference_channels.commands, PolicyTarget(self.target))
         self._start_server()
         for target, name in ((self._result_loop, "results"), (self._status_loop, "status"),
                              (self._supervisor_loop, "supervisor"), (self._mode_event_loop, "mode-events")):
@@ -292,8 +292,17 @@ class ConsoleApp:
         transition = self.modes.reset_stop(allowed=not why, why_not=why)
         if transition.accepted:
             self.channels.stop_event.clear()
-            self.channels.commands.put(ResetStop())
+            self._put(self.channels.commands, ResetStop())
         return transition
+
+    def _put(self, q, item) -> bool:
+        """Enqueue for a worker without ever blocking a GUI thread (a full queue is reported)."""
+        try:
+            q.put_nowait(item)
+            return True
+        except queue.Full:
+            self._warn(f"a worker is not keeping up: {type(item).__name__} dropped")
+            return False
 
     def _robot_connected(self) -> bool:
         status = self.latest_status
@@ -326,7 +335,7 @@ class ConsoleApp:
         transition = self.modes.request_autonomy(ready=ready, why_not=why)
         if transition.accepted and transition.previous is not Mode.AUTONOMOUS:
             self.bad_predictions = 0
-            self.inference_channels.commands.put(PolicyPoke())  # the policy answers the wire as it is now
+            self._put(self.inference_channels.commands, PolicyPoke())  # the policy answers the wire as it is now
         return transition
 
     def operator_move(self, action: tuple[float, float], source: str = "jog button") -> bool:
@@ -354,8 +363,8 @@ class ConsoleApp:
         self.modes.request_idle("new episode")
         self.target = target or self.target
         self.seed += 1
-        self.channels.commands.put(NewEpisode(self.seed, self.target, self.config.wire))
-        self.inference_channels.commands.put(PolicyTarget(self.target))
+        self._put(self.channels.commands, NewEpisode(self.seed, self.target, self.config.wire))
+        self._put(self.inference_channels.commands, PolicyTarget(self.target))
 
     def set_target(self, target: str) -> None:
         target = target.lower()
@@ -365,7 +374,7 @@ class ConsoleApp:
             self.new_episode(target)  # the simulator's target site moves with it
         else:
             self.target = target
-            self.inference_channels.commands.put(PolicyTarget(target))
+            self._put(self.inference_channels.commands, PolicyTarget(target))
 
     # ---------------------------------------------------------------------------------- mode events
     def _on_mode_change(self, transition: Transition) -> None:

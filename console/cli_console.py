@@ -33,7 +33,8 @@ def register(subparsers) -> None:
     p.add_argument("--target", choices=("bca", "lcca"), default="bca", help="initial target (default bca)")
     p.add_argument("--seed", type=int, default=1000, help="simulator anatomy seed of the first episode")
     p.add_argument("--wire", choices=("angled", "straight"), default="angled", help="simulator wire")
-    p.add_argument("--rate-hz", type=float, default=20.0, help="control ticks per second (default 20)")
+    p.add_argument("--rate-hz", type=float, default=None,
+                   help="control ticks per second (default: the simulator's real time, 10; 20 for GRBL)")
     p.add_argument("--no-record", action="store_true", help="do not write a Rerun recording")
     p.set_defaults(handler=run_console)
 

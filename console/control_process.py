@@ -153,6 +153,7 @@ class SimPlant:
         self._renderer = None
         self._frame_thread: threading.Thread | None = None
         self._frame_id = 0
+        self._new_state = threading.Event()
         self.new_episode(config.seed, config.target, config.wire)
 
     # --- physics (the control loop's thread) ---------------------------------------------------------
@@ -185,6 +186,7 @@ class SimPlant:
             rotation_deg=float(env.rotation_deg()), tip_force_n=float(self.tip_force_n),
             distance_to_target_mm=float(np.linalg.norm(wire[0] - target_point)),
         )
+        self._new_state.set()  # the fluoroscope shows a new wire state at once (the policy waits for it)
 
     def tick(self, action: np.ndarray | None, source: str = "operator") -> TickResult:
         """One physics step with `action` (2,) in [-1, 1] through the safety layer (None = hold still)."""
@@ -259,16 +261,15 @@ class SimPlant:
             period_s = 1.0 / self.config.fluoro_fps
             next_s = time.monotonic()
             while not shutdown.is_set():
+                self._new_state.clear()
                 try:
                     publish(self.render_frame())
                 except Exception as error:  # noqa: BLE001 - a failed render is reported, the loop goes on
                     publish(WorkerEvent("control", "warning", f"fluoroscopy render failed: {error}"))
                 next_s += period_s
                 delay = next_s - time.monotonic()
-                if delay > 0:
-                    shutdown.wait(delay)
-                else:
-                    next_s = time.monotonic()
+                if delay <= 0 or self._new_state.wait(delay):
+                    next_s = time.monotonic()  # behind, or a physics step just ended: acquire now
 
         self._frame_thread = threading.Thread(target=run, name="fluoroscope", daemon=True)
         self._frame_thread.start()
@@ -595,7 +596,7 @@ class ControlLoop:
                 next_tick += period_s
                 delay = next_tick - time.monotonic()
                 if delay > 0:
-                    self.shutdown_event.wait(timeout=delay)
+                    self.shutdown_event.wait(timeout=delay, poll_s=0.02)  # STOP has its own watcher
                 else:
                     next_tick = time.monotonic()  # fell behind: do not try to catch up with a burst
         finally:

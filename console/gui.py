@@ -46,7 +46,7 @@ def build(app, session) -> None:
     h["mode"] = gui.add_html(_mode_html("IDLE", "starting"), order=2)
     h["role"] = gui.add_markdown("", order=3)
     h["take"] = gui.add_button("Take control", order=4, visible=False)
-    h["release"] = gui.add_button("Release control", order=4.5, visible=False, color="gray",
+    h["release"] = gui.add_button("Release control", order=9.5, visible=False, color="gray",
                                   hint="let another browser take control (motion stops)")
     h["stop"] = gui.add_button("STOP", color="red", order=5, hint="emergency stop: latches until Reset stop")
     h["reset"] = gui.add_button("Reset stop", order=6, color="gray")

@@ -30,17 +30,17 @@ class SharedFlag:
     def clear(self) -> None:
         self._value.value = 0
 
-    def wait(self, timeout: float | None = None) -> bool:
-        """True as soon as the flag is set, False after `timeout` seconds."""
+    def wait(self, timeout: float | None = None, poll_s: float = POLL_S) -> bool:
+        """True as soon as the flag is set (seen within `poll_s`), False after `timeout` seconds."""
         deadline = None if timeout is None else time.monotonic() + timeout
         while not self._value.value:
             if deadline is not None:
                 remaining = deadline - time.monotonic()
                 if remaining <= 0:
                     return False
-                time.sleep(min(POLL_S, remaining))
+                time.sleep(min(poll_s, remaining))
             else:
-                time.sleep(POLL_S)
+                time.sleep(poll_s)
         return True
 
 

@@ -155,3 +155,16 @@ class ImageBCAgent:
         action = np.clip(self.policy.act(frames, side), -1.0, 1.0)
         self.last = AgentStep(action, {}, {}, {}, {}, {})
         return action
+
+
+def make_agent(name: str, *, policy_checkpoint: Path | None = None, shape_checkpoint: Path | None = None,
+               state: str = "predicted"):
+    """The learned agent called `name` ("splineformer" or "image-bc") with the shipped checkpoints by default."""
+    if name == "splineformer":
+        return SplineAgent.load(policy_checkpoint, shape_checkpoint, state=state)
+    if name == "image-bc":
+        return ImageBCAgent.load(policy_checkpoint)
+    raise ValueError(f"unknown learned policy {name!r}; choose splineformer or image-bc")
+
+
+LEARNED_POLICIES = ("splineformer", "image-bc")

@@ -73,6 +73,43 @@ def summarise(results: list[TrialResult]) -> dict:
     }
 
 
+PAPER_ROWS = [  # DESIGN.md section 9 (real robot, 20 trials per target)
+    ("expert teleoperation (paper)", "100", "32.1 +- 9.1", "100", "25.0 +- 6.7"),
+    ("GAIL-PPO (paper)", "69.4", "52.1 +- 9.9", "72.2", "76.5 +- 24.1"),
+    ("behaviour cloning (paper)", "5.6", "> 200", "-", "-"),
+    ("SplineFormer (paper)", "50.0", "150 +- 45.6", "0", "-"),
+]
+
+
+def _fmt_time(summary: dict | None) -> str:
+    if not summary or summary.get("time_s", {}).get("mean") is None:
+        return "-"
+    return f"{summary['time_s']['mean']:.1f} +- {summary['time_s']['std']:.1f}"
+
+
+def _fmt(value, spec: str = ".1f") -> str:
+    return "-" if value is None else format(value, spec)
+
+
+def markdown_table(summaries: dict[tuple[str, str], dict]) -> str:
+    """Paper-style table. summaries: (policy, target) -> summarise() output (+ "trials")."""
+    lines = ["| method | BCA success % | BCA time (s) | LCCA success % | LCCA time (s) |", "|---|---|---|---|---|"]
+    lines += ["| " + " | ".join(row) + " |" for row in PAPER_ROWS]
+    for policy in sorted({p for p, _ in summaries}):
+        b, c = summaries.get((policy, "bca")), summaries.get((policy, "lcca"))
+        cells = [f"{policy} (sim, ours)"]
+        for s in (b, c):
+            cells += ["-" if s is None else f"{100 * s['success_rate']:.0f} ({s['trials']} trials)", _fmt_time(s)]
+        lines.append("| " + " | ".join(cells) + " |")
+    lines += ["", "| method | target | trials | success % | time (s) | path length (mm) | max tip force (N) | "
+              "steps with force <= 2 N |", "|---|---|---|---|---|---|---|---|"]
+    for (policy, target), s in sorted(summaries.items()):
+        lines.append(f"| {policy} | {target} | {s['trials']} | {100 * s['success_rate']:.0f} | {_fmt_time(s)} | "
+                     f"{_fmt(s.get('path_length_mm'))} | {_fmt(s.get('max_force_n'), '.2f')} | "
+                     f"{_fmt(None if s.get('safe_steps') is None else 100 * s['safe_steps'], '.1f')} % |")
+    return "\n".join(lines) + "\n"
+
+
 def main(argv: list[str] | None = None) -> int:
     """`python -m model.policy_eval --policy splineformer|image-bc|expert --target bca --trials N --seed S`."""
     import argparse

@@ -43,6 +43,8 @@ class EnvConfig:
     render: bool = True  # render fluoroscopy frames (False: physics only, images/ground truth empty)
     contrast: bool | None = None  # None: contrast on or off at random per episode
     wire_length_mm: float = 280.0
+    wire_joints: str = "ball"  # "ball" or "hinge3" (see scene.WireConfig)
+    wire_twist_ratio: float = 1.0  # hinge3: torsional / bending joint stiffness
     random_initial_rotation: bool = True  # random twist of the wire at reset (episode variety)
     vessel_tree_json: str | None = None  # use this tree (load_vessel_tree_json) instead of the phantom
 
@@ -150,7 +152,8 @@ class NavigationEnv:
                 tree = generate_phantom(int(seed))
             if target not in tree.vessels:
                 raise ValueError(f"the vessel tree has no {target!r} branch")
-            scene_cfg = SceneConfig(timestep_s=cfg.physics_dt_s, wire=WireConfig(kind=wire, length_mm=cfg.wire_length_mm))
+            scene_cfg = SceneConfig(timestep_s=cfg.physics_dt_s, wire=WireConfig(
+                kind=wire, length_mm=cfg.wire_length_mm, joints=cfg.wire_joints, twist_ratio=cfg.wire_twist_ratio))
             self.scene = build_scene(tree, scene_cfg)
             self.model = mujoco.MjModel.from_xml_string(self.scene.xml)
             self.data = mujoco.MjData(self.model)

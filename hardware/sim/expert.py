@@ -44,6 +44,7 @@ class ExpertConfig:
     retreat_mm: float = 15.0  # pull back until the tip is this far before the ostium it wrongly entered
     avoid_offsets_deg: tuple[float, ...] = (0.0, 60.0, -60.0, 120.0, -120.0)
     retreat_rotate: float = 0.5  # rotate while pulling back so the next attempt differs
+    idle_steps: int = 8  # rotating without pushing this many steps = whipping tip
     stuck_steps: int = 6  # pushing this many steps without progress = stuck
     force_backoff_n: float = 1.5
 
@@ -90,6 +91,7 @@ class ScriptedExpert:
         self._last_rotate_sign = 0.0
         self._avoid_flag = False
         self._attempts = 0
+        self._idle = 0
         cum_b = cumulative_length(branch)
         depth = min(self.config.engage_depth_mm, cum_b[-1])
         self._engage_point = np.array([np.interp(depth, cum_b, branch[:, k]) for k in range(3)])
@@ -141,6 +143,14 @@ class ScriptedExpert:
                 push = cfg.slow_push if aorta_s < s_j + cfg.engage_pullback_after_mm else -cfg.slow_push
             elif where == self.target or self._avoiding:
                 push = cfg.slow_push
+        # Rotating in place for too long (the tip whips instead of turning): back off a little and retry.
+        if push == 0.0:
+            self._idle += 1
+            if self._idle >= cfg.idle_steps:
+                self._idle = 0
+                self._backoff = 2
+        else:
+            self._idle = 0
         # Stuck detection: pushing without progress along the path.
         if push > 0:
             if path_s > self._best_progress + 0.5:

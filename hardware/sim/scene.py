@@ -67,10 +67,14 @@ class WireConfig:
     twist_kp_nm_per_rad: float = 0.05
     twist_damping_nms_per_rad: float = 0.002
     friction: float = 0.1
+    joints: str = "ball"  # "ball" (isotropic stiffness) or "hinge3" (two bending hinges + a twist hinge)
+    twist_ratio: float = 1.0  # hinge3 only: twist stiffness / bending stiffness
 
     def __post_init__(self) -> None:
         if self.kind not in WIRE_TYPES:
             raise ValueError(f"wire kind must be one of {WIRE_TYPES}, got {self.kind!r}")
+        if self.joints not in ("ball", "hinge3"):
+            raise ValueError(f"wire joints must be 'ball' or 'hinge3', got {self.joints!r}")
         if self.length_mm <= self.tip_region_mm:
             raise ValueError("wire length_mm must exceed tip_region_mm")
 
@@ -281,13 +285,22 @@ def build_scene(tree: VesselTree, config: SceneConfig = SceneConfig()) -> SceneI
         else:
             span = 0.5 * (segments[i - 1] + seg) * MM
             stiffness = _ei_at(dist_from_tip[i], wire) / span
-            quat = "1 0 0 0"
-            if i in bend_joints and bend_step:
-                half_angle = math.radians(bend_step) / 2.0
-                quat = f"{math.cos(half_angle):.8g} {math.sin(half_angle):.8g} 0 0"
+            rest_rad = math.radians(bend_step) if (i in bend_joints and bend_step) else 0.0
+            damping = stiffness * wire.damping_s
+            if wire.joints == "ball":
+                quat = f"{math.cos(rest_rad / 2):.8g} {math.sin(rest_rad / 2):.8g} 0 0" if rest_rad else "1 0 0 0"
+                joint_xml = f'<joint type="ball" stiffness="{stiffness:.6g}" damping="{damping:.6g}"/>'
+            else:
+                # Two bending hinges (rest angle as springref) and a stiffer twist hinge.
+                quat = "1 0 0 0"
+                twist_k = stiffness * wire.twist_ratio
+                joint_xml = (
+                    f'<joint type="hinge" axis="1 0 0" stiffness="{stiffness:.6g}" springref="{rest_rad:.8g}" damping="{damping:.6g}"/>'
+                    f'<joint type="hinge" axis="0 1 0" stiffness="{stiffness:.6g}" damping="{damping:.6g}"/>'
+                    f'<joint type="hinge" axis="0 0 1" stiffness="{twist_k:.6g}" damping="{twist_k * wire.damping_s:.6g}"/>'
+                )
             body_xml_open.append(
-                f'<body name="{name}" pos="0 0 {segments[i - 1] * MM:.6g}" quat="{quat}">'
-                f'<joint type="ball" stiffness="{stiffness:.6g}" damping="{stiffness * wire.damping_s:.6g}"/>{geom}'
+                f'<body name="{name}" pos="0 0 {segments[i - 1] * MM:.6g}" quat="{quat}">{joint_xml}{geom}'
             )
     wire_xml = "".join(body_xml_open) + f'<site name="tip" pos="0 0 {segments[-1] * MM:.6g}"/>' + "</body>" * n
     push_range = 2.0 * wire.length_mm * MM

@@ -7,6 +7,7 @@ The loop runs in a thread here with the toy plant; the app-level tests start the
 from __future__ import annotations
 
 import json
+import os
 import threading
 import time
 
@@ -250,3 +251,51 @@ def test_a_video_source_that_ends_is_reported_not_fatal(tmp_path):
         assert app.operator_move((0.5, 0.0))  # the robot still answers the operator
     finally:
         app.close()
+
+
+CRASH_SCRIPT = """
+import sys, time
+sys.path.insert(0, {standins!r})
+from console_standins import TOY_FACTORIES
+from console.app import ConsoleApp, ConsoleConfig
+
+if __name__ == "__main__":
+    app = ConsoleApp(ConsoleConfig(http_port=0, runs_dir={runs!r}, control_factories=TOY_FACTORIES))
+    app.start()
+    app.wait_ready(60)
+    print("RUN", app.run_path, flush=True)
+    while True:
+        print("FRAMES", app.recorder.frames_recorded, flush=True)
+        time.sleep(0.1)
+"""
+
+
+def test_a_crash_loses_at_most_about_a_second_of_recording(tmp_path):
+    import signal
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from console.recorder import read_columns
+
+    script = tmp_path / "crash.py"
+    script.write_text(CRASH_SCRIPT.format(standins=str(Path(__file__).parent), runs=str(tmp_path / "runs")))
+    proc = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE, text=True,
+                            start_new_session=True)
+    run, written = None, 0
+    try:
+        deadline = time.monotonic() + 90
+        for line in proc.stdout:
+            if line.startswith("RUN"):
+                run = Path(line.split(maxsplit=1)[1].strip())
+            elif line.startswith("FRAMES"):
+                written = int(line.split()[1])
+                if written >= 60 or time.monotonic() > deadline:
+                    break
+    finally:
+        os.killpg(proc.pid, signal.SIGKILL)  # the console and its workers die at once, no clean shutdown
+        proc.wait(timeout=10)
+    assert run is not None and written >= 60
+    frames = read_columns(run)["/ap/image"]["frame"]
+    # ~20 frames/s: at most about one second (plus the 0.1 s print period) may be lost.
+    assert len(frames) >= written - 25, (len(frames), written)

@@ -95,3 +95,21 @@ def test_dagger_with_shape_model_in_the_loop_caches_predictions(env, tmp_path):
     records = load_episode_records([tmp_path], ("ap", "lat"))
     states = cached_states(records, ("ap", "lat"), state="predicted", predictor=None, checkpoint_id="fake")
     assert len(states[tmp_path].index) == 10
+
+
+def test_trial_metrics_and_recording(env, tmp_path):
+    from model.policy_eval import run_trial, summarise
+    from model.policy_recording import TrialRecorder
+
+    cfg = PolicyConfig(hidden=16, layers=1)
+    net = build_network(cfg)
+    net.eval()
+    agent = SplineAgent(SplinePolicy(cfg, net, {}), _DarkestPixelPredictor())
+    recorder = TrialRecorder(tmp_path, every_n_steps=2)
+    result = run_trial(env, agent, trial=0, seed=SEED, target="bca", recorder=recorder, policy_name="splineformer")
+    assert result.steps == 5 and result.reason == "time_limit" and not result.success
+    assert 0.0 <= result.safe_steps <= 1.0 and result.path_length_mm >= 0.0
+    assert recorder.paths[0].exists() and recorder.paths[0].stat().st_size > 0
+    summary = summarise([result])
+    assert summary["success_rate"] == 0.0 and summary["time_s"]["mean"] is None
+    assert summary["reasons"] == {"time_limit": 1}

@@ -1,0 +1,107 @@
+"""`--joystick`: a game controller (SDL's virtual joystick, pygame's libSDL2) overrides autonomy, drives in
+teleop, its e-stop button latches STOP, and unplugging it stops motion."""
+
+from __future__ import annotations
+
+import ctypes
+import glob
+import os
+import time
+
+os.environ["SDL_VIDEODRIVER"] = "dummy"
+os.environ["SDL_AUDIODRIVER"] = "dummy"
+os.environ["PYGAME_HIDE_SUPPORT_PROMPT"] = "1"
+
+import pygame  # noqa: E402
+import pytest  # noqa: E402
+from console_standins import TOY_FACTORIES  # noqa: E402
+
+from console.app import ConsoleApp, ConsoleConfig  # noqa: E402
+from console.modes import Mode  # noqa: E402
+
+LEFT_Y, RIGHT_X = 1, 2  # SDL's automatic game-controller mapping of a virtual pad
+BUTTON_B, RIGHT_SHOULDER = 1, 10
+
+
+class Pad:
+    def __init__(self) -> None:
+        pygame.display.init()
+        pygame.joystick.init()
+        libs = glob.glob(os.path.join(os.path.dirname(pygame.__file__), os.pardir, "pygame.libs", "libSDL2-2*"))
+        sdl = ctypes.CDLL(libs[0]) if libs else ctypes.CDLL("libSDL2-2.0.so.0")
+        sdl.SDL_JoystickAttachVirtual.argtypes = [ctypes.c_int] * 4
+        sdl.SDL_JoystickOpen.restype = ctypes.c_void_p
+        sdl.SDL_JoystickOpen.argtypes = [ctypes.c_int]
+        sdl.SDL_JoystickClose.argtypes = [ctypes.c_void_p]
+        sdl.SDL_JoystickDetachVirtual.argtypes = [ctypes.c_int]
+        sdl.SDL_JoystickSetVirtualAxis.argtypes = [ctypes.c_void_p, ctypes.c_int, ctypes.c_int16]
+        sdl.SDL_JoystickSetVirtualButton.argtypes = [ctypes.c_void_p, ctypes.c_int, ctypes.c_uint8]
+        self.sdl = sdl
+        self.index = sdl.SDL_JoystickAttachVirtual(1, 6, 15, 0)  # a game controller: 6 axes, 15 buttons
+        assert self.index >= 0
+        self.handle = sdl.SDL_JoystickOpen(self.index)
+        self.attached = True
+
+    def axis(self, index: int, value: float) -> None:
+        self.sdl.SDL_JoystickSetVirtualAxis(self.handle, index, max(-32768, min(32767, round(value * 32767))))
+
+    def button(self, index: int, pressed: bool = True) -> None:
+        self.sdl.SDL_JoystickSetVirtualButton(self.handle, index, 1 if pressed else 0)
+
+    def unplug(self) -> None:
+        if self.attached:
+            self.attached = False
+            self.sdl.SDL_JoystickClose(self.handle)
+            self.sdl.SDL_JoystickDetachVirtual(self.index)
+
+
+def wait_for(predicate, timeout_s=10.0, what="condition"):
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if predicate():
+            return
+        time.sleep(0.02)
+    raise AssertionError(f"timed out waiting for {what}")
+
+
+def test_no_controller_is_a_clear_error(tmp_path):
+    app = ConsoleApp(ConsoleConfig(http_port=0, runs_dir=tmp_path, joystick="", record=False,
+                                   control_factories=TOY_FACTORIES))
+    with pytest.raises(OSError, match="no game controller"):
+        app.start()
+
+
+def test_joystick_overrides_autonomy_drives_and_stops(tmp_path):
+    pad = Pad()
+    app = ConsoleApp(ConsoleConfig(http_port=0, runs_dir=tmp_path, joystick="", record=False,
+                                   control_factories=TOY_FACTORIES))
+    try:
+        app.start()
+        assert app.wait_ready(60)
+        assert app.joystick is not None and app.joystick.connected
+        assert app.request_autonomy().accepted
+        # Stick deflected without the dead-man: nothing happens.
+        pad.axis(LEFT_Y, -1.0)
+        time.sleep(0.3)
+        assert app.modes.mode is Mode.AUTONOMOUS
+        # Dead-man held: the operator takes over at once and drives.
+        pad.button(RIGHT_SHOULDER)
+        wait_for(lambda: app.modes.mode is Mode.TELEOP, 5, "the human override")
+        assert "joystick" in app.modes.reason
+        before = app.latest_status.advance_mm
+        wait_for(lambda: app.latest_status.advance_mm > before + 3.0, 10, "the joystick to advance the wire")
+        # The e-stop button latches STOP.
+        pad.button(BUTTON_B)
+        wait_for(lambda: app.modes.mode is Mode.STOPPED, 5, "STOP from the joystick")
+        assert app.channels.stop_event.is_set()
+        pad.button(BUTTON_B, False)
+        assert app.reset_stop().accepted
+        app.modes.request_teleop()
+        # Unplugged mid-run: motion stops, the console says so.
+        pad.unplug()
+        wait_for(lambda: not app.joystick.connected, 5, "the unplug to be seen")
+        assert app.modes.mode is Mode.IDLE
+        assert any("joystick lost" in w for _, w in app.warnings)
+    finally:
+        app.close()
+        pad.unplug()
