@@ -365,6 +365,21 @@ class ConsoleApp:
         self.seed += 1
         self._put(self.channels.commands, NewEpisode(self.seed, self.target, self.config.wire))
         self._put(self.inference_channels.commands, PolicyTarget(self.target))
+        self._rotate_recording()
+
+    def _rotate_recording(self) -> None:
+        """One recording per procedure: a new episode starts a new runs/<timestamp>.rrd."""
+        if self.recorder is None:
+            return
+        from console.recorder import RunRecorder, run_path
+
+        old = self.recorder
+        self.run_path = run_path(self.config.runs_dir)
+        self.recorder = RunRecorder(self.run_path, {**self.config.summary(), "seed": self.seed, "target": self.target})
+        closer = threading.Thread(target=old.close, name="recorder-close", daemon=True)
+        closer.start()
+        self._threads.append(closer)  # joined by close()
+        self._warn(f"new recording: {self.run_path}")
 
     def set_target(self, target: str) -> None:
         target = target.lower()

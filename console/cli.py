@@ -18,6 +18,7 @@ COMMAND_MODULES = [
     "console.cli_console",
     "hardware.cli_robot",
     "hardware.sim.cli_simulate",
+    "hardware.sim.cli",
     "model.cli_dataset",
     "model.cli_policy",
     "model.cli_train",

@@ -22,6 +22,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--batch-size", type=int, default=None, help="frames per step (default 32)")
     parser.add_argument("--lr", type=float, default=None, help="peak learning rate (default 5e-4)")
     parser.add_argument("--seed", type=int, default=None, help="random seed (default 0)")
+    parser.add_argument("--warmup-steps", type=int, default=None, help="linear warmup steps (default 300)")
     parser.add_argument("--val-fraction", type=float, default=None, help="share of videos held out (default 0.05)")
     parser.add_argument("--save-every-min", type=float, default=None, help="checkpoint interval in minutes (default 3)")
     parser.add_argument("--threads", type=int, default=None, help="torch CPU threads (default 2)")
@@ -68,13 +69,14 @@ def run(args: argparse.Namespace) -> int:
         "overrides": {**base.get("overrides", {}), **_parse_overrides(args.set)},
     }
     for name, arg in (("epochs", args.epochs), ("batch_size", args.batch_size), ("lr", args.lr), ("seed", args.seed),
+                      ("warmup_steps", args.warmup_steps),
                       ("val_fraction", args.val_fraction), ("save_every_min", args.save_every_min),
                       ("num_threads", args.threads)):
         if arg is not None:
             values[name] = arg
         elif name in base:
             values[name] = base[name]
-    for name in ("weight_decay", "warmup_steps", "grad_clip", "val_frames", "augment"):
+    for name in ("weight_decay", "grad_clip", "val_frames", "augment"):
         if name in base:
             values[name] = base[name]
     for folder in values["data_dirs"]:

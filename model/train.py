@@ -179,10 +179,12 @@ def train(config: TrainConfig, resume: bool = False, progress: bool = True, init
     if resume and not state_path.is_file():
         raise FileNotFoundError(f"cannot resume: {state_path} not found")
 
-    model = build_model(config)
-    if resume or init:
-        loaded, _ = load_checkpoint(out / "last.safetensors" if resume else init)
-        model.load_state_dict(loaded.state_dict())
+    if resume or init:  # the network is rebuilt from the checkpoint's own JSON config
+        model, _ = load_checkpoint(out / "last.safetensors" if resume else init)
+        if config.model != ("unet" if type(model).__name__ == "UNet" else "splineformer"):
+            raise ValueError(f"checkpoint {init or out / 'last.safetensors'} does not hold a {config.model} model")
+    else:
+        model = build_model(config)
     mcfg = model.config
     cache = load_frame_cache(list(config.data_dirs), mcfg.image_size_px, getattr(mcfg, "max_tokens", 23))
     train_idx, val_idx = split_videos(cache, config.val_fraction, config.seed)

@@ -1,4 +1,4 @@
-"""U-Net segmentation baseline: frame -> wire mask -> skeleton -> longest path -> tip-first polyline.
+"""U-Net segmentation baseline (runs at half resolution, logits upsampled): frame -> wire mask -> skeleton -> longest path -> tip-first polyline.
 
 Trained on the same frames as SplineFormer, with the ground-truth polyline drawn `mask_thickness_px` wide as
 the target. A segmentation can break into pieces: `fragments` counts the connected components of the
@@ -26,12 +26,13 @@ class UNetConfig:
     mask_thickness_px: int = 3  # width of the drawn target line
     threshold: float = 0.5  # probability above which a pixel is wire
     min_fragment_px: int = 4  # smaller components are noise, not fragments
+    input_stride: int = 2  # the network runs at image_size_px / input_stride; logits are upsampled back
 
     def __post_init__(self) -> None:
         if self.levels < 2 or self.base_channels < 1:
             raise ValueError("need levels >= 2 and base_channels >= 1")
-        if self.image_size_px % (2 ** (self.levels - 1)):
-            raise ValueError(f"image_size_px {self.image_size_px} must divide by 2**(levels-1)")
+        if self.input_stride < 1 or self.image_size_px % (self.input_stride * 2 ** (self.levels - 1)):
+            raise ValueError(f"image_size_px {self.image_size_px} must divide by input_stride * 2**(levels-1)")
         if not 0 < self.threshold < 1:
             raise ValueError(f"threshold must be in (0, 1), got {self.threshold}")
 
@@ -65,7 +66,8 @@ class UNet(nn.Module):
     def forward(self, image: torch.Tensor) -> torch.Tensor:
         """(B, 1, S, S) in [-1, 1] -> wire logits (B, S, S)."""
         skips = []
-        x = image
+        stride = self.config.input_stride
+        x = F.avg_pool2d(image, stride) if stride > 1 else image
         for index, block in enumerate(self.down):
             if index:
                 x = F.max_pool2d(x, 2)
@@ -74,7 +76,10 @@ class UNet(nn.Module):
         for index in reversed(range(len(self.up))):
             x = F.interpolate(x, scale_factor=2, mode="bilinear", align_corners=False)
             x = self.up[index](torch.cat([skips[index], x], dim=1))
-        return self.head(x)[:, 0]
+        logits = self.head(x)
+        if stride > 1:
+            logits = F.interpolate(logits, scale_factor=stride, mode="bilinear", align_corners=False)
+        return logits[:, 0]
 
 
 def target_masks(polylines_px: list[np.ndarray], size_px: int, thickness_px: int) -> torch.Tensor:

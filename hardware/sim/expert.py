@@ -33,6 +33,7 @@ class ExpertConfig:
     bend_base_mm: float = 18.0  # the wire direction just proximal to the tip bend is measured from here
     engage_before_mm: float = 12.0  # from this far before the target junction (aorta arc length) ...
     engage_pullback_after_mm: float = 3.0  # ... push toward the ostium; past junction + this pull back slowly
+    engage_blind_push: float = 0.3  # push while engaging even when the tip is not yet aligned
     engage_depth_mm: float = 10.0  # aim at the branch centreline this deep
     slow_push: float = 0.5
     avoid_before_mm: float = 18.0  # point away from a non-target ostium from this far before it ...
@@ -137,6 +138,8 @@ class ScriptedExpert:
             desired = self._desired_direction(tip, bend_base, path_s, where, aorta_s, depth)
         error_deg, rotate = self._steer(tip_dir, shaft_dir, desired, force=engaging or self._avoiding)
         push = 0.0
+        if engaging and abs(error_deg) >= cfg.push_angle_deg:
+            push = cfg.engage_blind_push  # keep creeping along the roof while the tip turns
         if abs(error_deg) < cfg.push_angle_deg:
             push = 1.0
             if engaging:

@@ -65,7 +65,7 @@ def _sample_parameters(rng: np.random.Generator) -> ArchParameters:
     width = max(width, (11.0 + 14.5) * radius_scale + 14.0)  # keep the two limbs apart
     height = 36.0 * float(rng.uniform(0.7, 1.3))
     height = max(height, 14.5 * radius_scale + 10.0)
-    drop = {"I": 0.0, "II": float(rng.uniform(8.0, 15.0)), "III": float(rng.uniform(15.0, 25.0))}[arch_type]
+    drop = {"I": 0.0, "II": float(rng.uniform(5.0, 10.0)), "III": float(rng.uniform(10.0, 18.0))}[arch_type]
     return ArchParameters(
         arch_type=arch_type,
         width_mm=width,
@@ -132,8 +132,8 @@ def _branch_centerline(ostium: np.ndarray, d0: np.ndarray, d1: np.ndarray, lengt
 # the distal direction (+ = patient left, along +x)).
 _BRANCH_SPECS = {
     "lsa": ((0.36, 0.44), 5.0, (-35.0, -15.0), (0.25, 0.5)),
-    "lcca": ((0.48, 0.57), 4.0, (-5.0, 15.0), (-0.1, 0.15)),
-    "bca": ((0.60, 0.72), 6.0, (5.0, 30.0), (-0.5, -0.25)),
+    "lcca": ((0.47, 0.55), 4.0, (10.0, 30.0), (-0.1, 0.15)),
+    "bca": ((0.56, 0.66), 6.0, (20.0, 45.0), (-0.5, -0.25)),
 }
 
 

@@ -299,3 +299,15 @@ def test_a_crash_loses_at_most_about_a_second_of_recording(tmp_path):
     frames = read_columns(run)["/ap/image"]["frame"]
     # ~20 frames/s: at most about one second (plus the 0.1 s print period) may be lost.
     assert len(frames) >= written - 25, (len(frames), written)
+
+
+def test_a_new_episode_starts_a_new_recording(toy_console):
+    from console.recorder import read_columns
+
+    app = toy_console
+    first = app.run_path
+    app.new_episode("lcca")
+    assert app.run_path != first and app.target == "lcca"
+    wait_for(lambda: app.recorder.frames_recorded > 3, 10, "frames in the new recording")
+    app.close()
+    assert read_columns(first)["/ap/image"]["frame"] and read_columns(app.run_path)["/ap/image"]["frame"]

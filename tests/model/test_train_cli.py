@@ -36,6 +36,14 @@ def test_train_resume_evaluate_bench(data, tmp_path, capsys):
     assert second["meta"]["epoch"] == 2 and second["meta"]["step"] == 2 * first["meta"]["step"]
     assert len((run / "log.jsonl").read_text().splitlines()) == 2
 
+    # Fine-tuning from a checkpoint: the network comes from its JSON (no --set needed), a fresh schedule.
+    tuned = tmp_path / "tuned"
+    assert main(["train", "--data", str(data), "--out", str(tuned), "--init", str(run / "last.safetensors"),
+                 "--epochs", "1", "--batch-size", "8", "--val-fraction", "0.3", "--warmup-steps", "2", "--threads", "1",
+                 "--no-progress"]) == 0
+    tuned_doc = json.loads((tuned / "last.json").read_text())
+    assert tuned_doc["config"]["d_model"] == 32 and tuned_doc["meta"]["step"] == first["meta"]["step"]
+
     unet_run = tmp_path / "unet"
     assert main(["train", "--model", "unet", "--data", str(data), "--out", str(unet_run), "--epochs", "1",
                  "--batch-size", "8", "--val-fraction", "0.3", "--threads", "1", "--no-progress",
