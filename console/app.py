@@ -139,6 +139,10 @@ class ConsoleApp:
     """Owns the workers, the mode machine, the recorder and the viser server."""
 
     def __init__(self, config: ConsoleConfig) -> None:
+        import warnings
+
+        # A browser that just left may still get one status update queued: harmless, not worth a warning.
+        warnings.filterwarnings("ignore", message="Queued a GuiUpdateMessage on a closed connection")
         self.config = config
         self.ctx = mp.get_context("spawn")
         self.modes = ModeMachine()

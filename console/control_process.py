@@ -219,9 +219,10 @@ class SimPlant:
             self._snap()
         snap = self.snapshot
         status = self.robot.status()
+        state = "Jog" if stepped is not None and moving and status.state == "Idle" else status.state
         return TickResult(
             connected=status.connected,
-            state=status.state,
+            state=state,
             advance_mm=snap.inserted_mm,
             rotate_deg=snap.rotation_deg,
             alarm=status.alarm,

@@ -10,6 +10,7 @@ Source specs (the console's `--source`):
                             are grouped by n into bi-planar frames
     capture:N               an OpenCV capture device by index (e.g. a frame grabber)
     capture:/dev/videoN     an OpenCV capture device by path
+    capture:N,M             two devices: a bi-planar system (AP from the first, LAT from the second)
 
 Every frame is grayscale uint8 (colour input is converted). `read()` raises FrameSourceEnded at the end
 and OSError when the device fails; the console reports both and keeps running.
@@ -178,16 +179,45 @@ class CaptureSource(FrameSource):
         self.capture.release()
 
 
-def parse_source(spec: str) -> tuple[str, str | int]:
-    """('sim', '') | ('video', path) | ('folder', path) | ('capture', index or path); clear errors."""
+class BiplaneCaptureSource(FrameSource):
+    """Two capture devices read as one bi-planar frame (AP, LAT)."""
+
+    planes = ("ap", "lat")
+
+    def __init__(self, ap: CaptureSource, lat: CaptureSource) -> None:
+        self.sources = {"ap": ap, "lat": lat}
+        self._index = 0
+
+    def read(self) -> Frame:
+        images = {plane: source.read().images["ap"] for plane, source in self.sources.items()}
+        self._index += 1
+        return Frame(self._index, time.monotonic(), images)
+
+    def close(self) -> None:
+        for source in self.sources.values():
+            source.close()
+
+
+def _device(text: str, spec: str) -> int | str:
+    text = text.strip()
+    if not text:
+        raise ValueError(f"--source {spec}: needs a device index or path, e.g. capture:0")
+    return int(text) if text.isdigit() else text
+
+
+def parse_source(spec: str) -> tuple[str, object]:
+    """('sim', '') | ('video', path) | ('folder', path) | ('capture', index or path) | ('capture2', (a, b))."""
     spec = str(spec).strip()
     if spec in ("", "sim"):
         return "sim", ""
     if spec.startswith("capture:"):
         rest = spec[len("capture:"):]
-        if not rest:
-            raise ValueError("--source capture: needs a device index or path, e.g. capture:0")
-        return "capture", int(rest) if rest.isdigit() else rest
+        if "," in rest:
+            parts = rest.split(",")
+            if len(parts) != 2:
+                raise ValueError(f"--source {spec}: a bi-planar capture names two devices, e.g. capture:0,1")
+            return "capture2", (_device(parts[0], spec), _device(parts[1], spec))
+        return "capture", _device(rest, spec)
     path = Path(spec)
     if path.is_dir():
         return "folder", str(path)
@@ -208,6 +238,13 @@ def open_source(spec: str) -> FrameSource:
         return ImageFolderSource(value)
     if kind == "capture":
         return CaptureSource(value)
+    if kind == "capture2":
+        ap = CaptureSource(value[0])
+        try:
+            return BiplaneCaptureSource(ap, CaptureSource(value[1]))
+        except OSError:
+            ap.close()
+            raise
     raise ValueError("the simulator source lives in the control process, not in console.sources")
 
 

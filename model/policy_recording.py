@@ -81,3 +81,34 @@ class TrialRecorder:
     def end_if_open(self) -> None:
         if self._rec is not None:
             self.end(success=False, steps=-1, time_s=float("nan"))
+
+
+class RecordingPolicy:
+    """Wraps a navigate Policy: every trial becomes one .rrd (frames, predicted spline, actions).
+
+    `reset` begins a recording (trial k uses anatomy seed `first_seed + k`), `act` logs the step, and the
+    trial loop calls `finish(...)` with the outcome once the trial has ended."""
+
+    def __init__(self, policy, folder: Path, *, name: str, first_seed: int, every_n_steps: int = 2) -> None:
+        self.policy = policy
+        self.name = name
+        self.first_seed = int(first_seed)
+        self.recorder = TrialRecorder(folder, every_n_steps=every_n_steps)
+        self.trial = 0
+        self._step = 0
+
+    def reset(self, target: str, wire: str) -> None:
+        self.policy.reset(target, wire)
+        self.recorder.begin(self.trial, policy=self.name, target=target, seed=self.first_seed + self.trial, wire=wire)
+        self._step = 0
+
+    def act(self, observation):
+        action = self.policy.act(observation)
+        self.recorder.log_step(self._step, float(observation.time_s), observation, action,
+                               getattr(self.policy, "last", None))
+        self._step += 1
+        return action
+
+    def finish(self, *, success: bool, steps: int, time_s: float) -> None:
+        self.recorder.end(success=success, steps=steps, time_s=time_s)
+        self.trial += 1

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from pathlib import Path
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -22,6 +23,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--wire", choices=("angled", "straight"), default="angled", help="guidewire (default angled)")
     p.add_argument("--max-steps", type=int, default=None, help="control steps per trial (default: EnvConfig.max_steps)")
     p.add_argument("--json", action="store_true", help="print one JSON object instead of the table")
+    p.add_argument("--policy-checkpoint", type=Path, default=None,
+                   help="learned policy checkpoint (default: the one shipped in static/)")
+    p.add_argument("--checkpoint", type=Path, default=None,
+                   help="shape model checkpoint for --policy splineformer (default: the one shipped in static/)")
+    p.add_argument("--record", type=Path, default=None, metavar="DIR",
+                   help="write one Rerun recording (.rrd) per trial to DIR (frames, predicted spline, actions)")
     p.set_defaults(handler=_navigate)
 
 
@@ -39,12 +46,23 @@ def _navigate(args: argparse.Namespace) -> int:
     if args.max_steps is not None and args.max_steps < 1:
         raise ValueError("--max-steps must be >= 1")
     spec = POLICIES[args.policy]
-    env = NavigationEnv(env_config_for(spec, args.max_steps))
+    config = env_config_for(spec, args.max_steps)
+    if args.record is not None and not config.render:
+        from dataclasses import replace
+
+        config = replace(config, render=True)  # recordings show the frames
+    env = NavigationEnv(config)
     policy = spec.factory(args, env)
+    if args.record is not None:
+        from model.policy_recording import RecordingPolicy
+
+        policy = RecordingPolicy(policy, args.record, name=args.policy, first_seed=args.seed)
     results = []
     bar = tqdm(range(args.trials), desc=f"navigate {args.policy} -> {args.target}", unit="trial", file=sys.stderr)
     for i in bar:
         result = run_trial(env, policy, seed=args.seed + i, target=args.target, wire=args.wire)
+        if args.record is not None:
+            policy.finish(success=result.success, steps=result.steps, time_s=result.time_s)
         results.append(result)
         done = sum(r.success for r in results)
         bar.set_postfix(success=f"{done}/{len(results)}")

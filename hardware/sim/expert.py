@@ -33,6 +33,9 @@ class ExpertConfig:
     bend_base_mm: float = 18.0  # the wire direction just proximal to the tip bend is measured from here
     engage_before_mm: float = 12.0  # from this far before the target junction (aorta arc length) ...
     engage_pullback_after_mm: float = 3.0  # ... push toward the ostium; past junction + this pull back slowly
+    engage_hold_mm: float = 3.0  # within this of the junction only creep
+    sweep_above_deg: float = 90.0  # bend this far off while engaging: sweep the rotation one way
+    sweep_rotate: float = 0.5
     engage_blind_push: float = 0.3  # push while engaging even when the tip is not yet aligned
     engage_depth_mm: float = 10.0  # aim at the branch centreline this deep
     slow_push: float = 0.5
@@ -93,6 +96,14 @@ class ScriptedExpert:
         self._avoid_flag = False
         self._attempts = 0
         self._idle = 0
+        self._sweep_sign = 0.0
+        # Engage the target only once past the last non-target ostium before it (their rims are avoided first).
+        s_j = self._junction_s[target]
+        start = s_j - self.config.engage_before_mm
+        for name, s_other in self._junction_s.items():
+            if name != target and s_other < s_j:
+                start = max(start, s_other + float(tree[name].radius_mm[0]) + 1.0)
+        self._engage_from_s = min(start, s_j - 2.0)
         cum_b = cumulative_length(branch)
         depth = min(self.config.engage_depth_mm, cum_b[-1])
         self._engage_point = np.array([np.interp(depth, cum_b, branch[:, k]) for k in range(3)])
@@ -126,7 +137,8 @@ class ScriptedExpert:
         tip_dir, shaft_dir, bend_base = self._directions(wire)
         path_s = self._path_progress(tip)
         s_j = self._junction_s[self.target]
-        engaging = where == "aorta" and s_j - cfg.engage_before_mm < aorta_s < s_j + cfg.overshoot_mm
+        shallow = where == "aorta" or (where != self.target and depth < cfg.wrong_depth_mm)
+        engaging = shallow and self._engage_from_s < aorta_s < s_j + cfg.overshoot_mm
         if engaging:
             # Point the tip at a spot inside the target branch; push while before the ostium, pull back
             # slowly when past it so the bent tip drops into the ostium.
@@ -137,15 +149,11 @@ class ScriptedExpert:
         else:
             desired = self._desired_direction(tip, bend_base, path_s, where, aorta_s, depth)
         error_deg, rotate = self._steer(tip_dir, shaft_dir, desired, force=engaging or self._avoiding)
+        if engaging:
+            return self._engage_action(aorta_s - s_j, error_deg, rotate)
         push = 0.0
-        if engaging and abs(error_deg) >= cfg.push_angle_deg:
-            push = cfg.engage_blind_push  # keep creeping along the roof while the tip turns
         if abs(error_deg) < cfg.push_angle_deg:
-            push = 1.0
-            if engaging:
-                push = cfg.slow_push if aorta_s < s_j + cfg.engage_pullback_after_mm else -cfg.slow_push
-            elif where == self.target or self._avoiding:
-                push = cfg.slow_push
+            push = cfg.slow_push if (where == self.target or self._avoiding) else 1.0
         # Rotating in place for too long (the tip whips instead of turning): back off a little and retry.
         if push == 0.0:
             self._idle += 1
@@ -154,10 +162,11 @@ class ScriptedExpert:
                 self._backoff = 2
         else:
             self._idle = 0
-        # Stuck detection: pushing without progress along the path.
+        # Stuck detection: pushing without progress.
+        progress = aorta_s if where == "aorta" else self._junction_s.get(where, aorta_s) + depth
         if push > 0:
-            if path_s > self._best_progress + 0.5:
-                self._best_progress = path_s
+            if progress > self._best_progress + 0.5:
+                self._best_progress = progress
                 self._no_progress = 0
             else:
                 self._no_progress += 1
@@ -168,6 +177,26 @@ class ScriptedExpert:
         return np.array([push, rotate])
 
     # --- helpers -----------------------------------------------------------------------------------------
+    def _engage_action(self, offset_mm: float, error_deg: float, rotate: float) -> np.ndarray:
+        """Near the target ostium (offset_mm = tip's aortic arc length minus the junction's): dither around the
+        ostium while turning the bend toward it; a bend that cannot turn (pressed to the roof) is swept round."""
+        cfg = self.config
+        self._idle = 0
+        self._no_progress = 0
+        if abs(error_deg) > cfg.sweep_above_deg:
+            if not self._sweep_sign:
+                self._sweep_sign = 1.0 if error_deg >= 0 else -1.0
+            rotate = cfg.sweep_rotate * self._sweep_sign
+        else:
+            self._sweep_sign = 0.0
+        if offset_mm < -cfg.engage_hold_mm:
+            push = cfg.slow_push if abs(error_deg) < cfg.push_angle_deg else cfg.engage_blind_push
+        elif offset_mm <= cfg.engage_pullback_after_mm:
+            push = cfg.slow_push if abs(error_deg) < cfg.push_angle_deg else 0.1
+        else:
+            push = -cfg.engage_blind_push
+        return np.array([push, rotate])
+
     def _avoid_offset_deg(self) -> float:
         """Angle added to the 'away from the ostium' direction; changes with every pull-back so that a retry
         approaches the ostium differently."""
@@ -244,7 +273,7 @@ class ScriptedExpert:
             for name, s_j in self._junction_s.items():
                 if name == self.target or s_j > self._junction_s[self.target]:
                     continue
-                if s_j - cfg.avoid_before_mm < aorta_s < s_j + cfg.avoid_after_mm:
+                if s_j - cfg.avoid_before_mm < aorta_s < max(s_j + cfg.avoid_after_mm, self._engage_from_s):
                     # Passing a non-target ostium: aim further along the arch and away from the ostium
                     # (perpendicular to the wire, in the lumen's cross-section).
                     self._avoid_flag = True

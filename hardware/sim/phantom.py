@@ -139,21 +139,26 @@ _BRANCH_SPECS = {
 
 def generate_phantom(seed: int, *, branch_length_mm: float = 90.0, descending_mm: float = 90.0) -> VesselTree:
     """A random aortic arch with BCA, LCCA and LSA (deterministic for a seed)."""
-    rng = np.random.default_rng(np.random.SeedSequence([int(seed), 0xA0127A]))
-    for _attempt in range(50):
-        tree = _try_generate(rng, seed, branch_length_mm, descending_mm)
-        if tree is not None:
-            return tree
-    raise RuntimeError(f"could not generate a valid phantom for seed {seed}")
+    return _generate(seed, branch_length_mm, descending_mm)[0]
 
 
 def phantom_parameters(seed: int) -> ArchParameters:
-    """The arch parameters generate_phantom(seed) used on its first attempt."""
+    """The arch parameters of generate_phantom(seed)."""
+    return _generate(seed, 90.0, 90.0)[1]
+
+
+def _generate(seed: int, branch_length_mm: float, descending_mm: float) -> tuple[VesselTree, ArchParameters]:
     rng = np.random.default_rng(np.random.SeedSequence([int(seed), 0xA0127A]))
-    return _sample_parameters(rng)
+    for _attempt in range(200):
+        result = _try_generate(rng, seed, branch_length_mm, descending_mm)
+        if result is not None:
+            return result
+    raise RuntimeError(f"could not generate a valid phantom for seed {seed}")
 
 
-def _try_generate(rng: np.random.Generator, seed: int, branch_length_mm: float, descending_mm: float) -> VesselTree | None:
+def _try_generate(
+    rng: np.random.Generator, seed: int, branch_length_mm: float, descending_mm: float
+) -> tuple[VesselTree, ArchParameters] | None:
     p = _sample_parameters(rng)
     arch = _Arch(p, descending_mm=descending_mm, ascending_mm=50.0 * float(rng.uniform(0.9, 1.1)))
     angle = np.deg2rad(p.plane_angle_deg)
@@ -205,7 +210,7 @@ def _try_generate(rng: np.random.Generator, seed: int, branch_length_mm: float, 
         proj = project_points(far, aorta_pts, aorta_r)
         if np.any(proj.distance < proj.radius + vessels[a].radius_mm[8:] + 4.0):
             return None
-    return VesselTree(vessels=vessels, seed=int(seed))
+    return VesselTree(vessels=vessels, seed=int(seed)), p
 
 
 def load_vessel_tree_json(path: str | Path) -> VesselTree:

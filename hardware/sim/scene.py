@@ -64,7 +64,7 @@ class WireConfig:
     push_force_n: float = 1.0
     push_kp_n_per_m: float = 400.0
     push_damping_ns_per_m: float = 5.0
-    twist_kp_nm_per_rad: float = 0.05
+    twist_kp_nm_per_rad: float = 0.3
     twist_damping_nms_per_rad: float = 0.002
     friction: float = 0.1
     joints: str = "ball"  # "ball" (isotropic stiffness) or "hinge3" (two bending hinges + a twist hinge)

@@ -74,8 +74,11 @@ def test_parse_source_errors_are_clear(tmp_path):
     assert parse_source("capture:2") == ("capture", 2)
     assert parse_source("capture:/dev/video7") == ("capture", "/dev/video7")
     assert parse_source(str(tmp_path)) == ("folder", str(tmp_path))
-    with pytest.raises(ValueError, match="capture: needs"):
+    assert parse_source("capture:0,1") == ("capture2", (0, 1))
+    with pytest.raises(ValueError, match="needs a device"):
         parse_source("capture:")
+    with pytest.raises(ValueError, match="two devices"):
+        parse_source("capture:0,1,2")
     with pytest.raises(FileNotFoundError, match="missing.mp4"):
         parse_source(str(tmp_path / "missing.mp4"))
     with pytest.raises(FileNotFoundError, match="no such file"):
