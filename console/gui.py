@@ -5,6 +5,7 @@ rights and enqueues through ConsoleApp; nothing here touches the robot or the mo
 from __future__ import annotations
 
 import contextlib
+import hmac
 import html
 import time
 from dataclasses import replace
@@ -33,13 +34,14 @@ def build(app, session) -> None:
 
         @h["unlock"].on_click
         def _(_event) -> None:
-            if h["passcode"].value == cfg.passcode:
+            if hmac.compare_digest(str(h["passcode"].value).encode(), cfg.passcode.encode()):
                 session.authenticated = True
                 h["unlock_folder"].visible = False
                 app._grant_control_if_free(session)
                 _set_visible(session, True)
                 app._refresh_mode_widgets()
             else:
+                time.sleep(0.5)  # slows guessing down
                 h["unlock_note"].content = "**Wrong passcode.** Nothing is enabled."
                 h["passcode"].value = ""
 

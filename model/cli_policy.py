@@ -149,7 +149,7 @@ def _meta(args, records, checkpoint_id) -> dict:
         "anatomy_seeds": {"min": seeds[0] if seeds else None, "max": seeds[-1] if seeds else None,
                           "count": len(seeds)},
         "targets": sorted({r.target for r in records}),
-        "state": getattr(args, "state", "image"),
+        "state": getattr(args, "state", "predicted") if args.kind == "splineformer" else "raw frames",
         "shape_checkpoint_id": checkpoint_id,
         "shape_checkpoint": None if args.checkpoint is None else str(args.checkpoint),
         "train_seed": args.seed,

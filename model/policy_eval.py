@@ -147,7 +147,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.record is not None:
         from model.policy_recording import TrialRecorder
 
-        recorder = TrialRecorder(args.record)
+        recorder = TrialRecorder(args.record, every_n_steps=2)
     results = []
     for i in range(args.trials):
         r = run_trial(env, agent, trial=i, seed=args.seed + i, target=args.target, recorder=recorder,

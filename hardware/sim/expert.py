@@ -43,10 +43,11 @@ class ExpertConfig:
     avoid_after_mm: float = 8.0  # ... until this far past it
     avoid_lookahead_mm: float = 30.0  # while avoiding, aim this far ahead along the path ...
     avoid_weight: float = 1.0  # ... plus this much of the unit vector pointing away from the ostium
+    slip_depth_mm: float = 2.5  # this deep into a non-target branch: back out a little, new orientation
     wrong_depth_mm: float = 8.0  # this deep into a non-target branch = wrong vessel
     overshoot_mm: float = 12.0  # this far past the target junction in the aorta = wrong way
     retreat_mm: float = 15.0  # pull back until the tip is this far before the ostium it wrongly entered
-    avoid_offsets_deg: tuple[float, ...] = (0.0, 60.0, -60.0, 120.0, -120.0)
+    avoid_offsets_deg: tuple[float, ...] = (0.0, -60.0, 60.0, -100.0, 100.0, -30.0, 30.0)
     retreat_rotate: float = 0.5  # rotate while pulling back so the next attempt differs
     idle_steps: int = 8  # rotating without pushing this many steps = whipping tip
     stuck_steps: int = 6  # pushing this many steps without progress = stuck
@@ -95,6 +96,7 @@ class ScriptedExpert:
         self._last_rotate_sign = 0.0
         self._avoid_flag = False
         self._attempts = 0
+        self._micro = False
         self._idle = 0
         self._sweep_sign = 0.0
         # Engage the target only once past the last non-target ostium before it (their rims are avoided first).
@@ -127,6 +129,16 @@ class ScriptedExpert:
                 self._best_progress = -np.inf
             else:
                 return np.array([-1.0, cfg.retreat_rotate])
+        # Starting to slip into a non-target branch: back out a little and try another bend orientation.
+        if self._micro:
+            if where == "aorta" or where == self.target:
+                self._micro = False
+                self._attempts += 1
+            else:
+                return np.array([-cfg.slow_push, 0.0])
+        elif where not in ("aorta", self.target) and depth > cfg.slip_depth_mm:
+            self._micro = True
+            return np.array([-cfg.slow_push, 0.0])
         if self._backoff > 0:
             self._backoff -= 1
             return np.array([-1.0, 0.5])

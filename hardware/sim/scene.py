@@ -23,7 +23,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from hardware.sim.lumen import extended_centerline, parallel_transport_frames, project_points, resample_polyline
+from hardware.sim.lumen import (
+    extended_centerline,
+    parallel_transport_frames,
+    project_points,
+    resample_polyline,
+)
 from hardware.sim.vessels import VesselTree
 
 MM = 1e-3

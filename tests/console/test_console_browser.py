@@ -170,7 +170,7 @@ def test_teleop_hold_to_jog_advances_the_wire(console, pages):
     page.wait_for_timeout(1500)
     page.mouse.up()
     wait_for(lambda: console.latest_status.advance_mm > before + 2.0, 10, "the wire to advance")
-    assert any(s.applied_source == "operator" for s in console.status_history)
+    assert any(s.applied_source == "operator" for s in list(console.status_history))
 
 
 def test_second_browser_is_view_only(console, browser, pages):
@@ -205,7 +205,7 @@ def test_autonomous_moves_the_simulated_wire(console, pages):
 
     wait_for(moved, 20, "the policy to move the wire")
     assert console.modes.mode is Mode.AUTONOMOUS, console.modes.reason
-    assert any(s.applied_source == "policy" for s in console.status_history)
+    assert any(s.applied_source == "policy" for s in list(console.status_history))
     page.screenshot(path=str(SHOTS / "04_autonomous.png"))
 
 
@@ -219,9 +219,9 @@ def test_stop_stops_within_one_tick_and_latches(console, pages):
     wait_for(lambda: len(console.stop_latency_ms) > acks, 5, "the control process to acknowledge STOP")
     stop_s = console.channels.stop_time.value
     wait_for(lambda: mode_shown(page) == "STOPPED", 5, "STOPPED shown")
-    wait_for(lambda: sum(s.tick_started_s > stop_s for s in console.status_history) >= 5, 10, "ticks after STOP")
+    wait_for(lambda: sum(s.tick_started_s > stop_s for s in list(console.status_history)) >= 5, 10, "ticks after STOP")
     # Within one control tick: no tick that started after the STOP moved anything.
-    after = [s for s in console.status_history if s.tick_started_s > stop_s]
+    after = [s for s in list(console.status_history) if s.tick_started_s > stop_s]
     assert all(s.applied_source == "none" and s.applied_action == (0.0, 0.0) for s in after)
     assert all(s.stopped for s in after)
     # Latched: autonomy and jogging are refused, the wire stays where it is.

@@ -168,8 +168,8 @@ def test_recording_and_export_as_demonstrations(tmp_path):
     assert episode.steps and {s.source for s in episode.steps} <= {"operator", "policy"}
     assert {"operator", "policy"} <= {s.source for s in episode.steps}
     applied = {(round(s.applied_action[0], 6), round(s.applied_action[1], 6), s.applied_source)
-               for s in app.status_history if s.applied_source != "none"}
-    moved = [s for s in app.status_history if s.applied_source != "none"]
+               for s in list(app.status_history) if s.applied_source != "none"}
+    moved = [s for s in list(app.status_history) if s.applied_source != "none"]
     assert len(moved) // 2 <= len(episode.steps) <= len(moved)  # a step whose frame was dropped is skipped
     for step in episode.steps:
         assert (round(step.action[0], 6), round(step.action[1], 6), step.source) in applied

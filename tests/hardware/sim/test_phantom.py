@@ -4,7 +4,12 @@ import numpy as np
 import pytest
 
 from hardware.sim.lumen import cumulative_length, project_points
-from hardware.sim.phantom import generate_phantom, load_vessel_tree_json, phantom_parameters, save_vessel_tree_json
+from hardware.sim.phantom import (
+    generate_phantom,
+    load_vessel_tree_json,
+    phantom_parameters,
+    save_vessel_tree_json,
+)
 
 
 def test_same_seed_same_tree_and_seeds_differ():
