@@ -87,7 +87,7 @@ class ConsoleConfig:
     min_confidence: float = 0.5  # AUTONOMOUS holds still below this EOS confidence ...
     max_bad_predictions: int = 3  # ... and stops after this many invalid/low-confidence frames in a row
     display_size_px: int = 512  # frames are shown at this height in the browser
-    seed: int = 1000  # simulator: anatomy seed of the first episode (training seeds are lower)
+    seed: int = 500000  # simulator: first anatomy seed (as `navigate`: anatomies never used in training)
     target: str = "bca"  # first target
     wire: str = "angled"  # simulator wire
     image_size_px: int | None = None  # simulator: rendered frame size (None = the env's default)
@@ -168,7 +168,7 @@ class ConsoleApp:
         self.stop_acks: deque = deque(maxlen=100)  # StopAck from the control process
         self.warnings: deque = deque(maxlen=8)
         self.bad_predictions = 0
-        self.last_policy: tuple | None = None  # (action or None, note, latency_ms) of the policy's last answer
+        self.last_policy: tuple | None = None  # the policy's last answer: (action, note, latency_ms, step, frame)
         self.last_command: tuple[tuple[float, float], str] | None = None
         self._last_command_lock = threading.Lock()
         self.recorder = None
@@ -339,7 +339,13 @@ class ConsoleApp:
         transition = self.modes.request_autonomy(ready=ready, why_not=why)
         if transition.accepted and transition.previous is not Mode.AUTONOMOUS:
             self.bad_predictions = 0
-            self._put(self.inference_channels.commands, PolicyPoke())  # the policy answers the wire as it is now
+            last = self.last_policy
+            step = self.latest_result.frame.step_index if self.latest_result else None
+            if last is not None and last[0] is not None and step is not None and last[3] == step:
+                # The policy already answered the wire as it is now (as `navigate` would): use that answer.
+                self._send_move(last[0], "policy", last[4], step)
+            else:
+                self._put(self.inference_channels.commands, PolicyPoke())  # answer the wire as it is now
         return transition
 
     def operator_move(self, action: tuple[float, float], source: str = "jog button") -> bool:
@@ -446,7 +452,8 @@ class ConsoleApp:
         self.latest_result = result
         self.last_result_s = now
         if result.policy_ran:
-            self.last_policy = (result.policy_action, result.policy_note, result.policy_latency_ms)
+            self.last_policy = (result.policy_action, result.policy_note, result.policy_latency_ms,
+                                result.frame.step_index, result.frame.frame_id)
         self.frames_dropped += result.dropped_frames
         self.model_latency_ms.append(result.model_latency_ms)
         self.frame_wall_s[result.frame.frame_id] = time.time() - (now - result.frame.acquired_s)

@@ -31,7 +31,8 @@ def register(subparsers) -> None:
     p.add_argument("--checkpoint", default=None, help="shape model checkpoint (default: the one in static/)")
     p.add_argument("--policy-checkpoint", default=None, help="navigation policy checkpoint (default: the one in static/)")
     p.add_argument("--target", choices=("bca", "lcca"), default="bca", help="initial target (default bca)")
-    p.add_argument("--seed", type=int, default=1000, help="simulator anatomy seed of the first episode")
+    p.add_argument("--seed", type=int, default=500000,
+                   help="simulator anatomy seed of the first episode (default 500000: never used in training)")
     p.add_argument("--wire", choices=("angled", "straight"), default="angled", help="simulator wire")
     p.add_argument("--rate-hz", type=float, default=None,
                    help="control ticks per second (default: the simulator's real time, 10; 20 for GRBL)")

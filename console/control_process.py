@@ -97,8 +97,10 @@ class TickResult:
 class _SimSnapshot:
     """The simulator state after a physics step, read by the fluoroscope thread."""
 
-    renderer: object  # hardware.sim.fluoro.FluoroRenderer of this anatomy
-    params: object  # FrameParams of this episode (dose, contrast, blur: fixed during an episode)
+    renderer: object  # hardware.sim.fluoro.FluoroRenderer of this anatomy (frames between steps)
+    rng: object  # np.random.Generator for those frames (noise, dose: drawn per frame as the env does)
+    step_images: dict  # view -> (H, W) uint8: the env's own frame after this step (what `navigate` sees)
+    step_target_px: dict  # view -> (2,)
     contrast: bool
     wire_mm: np.ndarray  # (N, 3) tip first
     target_point_mm: np.ndarray  # (3,)
@@ -116,8 +118,9 @@ class SimPlant:
 
     Physics: one env step (`control_dt_s` of simulated time) per tick with the tick's action; when the wire
     has been still for `settle_ticks`, physics pauses (nothing moves) until the next move.
-    Fluoroscope: like a real imager it acquires at its own rate (`fluoro_fps`), rendering the wire as of
-    the last physics step with fresh noise, so the frame rate does not depend on the robot's rate.
+    Fluoroscope: like a real imager it acquires at its own rate (`fluoro_fps`). The first frame after a
+    physics step is the env's own rendering of that step (exactly the frame `splineformer navigate` gives
+    the policy); the frames in between render the same wire state again with fresh noise and dose.
     After an episode ends the wire is not moved until a NewEpisode.
     """
 
@@ -133,7 +136,7 @@ class SimPlant:
         from hardware.sim_robot import SimRobot
 
         self.config = config
-        options = {"max_steps": 10**7, **config.env_options, "render": False}
+        options = {"max_steps": 10**7, **config.env_options, "render": True}
         self.env = NavigationEnv(EnvConfig(**options))
         self.views = tuple(self.env.config.views)
         self.size_px = int(self.env.config.image_size_px)
@@ -153,34 +156,38 @@ class SimPlant:
         self._renderer = None
         self._frame_thread: threading.Thread | None = None
         self._frame_id = 0
+        self._published_step: tuple | None = None  # (episode, step) whose env frame was published
+        self._episode = 0
         self._new_state = threading.Event()
         self.new_episode(config.seed, config.target, config.wire)
 
     # --- physics (the control loop's thread) ---------------------------------------------------------
     def new_episode(self, seed: int, target: str, wire: str) -> None:
-        from hardware.sim.fluoro import FluoroRenderer, FrameParams
+        from hardware.sim.fluoro import FluoroRenderer
 
-        self.sim_robot.reset(seed=int(seed), target=target, wire=wire)
+        observation = self.sim_robot.reset(seed=int(seed), target=target, wire=wire)
         if self._renderer_key != int(seed):
             self._renderer = FluoroRenderer(self.env.tree, views=self.views, size_px=self.size_px, seed=int(seed))
             self._renderer_key = int(seed)
         self._rng = np.random.default_rng(np.random.SeedSequence([int(seed), 0xC0]))
-        self._params = FrameParams.sample(self._rng)
         self.target = target
         self.done = False
         self.success = False
         self.reason = None
         self.tip_force_n = 0.0
         self.steps = 0
-        self.still_ticks = 0
-        self._snap()
+        self.still_ticks = self.config.settle_ticks + 1  # no settling steps before the first move
+        self._episode += 1
+        self._snap(observation)
 
-    def _snap(self) -> None:
+    def _snap(self, observation) -> None:
         env = self.env
-        wire = env.wire_points_mm()
+        wire = np.asarray(observation.wire_mm, float)
         target_point = env.target_point_mm()
         self.snapshot = _SimSnapshot(
-            renderer=self._renderer, params=self._params, contrast=bool(env.contrast), wire_mm=wire,
+            renderer=self._renderer, rng=self._rng, step_images=dict(observation.images),
+            step_target_px={k: np.asarray(v, float) for k, v in observation.target_px.items()},
+            contrast=bool(env.contrast), wire_mm=wire,
             target_point_mm=target_point, target=self.target, step_index=self.steps,
             sim_time_s=float(env.data.time), inserted_mm=float(env.inserted_mm()),
             rotation_deg=float(env.rotation_deg()), tip_force_n=float(self.tip_force_n),
@@ -208,7 +215,7 @@ class SimPlant:
             except (OSError, RuntimeError) as error:
                 warning = f"simulator step failed: {error}"
         if stepped is not None:
-            _, done, info = stepped
+            observation, done, info = stepped
             self.steps += 1
             self.tip_force_n = float(info.tip_force_n)
             if done:
@@ -216,7 +223,7 @@ class SimPlant:
                 self.success = bool(info.success)
                 self.reason = info.reason
                 warning = f"simulator episode ended: {info.reason}" + (" (target reached)" if self.success else "")
-            self._snap()
+            self._snap(observation)
         snap = self.snapshot
         status = self.robot.status()
         state = "Jog" if stepped is not None and moving and status.state == "Idle" else status.state
@@ -237,14 +244,22 @@ class SimPlant:
     # --- fluoroscope (its own thread) ------------------------------------------------------------------
     def render_frame(self) -> FrameMsg:
         snap = self.snapshot
-        views = snap.renderer.render(snap.wire_mm, contrast=snap.contrast, rng=self._rng, params=snap.params)
+        key = (self._episode, snap.step_index)
+        if key != self._published_step and snap.step_images:
+            self._published_step = key  # the env's own frame of this step, once
+            images, target_px = snap.step_images, snap.step_target_px
+        else:
+            views = snap.renderer.render(snap.wire_mm, contrast=snap.contrast, rng=snap.rng)
+            images = {name: view.image for name, view in views.items()}
+            target_px = {name: np.asarray(snap.renderer.target_px(name, snap.target_point_mm), float)
+                         for name in views}
         self._frame_id += 1
         return FrameMsg(
             frame_id=self._frame_id,
             acquired_s=time.monotonic(),
-            images={name: view.image for name, view in views.items()},
+            images=images,
             target=snap.target,
-            target_px={name: np.asarray(snap.renderer.target_px(name, snap.target_point_mm), float) for name in views},
+            target_px=target_px,
             distance_to_target_mm=snap.distance_to_target_mm,
             inserted_mm=snap.inserted_mm,
             rotation_deg=snap.rotation_deg,

@@ -77,6 +77,7 @@ class SplineAgent:
             from model.predictor import ShapePredictor
 
             predictor = ShapePredictor.load(shape_checkpoint)
+            _warn_if_other_shape_model(policy, predictor, shape_checkpoint)
         return SplineAgent(policy, predictor, state=state)
 
     def reset(self, target: str, wire: str = "angled") -> None:
@@ -119,6 +120,25 @@ class SplineAgent:
         action = np.clip(self.policy.act(compact, pooled), -1.0, 1.0)
         self.last = AgentStep(action, step.curves_px, step.tips_px, step.eos, step.valid, step.pooled)
         return action
+
+
+def _warn_if_other_shape_model(policy, predictor, shape_checkpoint) -> None:
+    """The policy was trained on one shape model's predictions; say so when another one feeds it."""
+    import sys
+
+    from model.cli_policy import shape_checkpoint_id
+    from model.policy_train import file_digest
+
+    trained_on = policy.meta.get("shape_checkpoint_id")
+    if not trained_on or trained_on == "gt":
+        return
+    try:
+        used = shape_checkpoint_id(predictor, shape_checkpoint, file_digest)
+    except OSError:
+        return
+    if used not in ("default", trained_on):
+        print(f"note: this policy was trained on shape model {trained_on} "
+              f"({policy.meta.get('shape_checkpoint')}); running it with shape model {used}", file=sys.stderr)
 
 
 class ImageBCAgent:

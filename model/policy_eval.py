@@ -66,7 +66,7 @@ def summarise(results: list[TrialResult]) -> dict:
         "trials": len(results),
         "success_rate": float(np.mean([r.success for r in results])) if results else 0.0,
         "time_s": {"mean": float(times.mean()) if len(ok) else None, "std": float(times.std()) if len(ok) else None},
-        "path_length_mm": float(np.mean([r.path_length_mm for r in ok])) if ok else None,
+        "path_length_mm": float(np.mean([r.path_length_mm for r in results])) if results else None,
         "max_force_n": float(np.max([r.max_force_n for r in results])) if results else None,
         "safe_steps": float(np.mean([r.safe_steps for r in results])) if results else None,
         "reasons": {str(k): sum(r.reason == k for r in results) for k in {r.reason for r in results}},

@@ -37,7 +37,7 @@ class SplineFormerConfig:
     num_heads: int = 4  # attention heads (encoder and decoder)
     encoder_layers: int = 3  # N_e post-LN encoder layers
     decoder_layers: int = 3  # N_D post-LN decoder layers
-    ffn_dim: int = 512  # hidden width of the GELU feed-forward blocks
+    ffn_dim: int = 256  # hidden width of the GELU feed-forward blocks (2d: the CPU budget; the paper uses 4d)
     dropout: float = 0.0  # dropout in attention outputs and FFNs (0 for the small CPU model: few epochs, no overfitting)
     max_tokens: int = 23  # longest token sequence (control points)
     tip_channels: int = 32  # width of the CNN tip predictor
@@ -79,7 +79,7 @@ class SplineFormerConfig:
 
 
 def small_config() -> SplineFormerConfig:
-    """CPU default: 256 px, patch 16, d 128, 3 + 3 layers."""
+    """CPU default: 256 px, patch 16, d 128, 4 heads, 3 + 3 layers, FFN 256, no dropout."""
     return SplineFormerConfig()
 
 

@@ -34,7 +34,7 @@ class EnvConfig:
     views: tuple[str, ...] = ("ap", "lat")  # fluoroscopy planes
     control_dt_s: float = 0.1  # simulated seconds per control step
     physics_dt_s: float = 0.002  # MuJoCo timestep
-    max_steps: int = 300  # control steps before "time_limit" (CathSim uses 300)
+    max_steps: int = 400  # control steps before "time_limit" (40 s simulated; CathSim uses 300)
     max_insertion_mm: float = 250.0  # the robot will not push the wire further than this
     min_insertion_mm: float = 5.0  # nor pull it back further than this (tip stays outside the sheath)
     force_limit_n: float = 3.0  # tip contact force that ends the episode (reason "force")

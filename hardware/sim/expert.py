@@ -1,16 +1,22 @@
 """Scripted expert: the stand-in for a clinician teleoperating the robot (it may use simulator ground truth).
 
-Rules (DESIGN.md section 6):
+Rules (after DESIGN.md section 6):
 - Plan a path: aorta centreline from the access point to the target's junction, then the target branch.
-- Steer: rotate the tip bend toward the path point ~14 mm ahead of the tip; push only while the angle error
-  is under 35 degrees (otherwise rotate in place).
+- Steer: rotate the tip bend (tip direction relative to the wire ~18 mm behind the tip) toward the path
+  point ~14 mm ahead; push only while the angle error is under 35 degrees (otherwise rotate in place).
 - While passing the ostium of a vessel that is not the target, point the tip bend away from that ostium
-  (otherwise the wire falls into the LSA almost every time).
-- Slow down near the target ostium.
-- Pull back from wrong vessels (a non-target branch, or the ascending aorta past the target) and when stuck.
+  and aim further along the arch (otherwise the wire falls into the LSA almost every time). If the tip
+  still starts to slip into it (> 2.5 mm), back out a little and retry with another bend orientation;
+  after three slips pull back 15 mm and re-approach.
+- Near the target ostium slow down, aim the tip at a point 10 mm inside the branch and dither around the
+  ostium (creep forward before it, pull back slowly past it) while turning the bend toward it; a bend
+  that cannot turn (pressed against the roof of the arch) is swept round.
+- Pull back from wrong vessels (> 8 mm into a non-target branch, or 12 mm past the target along the aorta)
+  and when stuck (pushing without progress, or rotating in place too long).
 
-Success rule (the environment's, hardware/sim/env.py): the tip lies inside the target branch's lumen at least
-`EnvConfig.success_depth_mm` (5 mm by default) along the branch centreline past its ostium.
+Success rule (the environment's, hardware/sim/env.py `NavigationEnv.is_success`): the tip lies inside the
+target branch's lumen at least `EnvConfig.success_depth_mm` (5 mm by default) along the branch centreline
+past its ostium.
 """
 
 from __future__ import annotations
@@ -44,6 +50,7 @@ class ExpertConfig:
     avoid_lookahead_mm: float = 30.0  # while avoiding, aim this far ahead along the path ...
     avoid_weight: float = 1.0  # ... plus this much of the unit vector pointing away from the ostium
     slip_depth_mm: float = 2.5  # this deep into a non-target branch: back out a little, new orientation
+    slips_before_retreat: int = 3  # after this many slips, pull back retreat_mm and re-approach
     wrong_depth_mm: float = 8.0  # this deep into a non-target branch = wrong vessel
     overshoot_mm: float = 12.0  # this far past the target junction in the aorta = wrong way
     retreat_mm: float = 15.0  # pull back until the tip is this far before the ostium it wrongly entered
@@ -97,6 +104,7 @@ class ScriptedExpert:
         self._avoid_flag = False
         self._attempts = 0
         self._micro = False
+        self._slips = 0
         self._idle = 0
         self._sweep_sign = 0.0
         # Engage the target only once past the last non-target ostium before it (their rims are avoided first).
@@ -137,6 +145,12 @@ class ScriptedExpert:
             else:
                 return np.array([-cfg.slow_push, 0.0])
         elif where not in ("aorta", self.target) and depth > cfg.slip_depth_mm:
+            self._slips += 1
+            if self._slips % cfg.slips_before_retreat == 0:
+                # The same rim keeps catching the tip: change the approach from further back.
+                self._attempts += 1
+                self._retreat_until = self._junction_s.get(where, aorta_s) - cfg.retreat_mm
+                return np.array([-1.0, cfg.retreat_rotate])
             self._micro = True
             return np.array([-cfg.slow_push, 0.0])
         if self._backoff > 0:

@@ -132,7 +132,7 @@ def _branch_centerline(ostium: np.ndarray, d0: np.ndarray, d1: np.ndarray, lengt
 # the distal direction (+ = patient left, along +x)).
 _BRANCH_SPECS = {
     "lsa": ((0.36, 0.44), 5.0, (-35.0, -15.0), (0.25, 0.5)),
-    "lcca": ((0.47, 0.55), 4.0, (10.0, 30.0), (-0.1, 0.15)),
+    "lcca": ((0.47, 0.55), 4.0, (-5.0, 15.0), (-0.1, 0.15)),
     "bca": ((0.56, 0.66), 6.0, (20.0, 45.0), (-0.5, -0.25)),
 }
 

@@ -53,7 +53,7 @@ def _free_port() -> int:
 @pytest.fixture(scope="module")
 def console(tmp_path_factory):
     runs = tmp_path_factory.mktemp("runs")
-    config = ConsoleConfig(http_port=_free_port(), passcode=PASSCODE, runs_dir=runs, seed=1000,
+    config = ConsoleConfig(http_port=_free_port(), passcode=PASSCODE, runs_dir=runs,
                            control_factories=_factories())
     app = ConsoleApp(config)
     app.start()
