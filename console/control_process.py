@@ -157,6 +157,7 @@ class SimPlant:
         self._frame_thread: threading.Thread | None = None
         self._frame_id = 0
         self._published_step: tuple | None = None  # (episode, step) whose env frame was published
+        self._safety_seen_s = -1e18
         self._episode = 0
         self._new_state = threading.Event()
         self.new_episode(config.seed, config.target, config.wire)
@@ -227,6 +228,8 @@ class SimPlant:
         snap = self.snapshot
         status = self.robot.status()
         state = "Jog" if stepped is not None and moving and status.state == "Idle" else status.state
+        notes, self._safety_seen_s = safety_warnings(self.robot, self._safety_seen_s)
+        warning = warning or (notes[-1] if notes else None)
         return TickResult(
             connected=status.connected,
             state=state,
@@ -328,6 +331,7 @@ class RobotPlant:
         robot = GrblRobot(config.serial_port)
         self.robot = _wrap_safety(robot, config)
         self.robot.connect()
+        self._safety_seen_s = -1e18
         self._lock = threading.Lock()
 
     def new_episode(self, seed: int, target: str, wire: str) -> None:
@@ -348,6 +352,8 @@ class RobotPlant:
         except Exception as error:  # noqa: BLE001
             return TickResult(connected=False, state="Disconnected", advance_mm=None, rotate_deg=None,
                               position_known=False, alarm=None, warning=f"robot status failed: {error}")
+        notes, self._safety_seen_s = safety_warnings(self.robot, self._safety_seen_s)
+        warning = warning or (notes[-1] if notes else None)
         return TickResult(
             warning=warning,
             connected=status.connected,
@@ -378,6 +384,14 @@ def _wrap_safety(robot, config: ControlConfig):
     from hardware.safety import SafetyLayer
 
     return SafetyLayer(robot)
+
+
+def safety_warnings(layer, since_s: float) -> tuple[list[str], float]:
+    """Travel-limit / watchdog / dropped-move events of a hardware.safety.SafetyLayer newer than `since_s`."""
+    events = [e for e in list(getattr(layer, "events", [])) if e.time_s > since_s]
+    texts = [f"safety layer: {e.kind} ({e.source}): {e.detail}" for e in events
+             if e.kind in ("limit", "watchdog", "dropped")]
+    return texts, max([since_s] + [e.time_s for e in events])
 
 
 def _opt_float(value) -> float | None:

@@ -336,8 +336,8 @@ class InferenceLoop:
             for plane, answer in zip(planes, answers, strict=True):
                 raw[plane] = answer
                 predictions[plane] = to_plane_prediction(answer, self.config.attention_size_px)
-        except (ValueError, RuntimeError) as failure:
-            error = f"frame {frame.frame_id}: prediction failed: {failure}"
+        except Exception as failure:  # noqa: BLE001 - one bad frame is reported; the worker keeps running
+            error = f"frame {frame.frame_id}: prediction failed: {type(failure).__name__}: {failure}"
         model_ms = (time.perf_counter() - t0) * 1e3
         action = None
         policy_note = None
@@ -357,8 +357,8 @@ class InferenceLoop:
                 self.policy.reset(self.target or frame.target)
             try:
                 answer = self.policy.act(frame, predictions, raw, position)
-            except (ValueError, RuntimeError) as failure:
-                answer = f"policy failed: {failure}"
+            except Exception as failure:  # noqa: BLE001 - reported; autonomy stops on it
+                answer = f"policy failed: {type(failure).__name__}: {failure}"
             policy_ms = (time.perf_counter() - t1) * 1e3
             if isinstance(answer, str):
                 policy_note = answer

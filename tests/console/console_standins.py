@@ -79,11 +79,12 @@ class ToyPredictor:
     """Finds the dark column's top end as the tip."""
 
     def predict(self, image):
+        h, w = np.asarray(image).shape[:2]
         rows = np.where((np.asarray(image) < 100).any(axis=1))[0]
-        top = float(rows.min()) if rows.size else float(SIZE - 1)
-        curve = np.stack([np.full(8, SIZE / 2), np.linspace(top, SIZE - 1, 8)], axis=1)
+        top = float(rows.min()) if rows.size else float(h - 1)
+        curve = np.stack([np.full(8, w / 2), np.linspace(top, h - 1, 8)], axis=1)
         att = np.zeros((16, 16), np.float32)
-        att[int(top) * 16 // SIZE, 8] = 1.0
+        att[min(15, int(top) * 16 // np.asarray(image).shape[0]), 8] = 1.0
         return SimpleNamespace(curve_px=curve, control_points_px=curve[::2], tip_px=curve[0], eos_confidence=0.95,
                                valid=True, encoder_attention=att, cross_attention=np.stack([att, att]),
                                pooled_features=np.zeros(4, np.float32), latency_ms=0.1)

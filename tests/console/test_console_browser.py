@@ -34,10 +34,13 @@ if not Path(CHROMIUM).exists():
     pytest.skip("Debian chromium is not installed at /usr/bin/chromium", allow_module_level=True)
 
 
+CHECKPOINT = os.environ.get("CONSOLE_TEST_CHECKPOINT")  # a shape model to use instead of static/'s
+
+
 def _factories() -> dict:
     """Real model and policy when shipped; stand-ins otherwise (the simulator is always real)."""
     factories = {}
-    if not (STATIC_DIR / "splineformer_small.safetensors").exists():
+    if not CHECKPOINT and not (STATIC_DIR / "splineformer_small.safetensors").exists():
         factories["predictor"] = TOY_FACTORIES["predictor"]
     if not list(STATIC_DIR.glob("policy_splineformer*.json")):
         factories["policy"] = TOY_FACTORIES["policy"]
@@ -53,7 +56,7 @@ def _free_port() -> int:
 @pytest.fixture(scope="module")
 def console(tmp_path_factory):
     runs = tmp_path_factory.mktemp("runs")
-    config = ConsoleConfig(http_port=_free_port(), passcode=PASSCODE, runs_dir=runs,
+    config = ConsoleConfig(http_port=_free_port(), passcode=PASSCODE, runs_dir=runs, checkpoint=CHECKPOINT,
                            control_factories=_factories())
     app = ConsoleApp(config)
     app.start()
@@ -144,7 +147,7 @@ def test_wrong_passcode_controls_nothing(console, pages):
     assert not button(page, "AUTONOMOUS").is_visible()
     assert console.controller_id is None
     assert all(not s.authenticated for s in console.sessions.values())
-    assert console.modes.mode is Mode.IDLE
+    assert console.modes.mode is Mode.IDLE, (console.modes.reason, list(console.warnings))
 
 
 def test_unlocked_browser_holds_control_and_frames_update(console, pages):
