@@ -569,6 +569,7 @@ class ControlLoop:
         period_s = 1.0 / rate
         next_tick = time.monotonic()
         rate_hz = 0.0
+        mean_dt = None
         last_tick_start = None
         try:
             parent = mp.parent_process()
@@ -577,9 +578,10 @@ class ControlLoop:
                 if parent is not None and not parent.is_alive():
                     _put_nowait(self.events_out, WorkerEvent("control", "error", "the console process died"))
                     break  # the finally block stops the robot
-                if last_tick_start is not None:
+                if last_tick_start is not None:  # average the period, not its inverse (one short tick is no spike)
                     dt = start - last_tick_start
-                    rate_hz = 0.8 * rate_hz + 0.2 * (1.0 / dt) if rate_hz else 1.0 / dt
+                    mean_dt = dt if mean_dt is None else 0.9 * mean_dt + 0.1 * dt
+                    rate_hz = 1.0 / mean_dt if mean_dt > 0 else 0.0
                 last_tick_start = start
                 self._check_stop_in_loop()
                 if self.latched:

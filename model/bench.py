@@ -4,6 +4,7 @@ decoding alone with and without the key/value cache, measured in the same run on
 
 from __future__ import annotations
 
+import os
 import time
 from pathlib import Path
 
@@ -41,7 +42,7 @@ def run_benchmark(checkpoint: Path, *, data: Path | None = None, frames: int = 5
     images = _frames(data, frames, size)
     predictor = ShapePredictor(model, document)
     tensors = [predictor.preprocess(image)[None] for image in images]  # (1, 1, S, S) each
-    full, cached, uncached, api, tokens = [], [], [], [], []
+    full, cached, uncached, api, tokens, cached_max, uncached_max = [], [], [], [], [], [], []
     with torch.inference_mode():
         for x in tensors[:3]:  # warm-up
             model.generate(x)
@@ -60,6 +61,12 @@ def run_benchmark(checkpoint: Path, *, data: Path | None = None, frames: int = 5
             model.decode_greedy(first, memory, use_cache=False)
             uncached.append(time.perf_counter() - start)
             start = time.perf_counter()
+            model.decode_greedy(first, memory, use_cache=True, ignore_eos=True)
+            cached_max.append(time.perf_counter() - start)
+            start = time.perf_counter()
+            model.decode_greedy(first, memory, use_cache=False, ignore_eos=True)
+            uncached_max.append(time.perf_counter() - start)
+            start = time.perf_counter()
             predictor.predict(image)
             api.append(time.perf_counter() - start)
     latency = _stats(full)
@@ -75,5 +82,10 @@ def run_benchmark(checkpoint: Path, *, data: Path | None = None, frames: int = 5
         "decode_cached_ms": _stats(cached),
         "decode_uncached_ms": _stats(uncached),
         "cache_speedup": float(np.median(uncached) / np.median(cached)),
+        "max_tokens": model.config.max_tokens,
+        "decode_cached_max_tokens_ms": _stats(cached_max),
+        "decode_uncached_max_tokens_ms": _stats(uncached_max),
+        "cache_speedup_max_tokens": float(np.median(uncached_max) / np.median(cached_max)),
+        "load_average_1min": float(os.getloadavg()[0]),
         "predictor_ms": _stats(api),
     }

@@ -60,6 +60,7 @@ def save_checkpoint(path: Path | str, model: nn.Module, meta: dict | None = None
     tmp_json = config_path(path).with_name(config_path(path).name + ".tmp")
     save_file(state, str(tmp_weights), metadata={"model": document["model"]})
     tmp_json.write_text(json.dumps(document, indent=2, sort_keys=True) + "\n")
+    tmp_weights.chmod(0o644)  # readable like any other repository file
     tmp_weights.replace(path)
     tmp_json.replace(config_path(path))
     return path

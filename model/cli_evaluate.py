@@ -127,5 +127,9 @@ def run_bench(args: argparse.Namespace) -> int:
               f"p95 {result['latency_ms']['p95']:.1f} ms, {result['fps']:.1f} frames/s")
         print(f"decoding only: cached {result['decode_cached_ms']['median']:.2f} ms, uncached "
               f"{result['decode_uncached_ms']['median']:.2f} ms -> cache speedup {result['cache_speedup']:.2f}x")
+        print(f"decoding all {result['max_tokens']} tokens (EOS ignored): cached "
+              f"{result['decode_cached_max_tokens_ms']['median']:.2f} ms, uncached "
+              f"{result['decode_uncached_max_tokens_ms']['median']:.2f} ms -> {result['cache_speedup_max_tokens']:.2f}x")
         print(f"predictor API (preprocess + maps): median {result['predictor_ms']['median']:.1f} ms")
+        print(f"1-minute load average during the run: {result['load_average_1min']:.1f} (other processes share the CPU)")
     return 0

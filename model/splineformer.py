@@ -417,10 +417,17 @@ class SplineFormer(nn.Module):
         return Generation(tokens, lengths, eos_prob, heatmap, memory, cross, encoder_weights)
 
     @torch.no_grad()
-    def decode_greedy(self, first: torch.Tensor, memory: torch.Tensor, use_cache: bool = True):
-        """Decoding alone (for benchmarks): first tokens (B, 3), memory (B, N, d) -> (tokens, lengths, eos_prob)."""
+    def decode_greedy(self, first: torch.Tensor, memory: torch.Tensor, use_cache: bool = True, ignore_eos: bool = False):
+        """Decoding alone (for benchmarks): first tokens (B, 3), memory (B, N, d) -> (tokens, lengths, eos_prob).
+
+        ignore_eos=True decodes all max_tokens tokens (the worst case) whatever the EOS head says.
+        """
         run = self._generate_cached if use_cache else self._generate_uncached
-        tokens, lengths, eos_prob, _ = run(first.to(memory.dtype), memory, False)
+        self._ignore_eos = ignore_eos
+        try:
+            tokens, lengths, eos_prob, _ = run(first.to(memory.dtype), memory, False)
+        finally:
+            self._ignore_eos = False
         return tokens, lengths, eos_prob
 
     def generate_uncached(self, image: torch.Tensor, need_weights: bool = False) -> Generation:
@@ -432,7 +439,7 @@ class SplineFormer(nn.Module):
         count = step + 1
         if count >= self.config.max_tokens:
             return torch.ones_like(eos_prob, dtype=torch.bool)
-        if count < self.config.min_tokens:
+        if count < self.config.min_tokens or getattr(self, "_ignore_eos", False):
             return torch.zeros_like(eos_prob, dtype=torch.bool)
         return eos_prob > self.config.eos_threshold
 

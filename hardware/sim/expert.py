@@ -82,6 +82,7 @@ class ScriptedExpert:
         # Junction of each branch on the aorta (arc length of the aortic point nearest its ostium).
         self._junction_s: dict[str, float] = {}
         self._ostium_dir: dict[str, np.ndarray] = {}
+        self._leans_forward: dict[str, bool] = {}
         for name, vessel in tree.vessels.items():
             if vessel.parent != "aorta":
                 continue
@@ -89,6 +90,14 @@ class ScriptedExpert:
             self._junction_s[name] = float(proj.arclength[0])
             out = vessel.centerline_mm[0] - proj.nearest[0]
             self._ostium_dir[name] = out / max(np.linalg.norm(out), 1e-9)
+            # Does the branch lean forward (along the wire's travel) or back toward the descending aorta? A tip
+            # dipping into the mouth of a backward-leaning branch glides past its rim when pushed on.
+            k = int(np.searchsorted(self._aorta_cum, proj.arclength[0]))
+            k = min(max(k, 1), len(self._aorta_cum) - 1)
+            tangent = aorta.centerline_mm[k] - aorta.centerline_mm[k - 1]
+            tangent /= max(np.linalg.norm(tangent), 1e-9)
+            start_dir = vessel.centerline_mm[min(3, len(vessel.centerline_mm) - 1)] - vessel.centerline_mm[0]
+            self._leans_forward[name] = bool(start_dir @ tangent > 0.0)
         s_j = self._junction_s[target]
         keep = self._aorta_cum < s_j
         branch = tree[target].centerline_mm
@@ -144,7 +153,7 @@ class ScriptedExpert:
                 self._attempts += 1
             else:
                 return np.array([-cfg.slow_push, 0.0])
-        elif where not in ("aorta", self.target) and depth > cfg.slip_depth_mm:
+        elif where not in ("aorta", self.target) and depth > cfg.slip_depth_mm and self._leans_forward[where]:
             self._slips += 1
             if self._slips % cfg.slips_before_retreat == 0:
                 # The same rim keeps catching the tip: change the approach from further back.

@@ -24,6 +24,8 @@ from console.app import ConsoleApp, ConsoleConfig  # noqa: E402
 from console.modes import Mode  # noqa: E402
 from console.paths import STATIC_DIR  # noqa: E402
 
+pytestmark = pytest.mark.filterwarnings("ignore:Queued a GuiUpdateMessage on a closed connection")
+
 CHROMIUM = "/usr/bin/chromium"
 CHROMIUM_ARGS = ["--headless=new", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
                  "--disable-background-networking", "--disable-component-update", "--disable-sync"]

@@ -58,4 +58,4 @@ def test_training_reduces_the_loss():
         opt.zero_grad()
         loss.backward()
         opt.step()
-    assert float(loss) < 0.7 * first
+    assert float(loss.detach()) < 0.7 * first

@@ -113,3 +113,13 @@ def test_walls_are_closed_except_at_vessel_ends(tree, scene):
                 escapes += bool(far.arclength[0] > 8.0)
     assert tested > 150
     assert escapes == 0
+
+
+def test_hinge_joint_variant_builds_with_rest_angles(tree):
+    info = build_scene(tree, SceneConfig(wire=WireConfig(joints="hinge3", twist_ratio=2.0)))
+    model = mujoco.MjModel.from_xml_string(info.xml)
+    assert model.njnt == 2 + 3 * (len(info.wire_bodies) - 1)
+    rest = np.degrees(model.qpos_spring[2:]).reshape(-1, 3)  # (bend x, bend y, twist) per link
+    assert rest[:, 0].sum() == pytest.approx(45.0)
+    with pytest.raises(ValueError, match="joints"):
+        WireConfig(joints="spring")
