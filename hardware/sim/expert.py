@@ -8,7 +8,8 @@ Rules (after DESIGN.md section 6):
   and aim further along the arch (otherwise the wire falls into the LSA almost every time). If the tip
   still starts to slip into it (> 2.5 mm), back out a little and retry with another bend orientation;
   after three slips pull back 15 mm and re-approach.
-- Near the target ostium slow down, aim the tip at a point 10 mm inside the branch and dither around the
+- Near the target ostium (from 12 mm before it, or once past the rim of the previous ostium unless that one
+  is within 10 mm, when the two are treated as one) slow down, aim the tip at a point 10 mm inside the branch and dither around the
   ostium (creep forward before it, pull back slowly past it) while turning the bend toward it; a bend
   that cannot turn (pressed against the roof of the arch) is swept round.
 - Pull back from wrong vessels (> 8 mm into a non-target branch, or 12 mm past the target along the aorta)
@@ -39,6 +40,7 @@ class ExpertConfig:
     bend_base_mm: float = 18.0  # the wire direction just proximal to the tip bend is measured from here
     engage_before_mm: float = 12.0  # from this far before the target junction (aorta arc length) ...
     engage_pullback_after_mm: float = 3.0  # ... push toward the ostium; past junction + this pull back slowly
+    close_ostia_mm: float = 10.0  # a non-target junction closer than this before the target's is not avoided
     engage_hold_mm: float = 3.0  # within this of the junction only creep
     sweep_above_deg: float = 90.0  # bend this far off while engaging: sweep the rotation one way
     sweep_rotate: float = 0.5
@@ -120,6 +122,9 @@ class ScriptedExpert:
         s_j = self._junction_s[target]
         start = s_j - self.config.engage_before_mm
         for name, s_other in self._junction_s.items():
+            if name != target and s_j - self.config.close_ostia_mm < s_other < s_j:
+                # Ostia this close are treated as one: engage the target straight away.
+                continue
             if name != target and s_other < s_j:
                 start = max(start, s_other + float(tree[name].radius_mm[0]) + 1.0)
         self._engage_from_s = min(start, s_j - 2.0)
