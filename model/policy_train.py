@@ -388,12 +388,7 @@ def train_spline_policy(arrays: PolicyArrays, config: PolicyConfig, train: Train
         total, count = 0.0, 0
         for b in np.array_split(rng.permutation(idx_train), max(1, len(idx_train) // train.batch_size)):
             raw = net(tc[b], tp[b] if config.pooled_dim else None)
-            loss = net.loss(raw, ta[b], train.rotation_weight)
-            opt.zero_grad()
-            loss.backward()
-            torch.nn.utils.clip_grad_norm_(net.parameters(), 1.0)
-            opt.step()
-            total += float(loss.detach()) * len(b)
+            total += _optimizer_step(net, opt, net.loss(raw, ta[b], train.rotation_weight)) * len(b)
             count += len(b)
         sched.step()
         val_loss = _evaluate(net, tc, tp, ta, idx_val, config.pooled_dim > 0, train.rotation_weight)
@@ -412,6 +407,17 @@ def train_spline_policy(arrays: PolicyArrays, config: PolicyConfig, train: Train
     best_policy.save(Path(out_dir) / "policy")
     return best_policy, {"history": history, "train_steps": int(idx_train.size), "val_steps": int(idx_val.size)}
 
+
+
+def _optimizer_step(net, opt, loss) -> float:
+    """One AdamW step with gradient clipping at 1; returns the batch loss."""
+    import torch
+
+    opt.zero_grad()
+    loss.backward()
+    torch.nn.utils.clip_grad_norm_(net.parameters(), 1.0)
+    opt.step()
+    return float(loss.detach())
 
 def _evaluate(net, tc, tp, ta, idx, use_pooled: bool, rotation_weight: float) -> float:
     """Validation: mean squared error of the decoded actions against the expert's (comparable across heads)."""
@@ -532,12 +538,7 @@ def train_image_bc(frames: np.ndarray, side: np.ndarray, actions: np.ndarray, se
             f, s, a = batch(b)
             if rng.random() < 0.5:  # brightness/contrast jitter: the frames are noisy anyway
                 f = f * float(rng.uniform(0.9, 1.1)) + float(rng.uniform(-0.1, 0.1))
-            loss = net.loss(net(f, s), a, train.rotation_weight)
-            opt.zero_grad()
-            loss.backward()
-            torch.nn.utils.clip_grad_norm_(net.parameters(), 1.0)
-            opt.step()
-            total += float(loss.detach()) * len(b)
+            total += _optimizer_step(net, opt, net.loss(net(f, s), a, train.rotation_weight)) * len(b)
             count += len(b)
         sched.step()
         net.eval()
