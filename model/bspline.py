@@ -220,12 +220,16 @@ def fit_polyline(
     max_control_points: int = MAX_CONTROL_POINTS,
     image_size_px: tuple[int, int] | None = None,
     tolerance_px: float = 0.5,
+    control_spacing_px: float | None = None,
     frame: str = "",
 ) -> FitResult:
     """Least-squares cubic fit of a tip-first polyline (K, 2), arc-length parameter, clamped knots.
 
     The number of control points grows from 4 until the RMS error is within `tolerance_px`, the bound is
     reached, or there are no more points to support more control points. The curve starts at the tip.
+    With `control_spacing_px`, it starts from one control point per that much arc length instead (plus
+    one), so the control polygon hugs the wire and the count follows the visible length; the network's
+    training targets use this (a tolerance alone gives 4-5 far-off control points on smooth wires).
     """
     if max_control_points < DEGREE + 1:
         raise ValueError(f"max_control_points must be at least {DEGREE + 1}")
@@ -238,8 +242,16 @@ def fit_polyline(
     if len(points) < 2 * (DEGREE + 1):
         points = _densify(points, 2 * (DEGREE + 1))
     u = _arc_length(points)
+    if control_spacing_px is not None and control_spacing_px <= 0:
+        raise ValueError(f"control_spacing_px must be positive, got {control_spacing_px}")
+    start = DEGREE + 1
+    if control_spacing_px is not None:
+        start = max(start, min(max_control_points, int(np.ceil(u[-1] / control_spacing_px)) + 1))
+    if len(points) < 2 * start:  # enough support for `start` control points
+        points = _densify(points, 2 * start)
+        u = _arc_length(points)
     best: FitResult | None = None
-    for n_control in range(DEGREE + 1, min(max_control_points, len(points) - 1) + 1):
+    for n_control in range(start, min(max_control_points, len(points) - 1) + 1):
         try:
             curve = _lsq_fit(points, u, n_control)
         except (ValueError, np.linalg.LinAlgError):

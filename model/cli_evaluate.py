@@ -25,6 +25,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         help="field of view in the patient for the mm numbers (default 150, the simulator's "
                         "220 mm detector field at 1.47x magnification)")
     parser.add_argument("--limit", type=int, default=None, help="evaluate at most this many frames")
+    parser.add_argument("--no-refine", action="store_true",
+                        help="score the network's spline as it is, without snapping it onto the wire "
+                        "(model/refine.py; the console and the policy use the refined one)")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     parser.set_defaults(handler=run_evaluate)
 
@@ -71,7 +74,11 @@ def run_evaluate(args: argparse.Namespace) -> int:
     cache = load_frame_cache(args.data, model.config.image_size_px, model.config.max_tokens)
     if args.limit:
         cache = cache.subset(list(range(min(args.limit, len(cache)))))
-    result = {"checkpoint": str(checkpoint), **evaluate_model(model, cache, field_of_view_mm=fov)}
+    from model.refine import RefineConfig
+
+    refine = None if args.no_refine else RefineConfig()
+    result = {"checkpoint": str(checkpoint), "refined": refine is not None,
+              **evaluate_model(model, cache, field_of_view_mm=fov, refine=refine)}
     if cache.skipped:
         result["skipped_frames"] = cache.skipped
     if args.baseline:
@@ -100,7 +107,8 @@ def _print_table(result: dict) -> None:
     rows = [("SplineFormer", result)]
     if "baseline" in result:
         rows.append(("U-Net", result["baseline"]))
-    print(f"frames: {result['frames']}  (mm per px: {result['mm_per_px']:.3f})")
+    print(f"frames: {result['frames']}  (mm per px: {result['mm_per_px']:.3f}; SplineFormer "
+          f"{'refined onto the wire' if result.get('refined') else 'network output, not refined'})")
     header = f"{'method':<13}{'tip med px':>11}{'tip mean':>9}{'tip p95':>9}{'tip med mm':>11}{'<2mm':>7}" \
              f"{'curve med':>10}{'hausd med':>10}{'frag mean':>10}{'frag max':>9}"
     print(header)

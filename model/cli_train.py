@@ -30,6 +30,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--set", action="append", default=[], metavar="FIELD=VALUE",
         help="override a network config field, e.g. --set d_model=96 (repeatable)",
     )
+    parser.add_argument("--token-noise-px", type=float, default=None,
+                        help="random-walk noise on teacher-forced input tokens, px (default 0)")
+    parser.add_argument("--control-spacing-px", type=float, default=None,
+                        help="spline targets: one control point per this much arc length, px (default: tolerance only)")
     parser.add_argument("--resume", action="store_true", help="continue from RUN_DIR/last.safetensors")
     parser.add_argument("--init", metavar="CKPT", help="start from these weights (fine-tuning; new schedule)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -71,7 +75,8 @@ def run(args: argparse.Namespace) -> int:
     for name, arg in (("epochs", args.epochs), ("batch_size", args.batch_size), ("lr", args.lr), ("seed", args.seed),
                       ("warmup_steps", args.warmup_steps),
                       ("val_fraction", args.val_fraction), ("save_every_min", args.save_every_min),
-                      ("num_threads", args.threads)):
+                      ("num_threads", args.threads), ("token_noise_px", args.token_noise_px),
+                      ("control_spacing_px", args.control_spacing_px)):
         if arg is not None:
             values[name] = arg
         elif name in base:

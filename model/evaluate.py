@@ -13,6 +13,7 @@ from torch import nn
 from model.bspline import tokens_to_curve
 from model.frame_cache import FrameCache
 from model.metrics import SIM_FIELD_OF_VIEW_MM, compare_curves, pixel_spacing_mm, summarize
+from model.refine import RefineConfig, refine_tokens
 
 CURVE_SAMPLES = 200
 
@@ -24,9 +25,18 @@ def tokens_to_polyline(tokens: np.ndarray, size_px: tuple[int, int], num: int = 
 
 @torch.no_grad()
 def predict_polylines(
-    model: nn.Module, cache: FrameCache, *, batch_size: int = 64, device: str | torch.device = "cpu"
+    model: nn.Module,
+    cache: FrameCache,
+    *,
+    batch_size: int = 64,
+    device: str | torch.device = "cpu",
+    refine: RefineConfig | None = None,
 ) -> tuple[list[np.ndarray], list[int]]:
-    """Polylines (tip first, model pixels) and fragment counts for every frame of the cache."""
+    """Polylines (tip first, model pixels) and fragment counts for every frame of the cache.
+
+    `refine` snaps SplineFormer splines onto the wire as the predictor does (model/refine.py); None keeps
+    the network's own output (the training loop's validation).
+    """
     from model.unet import UNet, mask_to_polyline
 
     model.eval()
@@ -46,8 +56,11 @@ def predict_polylines(
             generation = model.generate(images)
             tokens = generation.tokens.float().cpu().numpy()
             lengths = generation.lengths.cpu().numpy()
-            for row, n in zip(tokens, lengths, strict=True):
-                polylines.append(tokens_to_polyline(row[:n], (size, size)))
+            for offset, (row, n) in enumerate(zip(tokens, lengths, strict=True)):
+                own = row[:n]
+                if refine is not None:
+                    own = refine_tokens(cache.images[start + offset].numpy(), own, refine)
+                polylines.append(tokens_to_polyline(own, (size, size)))
                 fragments.append(1)  # one spline is one continuous curve by construction
     return polylines, fragments
 
@@ -59,9 +72,10 @@ def evaluate_model(
     batch_size: int = 64,
     device: str | torch.device = "cpu",
     field_of_view_mm: float = SIM_FIELD_OF_VIEW_MM,
+    refine: RefineConfig | None = None,
 ) -> dict:
     """The summary dict of model/metrics.summarize over every frame of the cache."""
-    polylines, fragments = predict_polylines(model, cache, batch_size=batch_size, device=device)
+    polylines, fragments = predict_polylines(model, cache, batch_size=batch_size, device=device, refine=refine)
     size = cache.image_size_px
     comparisons = []
     for i, line in enumerate(polylines):

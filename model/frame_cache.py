@@ -63,8 +63,8 @@ class FrameCache:
         return self.images[index].float().div_(127.5).sub_(1.0)[:, None]
 
 
-def _load_one(job: tuple[str, str, int, int, np.ndarray, int, int]):
-    path, name, width, height, points, size, max_tokens = job
+def _load_one(job: tuple[str, str, int, int, np.ndarray, int, int, float | None]):
+    path, name, width, height, points, size, max_tokens, spacing_px = job
     image = load_frame(Path(path))
     if image.shape != (height, width):
         raise ValueError(f"{path}: image is {image.shape[1]}x{image.shape[0]}, annotation says {width}x{height}")
@@ -72,16 +72,18 @@ def _load_one(job: tuple[str, str, int, int, np.ndarray, int, int]):
         image = cv2.resize(image, (size, size), interpolation=cv2.INTER_AREA)
     scaled = points * np.array([size / width, size / height])
     try:
-        fit = fit_polyline(scaled, max_control_points=max_tokens, image_size_px=(size, size), frame=name)
+        fit = fit_polyline(
+            scaled, max_control_points=max_tokens, image_size_px=(size, size), control_spacing_px=spacing_px, frame=name
+        )
     except SplineFitError as error:
         return None, str(error)
     return (image, curve_to_tokens(fit.curve, (size, size))), None
 
 
-def _build_folder(folder: Path, size: int, max_tokens: int, workers: int) -> dict:
+def _build_folder(folder: Path, size: int, max_tokens: int, workers: int, spacing_px: float | None) -> dict:
     samples = load_samples([folder])
     jobs = [
-        (str(root / a.name), a.name, a.width, a.height, np.asarray(a.points_px, np.float64), size, max_tokens)
+        (str(root / a.name), a.name, a.width, a.height, np.asarray(a.points_px, np.float64), size, max_tokens, spacing_px)
         for a, root in samples
     ]
     if workers > 1 and len(jobs) > 64:
@@ -126,15 +128,26 @@ def _stamp(xml: Path) -> tuple[int, int]:
 
 
 def load_frame_cache(
-    dirs: list[str | Path], image_size_px: int, max_tokens: int, *, workers: int = 2, use_disk_cache: bool = True
+    dirs: list[str | Path],
+    image_size_px: int,
+    max_tokens: int,
+    *,
+    workers: int = 2,
+    use_disk_cache: bool = True,
+    control_spacing_px: float | None = None,
 ) -> FrameCache:
-    """Frames of every folder (DIR/annotations.xml + images), from the on-disk cache when it is current."""
+    """Frames of every folder (DIR/annotations.xml + images), from the on-disk cache when it is current.
+
+    `control_spacing_px` is the spline targets' control-point spacing (model.bspline.fit_polyline); None
+    fits by tolerance alone.
+    """
     parts = []
     for folder in map(Path, dirs):
         xml = folder / ANNOTATION_FILE
         if not xml.is_file():
             raise FileNotFoundError(f"dataset folder {folder} has no {ANNOTATION_FILE}")
-        cache_file = folder / f".splineformer_cache_{image_size_px}px_{max_tokens}tok.pt"
+        spacing = "" if control_spacing_px is None else f"_{control_spacing_px:g}sp"
+        cache_file = folder / f".splineformer_cache_{image_size_px}px_{max_tokens}tok{spacing}.pt"
         data = None
         if use_disk_cache and cache_file.is_file():
             try:
@@ -144,7 +157,7 @@ def load_frame_cache(
             if data is not None and (data.get("version") != CACHE_VERSION or data.get("stamp") != _stamp(xml)):
                 data = None
         if data is None:
-            data = _build_folder(folder, image_size_px, max_tokens, workers)
+            data = _build_folder(folder, image_size_px, max_tokens, workers, control_spacing_px)
             data["stamp"] = _stamp(xml)
             if use_disk_cache:
                 tmp = cache_file.with_name(cache_file.name + ".tmp")

@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from hardware.robot import MAX_ADVANCE_MM_PER_STEP, MAX_ROTATE_DEG_PER_STEP
-from model.policy import INSERTED_SCALE_MM, VIEWS, load_state_dict_into, read_checkpoint_json, save_checkpoint
+from model.policy import INSERTED_SCALE_MM, VIEWS, load_policy_parts, save_checkpoint
 
 IMAGE_BC_KIND = "image-bc-policy"
 
@@ -192,15 +192,7 @@ class ImageBCPolicy:
 
     @staticmethod
     def load(path: Path) -> ImageBCPolicy:
-        config_json, meta, weights = read_checkpoint_json(path, IMAGE_BC_KIND)
-        try:
-            config = ImageBCConfig.from_json(config_json)
-        except (TypeError, ValueError) as error:
-            raise ValueError(f"{path}: bad image-bc config ({error})") from error
-        network = build_network(config)
-        load_state_dict_into(network, weights)
-        network.eval()
-        return ImageBCPolicy(config, network, meta)
+        return ImageBCPolicy(*load_policy_parts(path, IMAGE_BC_KIND, ImageBCConfig.from_json, build_network))
 
     def act(self, frames: np.ndarray, side: np.ndarray) -> np.ndarray:
         import torch

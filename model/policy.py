@@ -448,6 +448,20 @@ def load_state_dict_into(network, weights: Path) -> None:
     network.load_state_dict(state)
 
 
+def load_policy_parts(path: Path, kind: str, config_from_json, build) -> tuple[object, object, dict]:
+    """(config, network in eval mode, meta) of a `kind` checkpoint; shared by every policy class.
+    `config_from_json(dict) -> config`, `build(config) -> network`."""
+    config_json, meta, weights = read_checkpoint_json(path, kind)
+    try:
+        config = config_from_json(config_json)
+    except (TypeError, ValueError) as error:
+        raise ValueError(f"{checkpoint_paths(path)[1]}: bad {kind} config ({error})") from error
+    network = build(config)
+    load_state_dict_into(network, weights)
+    network.eval()
+    return config, network, meta
+
+
 @dataclass
 class SplinePolicy:
     """A loaded policy: config + network (eval mode) + metadata."""
@@ -461,15 +475,7 @@ class SplinePolicy:
 
     @staticmethod
     def load(path: Path) -> SplinePolicy:
-        config_json, meta, weights = read_checkpoint_json(path, POLICY_KIND)
-        try:
-            config = PolicyConfig.from_json(config_json)
-        except (TypeError, ValueError) as error:
-            raise ValueError(f"{checkpoint_paths(path)[1]}: bad policy config ({error})") from error
-        network = build_network(config)
-        load_state_dict_into(network, weights)
-        network.eval()
-        return SplinePolicy(config, network, meta)
+        return SplinePolicy(*load_policy_parts(path, POLICY_KIND, PolicyConfig.from_json, build_network))
 
     def act(self, compact: np.ndarray, pooled: np.ndarray) -> np.ndarray:
         """(2,) action in [-1, 1] for one state."""

@@ -38,6 +38,7 @@ class CollectConfig:
     noise_hold_steps: int = 5  # DART: noise is redrawn every this many steps (correlated perturbations)
     noise_free_fraction: float = 0.25  # DART: share of episodes run without noise
     beta: float = 0.0  # DAgger: probability of executing the expert's action instead of the policy's
+    handover_mm: float | None = None  # DAgger: the expert drives until the tip is this close to the target
     max_steps: int = 300
     episode_offset: int = 0  # first episode number written
     rng_seed: int = 0
@@ -53,6 +54,8 @@ class CollectConfig:
             raise ValueError("CollectConfig: noise_std >= 0, noise_hold_steps >= 1, noise_free_fraction in [0, 1]")
         if not 0.0 <= self.beta <= 1.0:
             raise ValueError(f"CollectConfig.beta must be in [0, 1], got {self.beta}")
+        if self.handover_mm is not None and self.handover_mm <= 0:
+            raise ValueError(f"CollectConfig.handover_mm must be > 0 (or None), got {self.handover_mm}")
 
 
 @dataclass
@@ -102,6 +105,7 @@ def collect(out_dir: Path, config: CollectConfig, *, env=None, agent=None, shape
         noise = np.zeros(2)
         steps, executed = [], []
         done, info = False, None
+        handed_over = config.handover_mm is None
         while not done:
             n = len(steps)
             frames = {}
@@ -128,7 +132,10 @@ def collect(out_dir: Path, config: CollectConfig, *, env=None, agent=None, shape
                         state_log.eos.append(float(last.eos[view]))
                         state_log.valid.append(bool(last.valid[view]))
                         state_log.pooled.append(np.asarray(last.pooled[view], np.float32))
-                act = label if rng.random() < config.beta else policy_action
+                # Focus the data where the policy fails (near the target): the expert drives the easy
+                # approach, the policy takes over once the tip is within handover_mm of the target.
+                handed_over = handed_over or obs.distance_to_target_mm < config.handover_mm
+                act = label if (not handed_over or rng.random() < config.beta) else policy_action
             elif noisy:
                 if n % config.noise_hold_steps == 0:
                     noise = rng.normal(0.0, config.noise_std, size=2)
@@ -150,6 +157,7 @@ def collect(out_dir: Path, config: CollectConfig, *, env=None, agent=None, shape
             "contrast": bool(obs.contrast),
             "noise_std": float(config.noise_std if noisy else 0.0),
             "beta": float(config.beta),
+            "handover_mm": config.handover_mm,
             "time_s": float(info.time_s),
         }
         write_episode(out_dir, DemoEpisode(episode, target, config.wire, success, steps, seed=int(seed), meta=meta))
@@ -189,6 +197,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--mode", choices=("expert", "dart", "dagger"), default="dart")
     p.add_argument("--noise-std", type=float, default=0.4)
     p.add_argument("--beta", type=float, default=0.0)
+    p.add_argument("--handover-mm", type=float, default=None,
+                   help="dagger: the expert drives until the tip is this close (mm) to the target")
     p.add_argument("--episode-offset", type=int, default=0)
     p.add_argument("--policy", type=Path, default=None, help="dagger: spline policy checkpoint")
     p.add_argument("--shape-checkpoint", type=Path, default=None, help="dagger: shape model checkpoint")
@@ -199,7 +209,8 @@ def main(argv: list[str] | None = None) -> int:
 
     torch.set_num_threads(1)
     config = CollectConfig(seeds=tuple(range(*args.seeds)), targets=tuple(args.targets), mode=args.mode,
-                           noise_std=args.noise_std, beta=args.beta, episode_offset=args.episode_offset,
+                           noise_std=args.noise_std, beta=args.beta, handover_mm=args.handover_mm,
+                           episode_offset=args.episode_offset,
                            rng_seed=args.rng_seed)
     agent, checkpoint_id = None, None
     if args.mode == "dagger":

@@ -45,25 +45,19 @@ def simulator_target_px(seed: int, target: str, views: tuple[str, ...], size_px:
     """The target site of a simulator anatomy in each view (as NavigationEnv computes it), for demonstration
     folders written without meta.target_px (`splineformer simulate`)."""
     from hardware.sim.env import EnvConfig
-    from hardware.sim.fluoro import FluoroConfig
+    from hardware.sim.fluoro import view_geometries
     from hardware.sim.lumen import cumulative_length
     from hardware.sim.phantom import generate_phantom
-    from hardware.sim.projection import arch_isocentre_mm, make_view
 
     key = (int(seed), target, tuple(views), int(size_px))
     if key not in _TARGET_CACHE:
         tree = generate_phantom(int(seed))
-        cfg = FluoroConfig()
-        iso = np.asarray(cfg.isocentre_mm if cfg.isocentre_mm is not None else arch_isocentre_mm(tree), float)
         centreline = tree[target].centerline_mm
         cum = cumulative_length(centreline)
         s = min(EnvConfig().success_depth_mm, cum[-1])
         point = np.array([np.interp(s, cum, centreline[:, k]) for k in range(3)])
-        out = {}
-        for v in views:
-            geometry = make_view(v, iso, int(size_px), source_to_isocentre_mm=cfg.source_to_isocentre_mm,
-                                 source_to_detector_mm=cfg.source_to_detector_mm, detector_fov_mm=cfg.detector_fov_mm)
-            out[v] = geometry.project(point[None])[0]
+        geometries = view_geometries(tree, views, int(size_px))
+        out = {v: geometries[v].project(point[None])[0] for v in views}
         _TARGET_CACHE[key] = out
     return _TARGET_CACHE[key]
 

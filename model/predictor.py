@@ -23,6 +23,9 @@ import torch
 
 from model.attention import DEFAULT_DISCARD_RATIO, cross_attention_maps, encoder_attention_map, grid_to_frame
 from model.bspline import tokens_to_curve
+from model.refine import RefineConfig, refine_tokens
+
+DEFAULT_REFINE = RefineConfig()  # frozen: safe to share
 
 DEFAULT_CHECKPOINT_NAME = "splineformer_small.safetensors"
 CURVE_SAMPLES = 200
@@ -86,8 +89,10 @@ class ShapePredictor:
         device: str = "cpu",
         discard_ratio: float = DEFAULT_DISCARD_RATIO,
         checkpoint_path: Path | None = None,
+        refine: RefineConfig | None = DEFAULT_REFINE,
     ):
         self.model = model.to(device).eval()
+        self.refine = refine  # None: the network's spline as it is (model/refine.py)
         self.checkpoint_path = checkpoint_path
         self.document = document or {}
         self.device = torch.device(device)
@@ -95,7 +100,9 @@ class ShapePredictor:
         self.config = model.config
 
     @classmethod
-    def load(cls, path: str | Path | None = None, device: str = "cpu") -> ShapePredictor:
+    def load(
+        cls, path: str | Path | None = None, device: str = "cpu", refine: RefineConfig | None = DEFAULT_REFINE
+    ) -> ShapePredictor:
         """From a checkpoint (default: the shipped static/splineformer_small.safetensors)."""
         from model.checkpoint import load_checkpoint
 
@@ -106,7 +113,7 @@ class ShapePredictor:
         model, document = load_checkpoint(path, device=device)
         if document["model"] != "splineformer":
             raise ValueError(f"checkpoint {path} holds a {document['model']!r} model, not a SplineFormer")
-        return cls(model, document, device, checkpoint_path=Path(path))
+        return cls(model, document, device, checkpoint_path=Path(path), refine=refine)
 
     @property
     def image_size_px(self) -> int:
@@ -140,9 +147,10 @@ class ShapePredictor:
         for i, image in enumerate(images):
             height, width = image.shape[:2]
             n = int(lengths[i])
-            results.append(
-                self._one(tokens[i, :n], float(eos[i, n - 1]), (height, width), pooled[i], generation, i, attention)
-            )
+            own = tokens[i, :n]
+            if self.refine is not None:  # snapped onto the wire in the model's frame (model/refine.py)
+                own = refine_tokens(batch[i, 0].cpu().numpy(), own, self.refine)
+            results.append(self._one(own, float(eos[i, n - 1]), (height, width), pooled[i], generation, i, attention))
         elapsed_ms = (time.perf_counter() - start) * 1000.0 / len(images)
         return [_with_latency(r, elapsed_ms) for r in results]
 

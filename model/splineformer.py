@@ -227,21 +227,27 @@ class DecoderLayer(nn.Module):
         x = self.norm3(x + self.dropout(self.ffn(x)))
         return x, weights
 
+    def fused_self_qkv(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """Self-attention query, key and value projections as one (3d, d) weight and (3d,) bias."""
+        sa = self.self_attn
+        return torch.cat([sa.q_proj.weight, sa.kv_proj.weight]), torch.cat([sa.q_proj.bias, sa.kv_proj.bias])
+
     def step_cached(
         self,
         x: torch.Tensor,  # (B, 1, d) the newest position
         cache: torch.Tensor,  # (2, B, h, L, dh) this layer's self-attention keys/values; row `step` is written
         step: int,
         cross_kv: tuple[torch.Tensor, torch.Tensor],  # (B, h, N, dh) each
+        self_qkv: tuple[torch.Tensor, torch.Tensor],  # fused_self_qkv(), made once per generation
         need_weights: bool = False,
     ) -> tuple[torch.Tensor, torch.Tensor | None]:
         """One decoding step in eval mode, the same maths as forward() in fewer, functional calls."""
         sa, ca = self.self_attn, self.cross_attn
         batch, _, d = x.shape
         heads, head_dim = sa.num_heads, sa.head_dim
-        q = F.linear(x, sa.q_proj.weight, sa.q_proj.bias).view(batch, heads, 1, head_dim)
-        kv = F.linear(x, sa.kv_proj.weight, sa.kv_proj.bias).view(batch, 2, heads, head_dim)
-        cache[:, :, :, step] = kv.transpose(0, 1)
+        qkv = F.linear(x, *self_qkv).view(batch, 3, heads, head_dim)  # query, key, value of the new token
+        q = qkv[:, 0, :, None]  # (B, h, 1, dh)
+        cache[:, :, :, step] = qkv[:, 1:].transpose(0, 1)
         att = F.scaled_dot_product_attention(q, cache[0, :, :, : step + 1], cache[1, :, :, : step + 1])
         att = F.linear(att.reshape(batch, 1, d), sa.out_proj.weight, sa.out_proj.bias)
         x = F.layer_norm(x + att, (d,), self.norm1.weight, self.norm1.bias, self.norm1.eps)
@@ -447,6 +453,7 @@ class SplineFormer(nn.Module):
         batch = first.shape[0]
         max_len = self.config.max_tokens
         cross_kv = [layer.cross_attn.project_kv(memory) for layer in self.decoder]
+        self_qkv = [layer.fused_self_qkv() for layer in self.decoder]
         heads, head_dim = self.config.num_heads, self.config.d_model // self.config.num_heads
         # Self-attention cache: (layers, 2, B, h, L, dh); step i writes row i and attends to rows 0..i.
         cache = memory.new_zeros(len(self.decoder), 2, batch, heads, max_len, head_dim)
@@ -463,7 +470,9 @@ class SplineFormer(nn.Module):
             weights = None
             for index, layer in enumerate(self.decoder):
                 last = index == len(self.decoder) - 1
-                x, weights = layer.step_cached(x, cache[index], step, cross_kv[index], need_weights=need_weights and last)
+                x, weights = layer.step_cached(
+                    x, cache[index], step, cross_kv[index], self_qkv[index], need_weights=need_weights and last
+                )
             next_token, eos_logit = self.heads(x, current)
             prob = torch.sigmoid(eos_logit[:, 0])
             eos_prob[:, step] = torch.where(done, eos_prob[:, step], prob)

@@ -47,6 +47,8 @@ class TrainConfig:
     save_every_min: float = 3.0  # checkpoint interval inside an epoch
     num_threads: int = 2  # torch CPU threads
     augment: bool = True  # random gain/offset/noise on the frames
+    token_noise_px: float = 0.0  # random-walk noise on the teacher-forced input tokens (px at the model's size)
+    control_spacing_px: float | None = None  # spline targets: one control point per this much arc length
     overrides: dict = field(default_factory=dict)  # SplineFormerConfig / UNetConfig fields to change
 
     def __post_init__(self) -> None:
@@ -56,6 +58,8 @@ class TrainConfig:
             raise ValueError(f"model must be 'splineformer' or 'unet', got {self.model!r}")
         if self.epochs < 1 or self.batch_size < 1 or self.lr <= 0:
             raise ValueError("epochs and batch_size must be >= 1 and lr > 0")
+        if self.token_noise_px < 0:
+            raise ValueError(f"token_noise_px must be >= 0, got {self.token_noise_px}")
         if not 0 < self.val_fraction < 1:
             raise ValueError(f"val_fraction must be in (0, 1), got {self.val_fraction}")
 
@@ -111,7 +115,26 @@ def augment_images(images: torch.Tensor, generator: torch.Generator) -> torch.Te
     return (images * gain + offset + noise).clamp_(-1.5, 1.5)
 
 
-def batch_loss(model: nn.Module, cache: FrameCache, index: np.ndarray, device, generator, augment: bool, kind: str):
+def noisy_tokens(tokens: torch.Tensor, mask: torch.Tensor, noise_px: float, size_px: int, generator) -> torch.Tensor:
+    """Teacher-forcing inputs (B, L, 3) with a random walk of about `noise_px` added to the points.
+
+    Greedy decoding feeds the network its own, slightly wrong, tokens and every control point is an offset
+    from the previous one, so errors pile up along the wire; seeing drifted inputs against true targets
+    teaches the decoder to steer back onto the wire. A quarter of the samples stay clean.
+    """
+    batch, length, _ = tokens.shape
+    sigma = noise_px / size_px
+    steps = torch.randn(batch, length, 2, generator=generator) * (0.5 * sigma)
+    jitter = torch.randn(batch, length, 2, generator=generator) * sigma
+    keep = (torch.rand(batch, 1, 1, generator=generator) < 0.75).float()
+    offset = (steps.cumsum(dim=1) + jitter) * keep * mask[..., None].float().cpu()
+    return tokens + torch.cat([torch.zeros(batch, length, 1), offset], dim=-1).to(tokens.device, tokens.dtype)
+
+
+def batch_loss(
+    model: nn.Module, cache: FrameCache, index: np.ndarray, device, generator, augment: bool, kind: str,
+    token_noise_px: float = 0.0,
+):
     tindex = torch.from_numpy(index)
     images = cache.normalised_images(tindex)
     if augment:
@@ -130,8 +153,11 @@ def batch_loss(model: nn.Module, cache: FrameCache, index: np.ndarray, device, g
     from model.loss import spline_loss
 
     tokens, eos, mask = (t[tindex].to(device, non_blocking=True) for t in (cache.tokens, cache.eos, cache.mask))
+    inputs = tokens
+    if token_noise_px > 0:
+        inputs = noisy_tokens(tokens, mask, token_noise_px, cache.image_size_px, generator)
     with amp:
-        outputs = model(images, tokens)
+        outputs = model(images, inputs)
     return spline_loss(outputs, tokens, eos, mask)
 
 
@@ -186,7 +212,10 @@ def train(config: TrainConfig, resume: bool = False, progress: bool = True, init
     else:
         model = build_model(config)
     mcfg = model.config
-    cache = load_frame_cache(list(config.data_dirs), mcfg.image_size_px, getattr(mcfg, "max_tokens", 23))
+    cache = load_frame_cache(
+        list(config.data_dirs), mcfg.image_size_px, getattr(mcfg, "max_tokens", 23),
+        control_spacing_px=config.control_spacing_px,
+    )
     train_idx, val_idx = split_videos(cache, config.val_fraction, config.seed)
     rng = np.random.default_rng(config.seed)
     if len(val_idx) > config.val_frames:
@@ -235,7 +264,9 @@ def train(config: TrainConfig, resume: bool = False, progress: bool = True, init
             index = perm[batch * config.batch_size : (batch + 1) * config.batch_size]
             for group in optimizer.param_groups:
                 group["lr"] = learning_rate(state["step"], total_steps, config)
-            loss, parts = batch_loss(model, cache, index, env.device, generator, config.augment, config.model)
+            loss, parts = batch_loss(
+                model, cache, index, env.device, generator, config.augment, config.model, config.token_noise_px
+            )
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             nn.utils.clip_grad_norm_(model.parameters(), config.grad_clip)

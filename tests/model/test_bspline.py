@@ -163,3 +163,22 @@ def test_rasterize_curve_thickness():
     thick = rasterize_curve(line, (100, 100), thickness_px=5)
     assert thin[50, 50] == 255 and thin[49, 50] == 0 and thin[51, 50] == 0 and thin[45, 50] == 0
     assert thick[48, 50] == 255 and thick.sum() > 3 * thin.sum()
+
+
+def test_control_spacing_sets_the_count_from_the_arc_length():
+    points = _arc(num=30, radius=80.0)  # 144 px of arc
+    by_tolerance = fit_polyline(points, image_size_px=(256, 256))
+    spaced = fit_polyline(points, image_size_px=(256, 256), control_spacing_px=24.0)
+    assert spaced.control_points == int(np.ceil(spaced.curve.length_px / 24.0)) + 1 == 7
+    assert spaced.control_points > by_tolerance.control_points
+    assert spaced.fit_error_px <= by_tolerance.fit_error_px
+    capped = fit_polyline(points, image_size_px=(256, 256), control_spacing_px=2.0, max_control_points=12)
+    assert capped.control_points == 12
+    with pytest.raises(ValueError, match="control_spacing_px"):
+        fit_polyline(points, control_spacing_px=0.0)
+
+
+def test_control_spacing_on_a_two_point_polyline():
+    fit = fit_polyline(np.array([[10.0, 10.0], [200.0, 10.0]]), image_size_px=(256, 256), control_spacing_px=24.0)
+    assert fit.control_points == 9  # 190 px / 24 -> 8 spans -> 9 points, after densifying the segment
+    np.testing.assert_allclose(fit.curve.sample(15)[:, 1], 10.0, atol=1e-6)

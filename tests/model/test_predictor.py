@@ -93,3 +93,18 @@ def test_unusable_frames_raise_clear_errors(bad, message):
 def test_missing_checkpoint_names_the_file(tmp_path):
     with pytest.raises(FileNotFoundError, match="missing.safetensors"):
         ShapePredictor.load(tmp_path / "missing.safetensors")
+
+
+def test_refinement_is_applied_to_the_network_spline(predictor):
+    from model.refine import refine_tokens
+
+    frame = _frame(32, seed=5)
+    raw = ShapePredictor(predictor.model, predictor.document, refine=None).predict(frame, attention=False)
+    refined = predictor.predict(frame, attention=False)
+    with torch.inference_mode():
+        generation = predictor.model.generate(predictor.preprocess(frame)[None])
+    network = generation.tokens[0, : int(generation.lengths[0])].numpy()
+    np.testing.assert_allclose(raw.tokens, network, atol=1e-6)
+    expected = refine_tokens(predictor.preprocess(frame)[0].numpy(), network, predictor.refine)
+    np.testing.assert_allclose(refined.tokens, expected, atol=1e-6)
+    np.testing.assert_array_equal(refined.tokens[:, 0], raw.tokens[:, 0])  # same knots

@@ -40,9 +40,12 @@ def test_train_resume_evaluate_bench(data, tmp_path, capsys):
     tuned = tmp_path / "tuned"
     assert main(["train", "--data", str(data), "--out", str(tuned), "--init", str(run / "last.safetensors"),
                  "--epochs", "1", "--batch-size", "8", "--val-fraction", "0.3", "--warmup-steps", "2", "--threads", "1",
-                 "--no-progress"]) == 0
+                 "--no-progress", "--token-noise-px", "1", "--control-spacing-px", "8"]) == 0
     tuned_doc = json.loads((tuned / "last.json").read_text())
     assert tuned_doc["config"]["d_model"] == 32 and tuned_doc["meta"]["step"] == first["meta"]["step"]
+    assert tuned_doc["meta"]["train_config"]["token_noise_px"] == 1.0
+    assert tuned_doc["meta"]["train_config"]["control_spacing_px"] == 8.0
+    assert (data / ".splineformer_cache_32px_10tok_8sp.pt").is_file()  # spaced targets cached apart
 
     unet_run = tmp_path / "unet"
     assert main(["train", "--model", "unet", "--data", str(data), "--out", str(unet_run), "--epochs", "1",
