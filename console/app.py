@@ -17,6 +17,7 @@ says so.
 from __future__ import annotations
 
 import contextlib
+import gc
 import ipaddress
 import multiprocessing as mp
 import queue
@@ -26,8 +27,6 @@ import time
 from collections import deque
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
-
-import numpy as np
 
 from console.control_process import ControlConfig, control_main, make_channels
 from console.inference_worker import (
@@ -49,7 +48,7 @@ from console.messages import (
     WorkerEvent,
 )
 from console.modes import Mode, ModeMachine, Transition
-from console.overlay import OverlayOptions, render_plane
+from console.overlay import EncodedFrame, OverlayOptions, encode_frame, render_plane
 
 TARGETS = ("bca", "lcca")
 JOG_HZ = 20.0  # hold-to-jog callback rate; one move request per callback
@@ -86,7 +85,8 @@ class ConsoleConfig:
     stale_frame_s: float = 0.5  # AUTONOMOUS stops when the newest processed frame is older than this
     min_confidence: float = 0.5  # AUTONOMOUS holds still below this EOS confidence ...
     max_bad_predictions: int = 3  # ... and stops after this many invalid/low-confidence frames in a row
-    display_size_px: int = 512  # frames are shown at this height in the browser
+    display_size_px: int = 384  # frames are shown at this height in the browser (the simulator renders 256 px;
+    # 384 keeps the overlay lines crisp and cut frame -> browser by ~20 ms against 512 on the loaded 2-core box)
     seed: int = 500000  # simulator: first anatomy seed (as `navigate`: anatomies never used in training)
     target: str = "bca"  # first target
     wire: str = "angled"  # simulator wire
@@ -163,6 +163,10 @@ class ConsoleApp:
         self._frame_times: deque = deque(maxlen=30)
         self.display_latency_ms: deque = deque(maxlen=200)
         self.frame_wall_s: dict[int, float] = {}  # frame_id -> wall-clock acquisition time (benchmark)
+        self.frame_shown_wall_s: dict[int, float] = {}  # frame_id -> wall-clock time handed to viser (benchmark)
+        # Where each displayed frame's time went (ms): acquired -> model start, model, policy, model end -> GUI
+        # thread, GUI (autonomy step, overlay, JPEG, hand-over to viser).
+        self.frame_path_ms: deque = deque(maxlen=400)
         self.model_latency_ms: deque = deque(maxlen=200)
         self.stop_latency_ms: deque = deque(maxlen=50)
         self.stop_acks: deque = deque(maxlen=100)  # StopAck from the control process
@@ -182,6 +186,7 @@ class ConsoleApp:
         self.source_note: str | None = None
         self._threads: list[threading.Thread] = []
         self._stopping = threading.Event()
+        self.shutdown_reason: str | None = None  # set by request_shutdown (a signal): serve_forever returns
         self.planes: tuple[str, ...] = ()
         self.joystick = None  # console.joystick_bridge.JoystickBridge with --joystick
 
@@ -194,7 +199,8 @@ class ConsoleApp:
         env_options = {} if cfg.image_size_px is None else {"image_size_px": int(cfg.image_size_px)}
         control_config = ControlConfig(
             robot=cfg.robot, serial_port=cfg.serial_port, rate_hz=cfg.control_rate_hz,
-            publish_frames=cfg.source == "sim", seed=cfg.seed, target=cfg.target, wire=cfg.wire,
+            publish_frames=cfg.source == "sim", frames_on_demand=cfg.source == "sim", seed=cfg.seed,
+            target=cfg.target, wire=cfg.wire,
             env_options=env_options, plant_factory=factories.get("plant"),
         )
         if cfg.source != "sim":
@@ -203,6 +209,8 @@ class ConsoleApp:
             parse_source(cfg.source)  # a bad --source fails here, before anything starts
         self.inference_channels = make_inference_channels(self.ctx, self.channels.frames)
         self.inference_channels.position = self.channels.position
+        if cfg.source == "sim":
+            self.inference_channels.frame_request = self.channels.frame_request
         inference_config = InferenceConfig(
             checkpoint=cfg.checkpoint, policy_checkpoint=cfg.policy_checkpoint, source=cfg.source,
             predictor_factory=factories.get("predictor"), policy_factory=factories.get("policy"),
@@ -220,6 +228,8 @@ class ConsoleApp:
         self.inference_proc.start()
         self._put(self.inference_channels.commands, PolicyTarget(self.target))
         self._start_server()
+        gc.collect()
+        gc.freeze()  # everything loaded so far (viser, rerun, numpy) is never scanned again: short GC pauses
         for target, name in ((self._result_loop, "results"), (self._status_loop, "status"),
                              (self._supervisor_loop, "supervisor"), (self._mode_event_loop, "mode-events")):
             thread = threading.Thread(target=target, name=name, daemon=True)
@@ -247,7 +257,7 @@ class ConsoleApp:
     def wait_ready(self, timeout_s: float = 120.0) -> bool:
         """Block until both workers reported ready and a first frame was processed (or a worker died)."""
         deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline:
+        while time.monotonic() < deadline and self.shutdown_reason is None:
             if self.worker_dead:
                 raise RuntimeError(self.worker_dead)
             if all(self.workers_ready.values()) and self.frames_processed > 0:
@@ -270,7 +280,10 @@ class ConsoleApp:
             if proc is not None:
                 proc.join(timeout=5.0)
                 if proc.is_alive():
-                    proc.terminate()
+                    proc.terminate()  # SIGTERM: the worker's handler leaves its loop (the robot is stopped)
+                    proc.join(timeout=2.0)
+                if proc.is_alive():
+                    proc.kill()  # stuck in native code: never hang the console's exit on it
                     proc.join(timeout=2.0)
         for thread in self._threads:
             thread.join(timeout=2.0)
@@ -470,22 +483,30 @@ class ConsoleApp:
         with self._last_command_lock:
             command = self.last_command
             self.last_command = None
-        # Display: one render per distinct overlay setting, pushed to every session that may see frames.
+        # Display: one render and one JPEG per distinct overlay setting, the same bytes to every session.
         sessions = [s for s in list(self.sessions.values()) if s.authenticated]
         info = self._frame_info(result)
-        rendered: dict[OverlayOptions, dict[str, np.ndarray]] = {}
+        encoded: dict[OverlayOptions, EncodedFrame] = {}
         for session in sessions:
             options = session.overlay
-            if options not in rendered:
-                rendered[options] = {
+            if options not in encoded:
+                encoded[options] = encode_frame({
                     plane: render_plane(result.frame.images[plane], result.predictions.get(plane),
                                         result.frame.target_px.get(plane), options, plane.upper())
                     for plane in self.planes
-                }
-            self._show_frames(session, rendered[options], info)
-        display_ms = (time.monotonic() - result.frame.acquired_s) * 1e3
+                }, self.config.jpeg_quality)
+            self._show_frames(session, encoded[options], info)
+        shown = time.monotonic()
+        display_ms = (shown - result.frame.acquired_s) * 1e3
         if sessions:
             self.display_latency_ms.append(display_ms)
+            started = result.done_s - (result.model_latency_ms + result.policy_latency_ms) / 1e3
+            self.frame_path_ms.append(((started - result.frame.acquired_s) * 1e3, result.model_latency_ms,
+                                       result.policy_latency_ms, (now - result.done_s) * 1e3, (shown - now) * 1e3))
+            self.frame_shown_wall_s[result.frame.frame_id] = time.time()
+            if len(self.frame_shown_wall_s) > 2000:
+                for key in sorted(self.frame_shown_wall_s)[:1000]:
+                    del self.frame_shown_wall_s[key]
         if self.recorder is not None:
             from console.recorder import FrameRecord
 
@@ -697,10 +718,10 @@ class ConsoleApp:
         """STOP works from any authenticated browser, also a watching one: stopping is always safe."""
         return session.authenticated
 
-    def _show_frames(self, session: ClientSession, frames: dict[str, np.ndarray], info: str) -> None:
+    def _show_frames(self, session: ClientSession, frame: EncodedFrame, info: str) -> None:
         from console import gui
 
-        gui.show_frames(self, session, frames, info)
+        gui.show_frames(self, session, frame, info)
 
     def _frame_info(self, result: InferenceResult) -> str:
         frame = result.frame
@@ -764,10 +785,15 @@ class ConsoleApp:
             "target": self.target,
         }
 
+    def request_shutdown(self, why: str = "shutdown requested") -> None:
+        """Ask serve_forever / wait_ready to return (safe from a signal handler: one attribute store)."""
+        self.shutdown_reason = why
+
     def serve_forever(self) -> None:
+        """Serve until close() or request_shutdown() (SIGTERM/SIGINT), then close everything down."""
         try:
-            while not self._stopping.wait(0.5):
-                pass
+            while self.shutdown_reason is None and not self._stopping.is_set():
+                time.sleep(0.1)  # a signal handler runs between these sleeps
         finally:
             self.close()
 

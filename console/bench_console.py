@@ -49,6 +49,10 @@ WATCH_JS = """
 """
 
 
+# The parts of frame -> web server, per displayed frame (ConsoleApp.frame_path_ms).
+PATH_PARTS = ("wait_for_model", "model", "policy", "to_gui", "gui")
+
+
 def _free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -63,13 +67,14 @@ def _stats(values) -> dict:
 
 
 def run(seconds: float = 20.0, stops: int = 10, checkpoint: str | None = None, policy_checkpoint: str | None = None,
-        browser: bool = True, factories: dict | None = None) -> dict:
+        browser: bool = True, factories: dict | None = None, display: dict | None = None) -> dict:
     from console.app import ConsoleApp, ConsoleConfig
     from console.modes import Mode
 
     runs = Path(tempfile.mkdtemp(prefix="bench-console-"))
     app = ConsoleApp(ConsoleConfig(http_port=_free_port(), runs_dir=runs, checkpoint=checkpoint,
-                                   policy_checkpoint=policy_checkpoint, control_factories=factories or {}))
+                                   policy_checkpoint=policy_checkpoint, control_factories=factories or {},
+                                   **(display or {})))
     app.start()
     playwright = context = None
     profile = tempfile.mkdtemp(prefix="bench-chromium-")
@@ -95,14 +100,17 @@ def run(seconds: float = 20.0, stops: int = 10, checkpoint: str | None = None, p
         # --- frames/s while the policy drives ------------------------------------------------------------
         app.modes.request_teleop()
         faults = 0
-        t0, f0 = time.monotonic(), app.frames_processed
+        episodes: list[bool] = []  # episodes that ended while the policy drove (True: target reached)
+        t0, f0, wall_t0_ms = time.monotonic(), app.frames_processed, time.time() * 1e3
         steps0 = app.latest_status.tick if app.latest_status else 0
         app.display_latency_ms.clear()
         app.model_latency_ms.clear()
+        app.frame_path_ms.clear()
         moved_mm = app.latest_status.advance_mm
         while time.monotonic() - t0 < seconds:
             if app.modes.mode is not Mode.AUTONOMOUS:
                 if app.latest_status and app.latest_status.episode_done:
+                    episodes.append(app.latest_status.episode_success)
                     app.new_episode()
                     time.sleep(2.0)
                 transition = app.request_autonomy()
@@ -114,16 +122,24 @@ def run(seconds: float = 20.0, stops: int = 10, checkpoint: str | None = None, p
         out["frames"] = frames
         out["fps_end_to_end"] = frames / elapsed
         out["autonomy_restarts"] = faults
+        out["episodes_ended"] = len(episodes)  # each costs a reset (a new anatomy) and 2 s without driving
+        out["episodes_target_reached"] = sum(episodes)
         out["control_rate_hz"] = app.latest_status.rate_hz if app.latest_status else None
         out["control_ticks"] = (app.latest_status.tick if app.latest_status else 0) - steps0
         out["policy_moved_mm"] = (app.latest_status.advance_mm - moved_mm) if app.latest_status else None
         out["model_latency_ms"] = _stats(app.model_latency_ms)
         out["frame_to_server_ms"] = _stats(app.display_latency_ms)
+        path = np.asarray(list(app.frame_path_ms), float).reshape(-1, 5)  # (frames, 5) ms
+        for i, name in enumerate(PATH_PARTS):
+            out[f"path_{name}_ms"] = _stats(path[:, i])
         if page is not None:
-            seen = page.evaluate("() => window.__sf")
+            # Only frames the browser showed while the policy drove (not those of the page's first seconds).
+            seen = [(t_ms, fid) for t_ms, fid in page.evaluate("() => window.__sf") if t_ms >= wall_t0_ms]
             latencies = [t_ms - app.frame_wall_s[fid] * 1e3 for t_ms, fid in seen if fid in app.frame_wall_s]
             out["frame_to_browser_ms"] = _stats(latencies)
-            out["browser_frames_per_s"] = len([1 for t_ms, _ in seen if t_ms / 1e3 >= time.time() - elapsed - 1]) / elapsed
+            out["path_server_to_browser_ms"] = _stats(t_ms - app.frame_shown_wall_s[fid] * 1e3 for t_ms, fid in seen
+                                                      if fid in app.frame_shown_wall_s)
+            out["browser_frames_per_s"] = len(seen) / elapsed
         # --- STOP -> robot ---------------------------------------------------------------------------------
         seen_ms, ended_ms = [], []
         for _ in range(stops):
@@ -229,6 +245,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--checkpoint", default=None, help="shape model (default: static/)")
     parser.add_argument("--policy-checkpoint", default=None, help="policy (default: static/)")
     parser.add_argument("--no-browser", action="store_true", help="no headless Chromium (no browser latency)")
+    parser.add_argument("--display-px", type=int, default=None, help="browser frame height (default: the console's)")
+    parser.add_argument("--jpeg-quality", type=int, default=None, help="browser JPEG quality (default: the console's)")
     parser.add_argument("--grbl", action="store_true",
                         help="also time STOP on the GRBL path (fake GRBL 1.1 board on a pseudo-terminal)")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
@@ -237,7 +255,10 @@ def main(argv: list[str] | None = None) -> int:
         print(f"bench_console: error: {CHROMIUM} not found (use --no-browser)", file=sys.stderr)
         return 2
     try:
-        out = run(args.seconds, args.stops, args.checkpoint, args.policy_checkpoint, browser=not args.no_browser)
+        display = {k: v for k, v in (("display_size_px", args.display_px), ("jpeg_quality", args.jpeg_quality))
+                   if v is not None}
+        out = run(args.seconds, args.stops, args.checkpoint, args.policy_checkpoint, browser=not args.no_browser,
+                  display=display)
         if args.grbl:
             out.update(run_grbl_stop(args.stops))
     except (RuntimeError, FileNotFoundError, ValueError, OSError) as error:
@@ -249,11 +270,15 @@ def main(argv: list[str] | None = None) -> int:
     print(f"CPU cores: {out['cpu_count']}, load average {out['load_average_1min_start']:.1f} -> "
           f"{out['load_average_1min_end']:.1f}")
     print(f"frames/s end to end (sim + model on both planes + policy + GUI): {out['fps_end_to_end']:.1f} "
-          f"({out['frames']} frames in {out['seconds']:.1f} s, control loop {out['control_rate_hz'] or 0:.1f} Hz)")
+          f"({out['frames']} frames in {out['seconds']:.1f} s, control loop {out['control_rate_hz'] or 0:.1f} Hz, "
+          f"{out['episodes_ended']} episode(s) ended, {out['episodes_target_reached']} at the target)")
     print(f"shape model latency (both planes): {_fmt(out['model_latency_ms'])}")
     print(f"frame -> web server: {_fmt(out['frame_to_server_ms'])}")
     if "frame_to_browser_ms" in out:
         print(f"frame -> browser: {_fmt(out['frame_to_browser_ms'])}")
+    print("  where the time goes (medians): " + ", ".join(
+        f"{name.replace('_', ' ')} {out[f'path_{name}_ms']['median'] or 0:.1f} ms"
+        for name in (*PATH_PARTS, "server_to_browser") if f"path_{name}_ms" in out))
     print(f"STOP -> control process latched, robot queue dropped: {_fmt(out['stop_to_control_process_ms'])}")
     print(f"STOP -> simulator motion ended (in-flight step done): {_fmt(out['stop_to_motion_ended_ms'])}")
     if "grbl_stop_to_control_process_ms" in out:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import shutil
+import signal
 import subprocess
 import sys
 from pathlib import Path
@@ -68,6 +69,23 @@ def run_console(args: argparse.Namespace) -> int:
         if path is not None and not Path(path).exists() and not Path(path).with_suffix(".json").exists():
             raise FileNotFoundError(f"{label} {path}: file not found")
     app = ConsoleApp(config)
+    previous = _on_signals(app)  # SIGTERM / SIGINT: stop the robot, join the workers, close the recording
+    try:
+        return _serve(app, config)
+    finally:
+        for signum, handler in previous.items():
+            signal.signal(signum, handler)
+
+
+def _on_signals(app) -> dict:
+    """SIGTERM and SIGINT ask the console to shut down cleanly (the handler only stores the reason)."""
+    def handler(received: int, _frame) -> None:
+        app.request_shutdown(f"{signal.Signals(received).name} received")
+
+    return {signum: signal.signal(signum, handler) for signum in (signal.SIGTERM, signal.SIGINT)}
+
+
+def _serve(app, config) -> int:
     port = app.start()
     host = "127.0.0.1" if config.host in ("0.0.0.0", "::") else config.host
     print(f"SplineFormer console: http://{host}:{port}  (Ctrl-C to quit)", flush=True)
@@ -75,14 +93,17 @@ def run_console(args: argparse.Namespace) -> int:
         print(f"recording this run to {app.run_path}", flush=True)
     try:
         ready = app.wait_ready(timeout_s=180.0)
-        print("console ready: frames are flowing" if ready else "console up, still waiting for the first frame",
-              flush=True)
+        if app.shutdown_reason is None:
+            print("console ready: frames are flowing" if ready else "console up, still waiting for the first frame",
+                  flush=True)
         app.serve_forever()
     except RuntimeError as error:
         app.close()
         raise CommandError(str(error)) from None
     except KeyboardInterrupt:
         app.close()
+    if app.shutdown_reason:
+        print(f"console stopped ({app.shutdown_reason}): robot stopped, workers ended, recording closed", flush=True)
     if app.run_path:
         print(f"run saved: splineformer review {app.run_path}", flush=True)
     return 0
@@ -99,19 +120,27 @@ def rerun_executable() -> str:
     return found
 
 
+def viewer_command(path: Path) -> list[str]:
+    """The command `splineformer review` runs: the Rerun viewer on this recording."""
+    return [rerun_executable(), str(path)]
+
+
 def run_review(args: argparse.Namespace) -> int:
     path: Path = args.run
     if not path.is_file():
         raise FileNotFoundError(f"{path}: recording not found (recordings are in runs/ by default)")
     if path.suffix != ".rrd":
         raise ValueError(f"{path}: not a Rerun recording (.rrd)")
+    from console.recorder import check_recording
+
+    check_recording(path)  # a file that is no recording is refused here, in one line
     if args.export_demos is not None:
         from console.recorder import export_demonstrations
 
         written = export_demonstrations(path, args.export_demos, target=args.target)
         print(f"wrote {written}")
         return 0
-    command = [rerun_executable(), str(path)]
+    command = viewer_command(path)
     print(" ".join(command), flush=True)
     try:
         return subprocess.call(command)

@@ -36,7 +36,7 @@ from console.messages import (
     StopAck,
     WorkerEvent,
 )
-from console.signals import SharedFlag, StopSignal
+from console.signals import SharedFlag, StopSignal, WakeFlag, leave_on_signals
 
 ROBOT_KINDS = ("sim", "grbl")
 
@@ -50,7 +50,8 @@ class ControlConfig:
     rate_hz: float | None = None  # control ticks per second (None: the simulator's real time, 20 for GRBL)
     max_command_age_s: float = 0.3  # move requests older than this are ignored (watchdog)
     publish_frames: bool = True  # simulator only: render and publish frames (False when another source is used)
-    fluoro_fps: float = 20.0  # simulator only: fluoroscopy frames per second
+    fluoro_fps: float = 20.0  # simulator only: fluoroscopy frames per second (at most, with frames_on_demand)
+    frames_on_demand: bool = False  # simulator only: acquire a frame when the model asks for one (no queue wait)
     settle_ticks: int = 3  # simulator only: physics keeps running this many ticks after the last move
     policy_wait_s: float = 0.3  # simulator autonomy: how long a tick waits for the policy's answer
     seed: int = 0  # simulator: anatomy seed of the first episode
@@ -113,14 +114,30 @@ class _SimSnapshot:
     distance_to_target_mm: float
 
 
-class SimPlant:
+class _SafetyPlant:
+    """What both plants share: a robot behind hardware.safety's layer, whose new events become warnings."""
+
+    robot = None  # hardware.safety.SafetyLayer
+    _safety_seen_s = -1e18
+
+    def _tick_result(self, status, warning: str | None, **fields) -> TickResult:
+        """The tick's result from the robot's status; without a warning of its own, the newest safety note."""
+        notes, self._safety_seen_s = safety_warnings(self.robot, self._safety_seen_s)
+        return TickResult(connected=status.connected, alarm=status.alarm,
+                          warning=warning or (notes[-1] if notes else None), **fields)
+
+
+class SimPlant(_SafetyPlant):
     """The simulator: a NavigationEnv (physics only) stepped once per tick, plus a fluoroscope thread.
 
     Physics: one env step (`control_dt_s` of simulated time) per tick with the tick's action; when the wire
     has been still for `settle_ticks`, physics pauses (nothing moves) until the next move.
-    Fluoroscope: like a real imager it acquires at its own rate (`fluoro_fps`). The first frame after a
-    physics step is the env's own rendering of that step (exactly the frame `splineformer navigate` gives
-    the policy); the frames in between render the same wire state again with fresh noise and dose.
+    Fluoroscope: free-running, like a real imager it acquires at its own rate (`fluoro_fps`); on demand
+    (`frames_on_demand`, what the console uses) it acquires when the model asks for the next frame, at most
+    `fluoro_fps` times a second, so a frame never waits in a queue while the model is busy with an older one
+    and no frame is rendered only to be dropped. The first frame after a physics step is the env's own
+    rendering of that step (exactly the frame `splineformer navigate` gives the policy), published at once
+    when the model is waiting; the frames in between render the same wire state again with fresh noise and dose.
     After an episode ends the wire is not moved until a NewEpisode.
     """
 
@@ -228,20 +245,10 @@ class SimPlant:
         snap = self.snapshot
         status = self.robot.status()
         state = "Jog" if stepped is not None and moving and status.state == "Idle" else status.state
-        notes, self._safety_seen_s = safety_warnings(self.robot, self._safety_seen_s)
-        warning = warning or (notes[-1] if notes else None)
-        return TickResult(
-            connected=status.connected,
-            state=state,
-            advance_mm=snap.inserted_mm,
-            rotate_deg=snap.rotation_deg,
-            alarm=status.alarm,
-            target=self.target,
-            distance_to_target_mm=snap.distance_to_target_mm,
-            tip_force_n=snap.tip_force_n,
-            episode_done=self.done,
-            episode_success=self.success,
-            warning=warning,
+        return self._tick_result(
+            status, warning, state=state, advance_mm=snap.inserted_mm, rotate_deg=snap.rotation_deg,
+            target=self.target, distance_to_target_mm=snap.distance_to_target_mm, tip_force_n=snap.tip_force_n,
+            episode_done=self.done, episode_success=self.success,
         )
 
     # --- fluoroscope (its own thread) ------------------------------------------------------------------
@@ -271,26 +278,51 @@ class SimPlant:
             step_index=snap.step_index,
         )
 
-    def start_frames(self, publish, shutdown) -> None:
-        """Acquire frames at `fluoro_fps` until `shutdown` is set; `publish(FrameMsg)` must not block."""
+    def _step_frame_pending(self) -> bool:
+        snap = self.snapshot
+        return bool(snap.step_images) and (self._episode, snap.step_index) != self._published_step
+
+    def start_frames(self, publish, shutdown, request=None) -> None:
+        """Acquire frames until `shutdown` is set; `publish(FrameMsg)` must not block.
+
+        request None: free-running at `fluoro_fps`. request (a console.signals.WakeFlag the model sets when
+        it wants the next frame): one frame per request, at most `fluoro_fps` a second; a physics step's own
+        frame goes out as soon as it is wanted.
+        """
         if not self.config.publish_frames:
             return
+        period_s = 1.0 / self.config.fluoro_fps
 
-        def run() -> None:
-            period_s = 1.0 / self.config.fluoro_fps
+        def acquire() -> None:
+            self._new_state.clear()
+            try:
+                publish(self.render_frame())
+            except Exception as error:  # noqa: BLE001 - a failed render is reported, the loop goes on
+                publish(WorkerEvent("control", "warning", f"fluoroscopy render failed: {error}"))
+
+        def free_running() -> None:
             next_s = time.monotonic()
             while not shutdown.is_set():
-                self._new_state.clear()
-                try:
-                    publish(self.render_frame())
-                except Exception as error:  # noqa: BLE001 - a failed render is reported, the loop goes on
-                    publish(WorkerEvent("control", "warning", f"fluoroscopy render failed: {error}"))
+                acquire()
                 next_s += period_s
                 delay = next_s - time.monotonic()
                 if delay <= 0 or self._new_state.wait(delay):
                     next_s = time.monotonic()  # behind, or a physics step just ended: acquire now
 
-        self._frame_thread = threading.Thread(target=run, name="fluoroscope", daemon=True)
+        def on_demand() -> None:
+            last_s = -1e9
+            while not shutdown.is_set():
+                if not request.wait(timeout=0.1):
+                    continue  # nobody wants a frame yet
+                delay = last_s + period_s - time.monotonic()
+                if delay > 0 and not self._step_frame_pending():
+                    self._new_state.wait(delay)  # the rate cap; a physics step ending meanwhile is shown at once
+                request.clear()  # cleared before acquiring: a request made while rendering is not lost
+                last_s = time.monotonic()
+                acquire()
+
+        target = free_running if request is None else on_demand
+        self._frame_thread = threading.Thread(target=target, name="fluoroscope", daemon=True)
         self._frame_thread.start()
 
     def stop_now(self) -> bool:
@@ -318,7 +350,7 @@ def sim_safety_config(rate_hz: float):
                         max_rotate_speed_deg_s=1.5 * MAX_ROTATE_DEG_PER_STEP * rate_hz)
 
 
-class RobotPlant:
+class RobotPlant(_SafetyPlant):
     """A real robot (GRBL) behind the safety layer; frames come from another source."""
 
     lockstep = False
@@ -337,7 +369,7 @@ class RobotPlant:
     def new_episode(self, seed: int, target: str, wire: str) -> None:
         raise ValueError("a new simulator episode needs --robot sim")
 
-    def start_frames(self, publish, shutdown) -> None:
+    def start_frames(self, publish, shutdown, request=None) -> None:
         pass  # frames come from the console's frame source
 
     def tick(self, action: np.ndarray | None, source: str = "operator") -> TickResult:
@@ -352,17 +384,8 @@ class RobotPlant:
         except Exception as error:  # noqa: BLE001
             return TickResult(connected=False, state="Disconnected", advance_mm=None, rotate_deg=None,
                               position_known=False, alarm=None, warning=f"robot status failed: {error}")
-        notes, self._safety_seen_s = safety_warnings(self.robot, self._safety_seen_s)
-        warning = warning or (notes[-1] if notes else None)
-        return TickResult(
-            warning=warning,
-            connected=status.connected,
-            state=status.state,
-            advance_mm=status.advance_mm,
-            rotate_deg=status.rotate_deg,
-            position_known=status.position_known,
-            alarm=status.alarm,
-        )
+        return self._tick_result(status, warning, state=status.state, advance_mm=status.advance_mm,
+                                 rotate_deg=status.rotate_deg, position_known=status.position_known)
 
     def stop_now(self) -> bool:
         # GRBL's realtime jog cancel may be written from any thread; the driver serialises its writes and
@@ -435,6 +458,7 @@ class ControlChannels:
     stop_time: object  # RawValue("d"): monotonic time STOP was requested (= stop_event.set_time)
     shutdown: object  # console.signals.SharedFlag: leave the loop
     position: object  # RawArray("d", 3): advance_mm, rotate_deg, known (read by the inference worker)
+    frame_request: object = None  # console.signals.WakeFlag: the model wants the next frame (frames_on_demand)
 
 
 def make_channels(ctx=None, frame_queue_size: int = 2) -> ControlChannels:
@@ -449,6 +473,7 @@ def make_channels(ctx=None, frame_queue_size: int = 2) -> ControlChannels:
         stop_time=stop.set_time,
         shutdown=SharedFlag(ctx),
         position=ctx.RawArray("d", 3),
+        frame_request=WakeFlag(ctx),
     )
 
 
@@ -465,6 +490,7 @@ class ControlLoop:
         self.stop_time = channels.stop_time
         self.shutdown_event = channels.shutdown
         self.position = channels.position
+        self.frame_request = channels.frame_request if config.frames_on_demand else None
         self.latched = False
         self._latch_lock = threading.Lock()
         self._ack_pending: float | None = None  # seen_s of a STOP the loop still has to acknowledge
@@ -565,7 +591,10 @@ class ControlLoop:
         _put_nowait(self.events_out, WorkerEvent("control", "ready", f"robot {self.config.robot} ready, {rate:.0f} Hz"))
         watcher = threading.Thread(target=self._watch_stop, name="stop-watcher", daemon=True)
         watcher.start()
-        self.plant.start_frames(self._publish, self.shutdown_event)
+        if self.frame_request is not None:
+            self.plant.start_frames(self._publish, self.shutdown_event, request=self.frame_request)
+        else:
+            self.plant.start_frames(self._publish, self.shutdown_event)
         period_s = 1.0 / rate
         next_tick = time.monotonic()
         rate_hz = 0.0
@@ -641,6 +670,7 @@ class ControlLoop:
 def control_main(config: ControlConfig, channels: ControlChannels) -> None:
     """Process entry point (spawn). Any failure is reported on the events queue before the process exits."""
     status_out = channels.events
+    leave_on_signals(channels.shutdown)
     try:
         ControlLoop(config, channels).run()
     except BaseException as error:  # noqa: BLE001 - the GUI must learn why the robot process died

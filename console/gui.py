@@ -29,6 +29,7 @@ def build(app, session) -> None:
         with gui.add_folder("Unlock", order=1) as folder:
             h["unlock_folder"] = folder
             h["passcode"] = gui.add_text("Passcode", "", hint="the passcode the console was started with")
+            h["passcode_mask"] = gui.add_html(passcode_mask_css(h["passcode"]))
             h["unlock"] = gui.add_button("Unlock", icon=None)
             h["unlock_note"] = gui.add_markdown("Enter the passcode to view and control.")
 
@@ -68,7 +69,7 @@ def build(app, session) -> None:
         h["frame_info"] = gui.add_markdown("waiting for the first frame ...")
     with contextlib.suppress(Exception):
         panel.dock_left()
-        panel.set_width(980)
+        panel.set_width(2 * cfg.display_size_px + 60)  # two planes side by side at their display size
         gui.main_panel.dock_right()
         gui.main_panel.set_width(420)
     with gui.add_folder("Jog (hold)", order=20) as jog:
@@ -192,6 +193,22 @@ def build(app, session) -> None:
     refresh_mode(app, session)
 
 
+def passcode_mask_css(handle) -> str:
+    """A style rule that shows the passcode box's characters as dots.
+
+    viser 1.1.1's text input has no password mode (`add_text` takes label, value, multiline, disabled,
+    visible, hint, order) and renders a plain `<input>` whose label points at the element's id (`for=`);
+    an HTML element's content is inserted as is, so a `<style>` there reaches that one input:
+    `-webkit-text-security` masks it in Chromium, Safari and Firefox (114+), `:has` finds it by its label.
+    The value still travels to the console over the websocket as typed (as any form field would).
+    """
+    uuid = str(handle._impl.uuid)  # noqa: SLF001 - the element id viser gives the label's `for`
+    if not all(c.isalnum() or c == "-" for c in uuid):
+        raise ValueError(f"unexpected viser element id {uuid!r}")
+    return (f'<style>div:has(> div > p > label[for="{uuid}"]) input '
+            "{ -webkit-text-security: disc; text-security: disc; }</style>")
+
+
 def _set_visible(session, visible: bool) -> None:
     for key in ("mode", "role", "stop", "reset", "teleop", "autonomous", "idle", "target", "episode", "frames_panel",
                 "jog_folder", "overlay_folder", "status_folder", "warn_folder", "runs_folder"):
@@ -212,38 +229,30 @@ def _mode_html(mode: str, reason: str) -> str:
             f'<div style="font-size:12px;opacity:0.9">{html.escape(reason)}</div></div>')
 
 
-def combine_planes(frames: dict) -> np.ndarray:
-    """Planes side by side (AP first), separated by a thin dark gap: (S, sum W + gaps, 3) uint8 RGB."""
-    images = list(frames.values())
-    if len(images) == 1:
-        return images[0]
-    gap = np.full((images[0].shape[0], 6, 3), 20, np.uint8)
-    parts = []
-    for i, image in enumerate(images):
-        if i:
-            parts.append(gap)
-        parts.append(image)
-    return np.concatenate(parts, axis=1)
+def show_frames(app, session, frame, info: str = "") -> None:
+    """Push this frame (console.overlay.EncodedFrame: all planes in one JPEG) to the browser at once.
 
-
-def show_frames(app, session, frames: dict, info: str = "") -> None:
-    """Push this frame (all planes in one image) to the browser; the image is created on first use."""
+    The JPEG bytes go straight into the image element (viser's `_data` property, the encoded image it would
+    otherwise make itself from an array), so a frame is encoded once however many browsers watch; the
+    element is created on first use and again when the frame size changes.
+    """
     gui = session.client.gui
-    image = combine_planes(frames)
     with session.lock:
         handle = session.images.get("frame")
-        if handle is None or handle_shape(session) != image.shape:
+        if handle is None or handle_shape(session) != frame.shape:
             if handle is not None:
                 handle.remove()
             with session.handles["frames_tab"]:
-                handle = gui.add_image(image, format="jpeg", jpeg_quality=app.config.jpeg_quality)
+                handle = gui.add_image(np.zeros(frame.shape, np.uint8), format="jpeg",
+                                       jpeg_quality=app.config.jpeg_quality)
             session.images["frame"] = handle
-            session.handles["_frame_shape"] = image.shape
-        else:
-            handle.image = image
+            session.handles["_frame_shape"] = frame.shape
+        handle._data = frame.jpeg  # noqa: SLF001 - viser's own image prop (GuiImageProps._data), sent as is
         if info and session.handles.get("_frame_info") != info:
             session.handles["_frame_info"] = info
             session.handles["frame_info"].content = info
+    with contextlib.suppress(Exception):
+        session.client.flush()  # send now instead of at the end of viser's 1/60 s message window
 
 
 def handle_shape(session) -> tuple | None:
@@ -301,7 +310,7 @@ def refresh_status(app, session) -> None:
         f"| Frames | {s['fps']:.1f} /s · {s['frames_processed']} shown · {s['frames_dropped']} stale dropped |",
         f"| Control loop | {s['control_rate_hz']:.1f} Hz |",
         f"| Model latency | {_fmt(s['model_latency_ms'], '.1f', ' ms')} (all planes) |",
-        f"| Frame → browser | {_fmt(disp_ms, '.0f', ' ms')} (median) |",
+        f"| Frame → web server | {_fmt(disp_ms, '.0f', ' ms')} (median, acquired → handed to viser) |",
         "| Policy action | "
         + ("–" if action is None else f"advance {action[0]:+.2f} · rotate {action[1]:+.2f}")
         + f" · {_fmt(s['policy_latency_ms'], '.1f', ' ms')} |",

@@ -10,6 +10,7 @@ control loop, and the GUI never shows an old frame as if it were new.
 from __future__ import annotations
 
 import contextlib
+import gc
 import os
 import queue
 import threading
@@ -20,7 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from console.messages import FrameMsg, InferenceResult, PlanePrediction, WorkerEvent
-from console.signals import SharedFlag
+from console.signals import SharedFlag, leave_on_signals
 
 
 @dataclass(frozen=True)
@@ -32,7 +33,7 @@ class InferenceConfig:
     use_policy: bool = True  # load a policy (AUTONOMOUS needs one)
     source: str = "sim"  # "sim" (frames from the control process) or a source spec (see console.sources)
     attention_size_px: int = 64  # attention maps are sent to the GUI at this coarse size (uint8)
-    attention_every: int = 5  # attention maps on every Nth frame for the recording (every frame while shown)
+    attention_every_s: float = 1.0  # attention maps once per this for the recording (every frame while shown)
     torch_threads: int = 1  # CPU threads for torch in this worker
     predictor_factory: object = None  # tests only: picklable callable(InferenceConfig) -> predictor
     policy_factory: object = None  # tests only: picklable callable(InferenceConfig) -> policy runner
@@ -71,6 +72,7 @@ class InferenceChannels:
     commands: object  # mp.Queue of PolicyTarget in
     shutdown: object  # console.signals.SharedFlag
     position: object  # RawArray("d", 3) written by the control process: advance_mm, rotate_deg, known
+    frame_request: object = None  # console.signals.WakeFlag: set when the worker wants the next simulator frame
 
 
 def make_inference_channels(ctx, frames) -> InferenceChannels:
@@ -259,11 +261,14 @@ class InferenceLoop:
         self.target: str | None = None
         self.policy_step: int | None = None  # step_index of the frame the policy last answered
         self.attention_wanted = False
+        self.attention_made_s = -1e18  # when the worker last made attention maps (monotonic)
         self.frames_seen = 0
 
     def _next_frame(self, reader: _SourceReader | None) -> tuple[FrameMsg | None, int]:
         """The newest frame (waiting up to 0.1 s) and how many older ones were dropped."""
         dropped = 0
+        if reader is None and self.channels.frame_request is not None:
+            self.channels.frame_request.set()  # the simulated fluoroscope acquires now (at most its frame rate)
         try:
             frame = reader.get(timeout=0.1) if reader is not None else self.channels.frames.get(timeout=0.1)
         except queue.Empty:
@@ -304,6 +309,8 @@ class InferenceLoop:
             except (FileNotFoundError, ValueError, ImportError) as error:
                 _event(self.channels, "warning", f"no navigation policy, AUTONOMOUS disabled: {error}")
         _event(self.channels, "ready", "shape model loaded" + (" + policy" if self.policy else ""))
+        gc.collect()
+        gc.freeze()  # the loaded model's objects are never collected again: shorter pauses on every frame
         reader = None
         if self.config.source != "sim":
             reader = _SourceReader(self.config.source, self.channels)
@@ -324,8 +331,11 @@ class InferenceLoop:
         error = None
         t0 = time.perf_counter()
         planes = list(frame.images)
-        # Attention maps cost as much as the decoding: only while shown, else every Nth frame (recording).
-        attention = self.attention_wanted or self.frames_seen % self.config.attention_every == 0
+        # Attention maps cost a quarter of the model time: every frame only while shown, else once a second.
+        now = time.monotonic()
+        attention = self.attention_wanted or now - self.attention_made_s >= self.config.attention_every_s
+        if attention:
+            self.attention_made_s = now
         self.frames_seen += 1
         try:
             batch = getattr(self.predictor, "predict_batch", None)
@@ -373,6 +383,7 @@ class InferenceLoop:
 
 def inference_main(config: InferenceConfig, channels: InferenceChannels) -> None:
     """Process entry point (spawn). A failure is reported on the events queue before the process exits."""
+    leave_on_signals(channels.shutdown)
     try:
         InferenceLoop(config, channels).run()
     except BaseException as error:  # noqa: BLE001 - the GUI must learn why the model died

@@ -1,7 +1,9 @@
-"""Draw the prediction over a fluoroscopy frame with OpenCV (one image per plane, RGB out).
+"""Draw the prediction over a fluoroscopy frame with OpenCV and encode it once for the browser.
 
-Colours (BGR while drawing): spline green, control points yellow, tip red, target cyan cross-hair.
-An optional attention heatmap (encoder or one decoder token's cross-attention) is blended underneath.
+Colours (BGR, OpenCV's order throughout, so nothing is converted before the JPEG encoder): spline green,
+control points yellow, tip red, target cyan cross-hair. An optional attention heatmap (encoder or one
+decoder token's cross-attention) is blended underneath. All planes go side by side into one JPEG, encoded
+once per overlay setting and sent as the same bytes to every browser with that setting.
 """
 
 from __future__ import annotations
@@ -26,7 +28,7 @@ class OverlayOptions:
     show_attention: bool = False
     attention_map: str = "encoder"  # "encoder" or "token N" (N = 0-based decoder token)
     attention_opacity: float = 0.45  # 0..1
-    display_size_px: int = 512  # frames are scaled to this height for the browser
+    display_size_px: int = 384  # frames are scaled to this height for the browser
 
 
 def attention_for(prediction: PlanePrediction, choice: str) -> np.ndarray | None:
@@ -42,6 +44,37 @@ def attention_for(prediction: PlanePrediction, choice: str) -> np.ndarray | None
     raise ValueError(f"unknown attention map {choice!r} (encoder or 'token N')")
 
 
+@dataclass(frozen=True)
+class EncodedFrame:
+    """All planes side by side, JPEG-encoded for the browser."""
+
+    jpeg: bytes
+    shape: tuple[int, int, int]  # (H, W, 3) of the encoded image
+
+
+def combine_planes(frames: dict) -> np.ndarray:
+    """Planes side by side (AP first), separated by a thin dark gap: (S, sum W + gaps, 3) uint8."""
+    images = list(frames.values())
+    if len(images) == 1:
+        return images[0]
+    gap = np.full((images[0].shape[0], 6, 3), 20, np.uint8)
+    parts = []
+    for i, image in enumerate(images):
+        if i:
+            parts.append(gap)
+        parts.append(image)
+    return np.concatenate(parts, axis=1)
+
+
+def encode_frame(frames_bgr: dict, jpeg_quality: int) -> EncodedFrame:
+    """plane -> (S, W, 3) uint8 BGR (render_plane's output) -> one JPEG of all planes side by side."""
+    image = combine_planes(frames_bgr)
+    ok, data = cv2.imencode(".jpg", image, [int(cv2.IMWRITE_JPEG_QUALITY), int(jpeg_quality)])
+    if not ok:
+        raise RuntimeError("JPEG encoding of the display frame failed")
+    return EncodedFrame(data.tobytes(), tuple(image.shape))
+
+
 def render_plane(
     image: np.ndarray,  # (H, W) uint8
     prediction: PlanePrediction | None,
@@ -49,7 +82,7 @@ def render_plane(
     options: OverlayOptions,
     label: str = "",
 ) -> np.ndarray:
-    """(S, S*W/H, 3) uint8 RGB for the browser, S = options.display_size_px."""
+    """(S, S*W/H, 3) uint8 BGR for the browser, S = options.display_size_px."""
     h, w = image.shape[:2]
     scale = options.display_size_px / float(h)
     size = (max(1, int(round(w * scale))), options.display_size_px)
@@ -85,4 +118,4 @@ def render_plane(
                        cv2.LINE_AA, shift)
     if label:
         cv2.putText(bgr, label, (8, 20), cv2.FONT_HERSHEY_SIMPLEX, 0.55, (255, 255, 255), 1, cv2.LINE_AA)
-    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+    return bgr

@@ -2,14 +2,15 @@
 
 Entities (per plane P, e.g. "ap", "lat"):
     config                       TextDocument, static: the console's configuration, once
-    P/image                      the frame, JPEG-compressed
-    P/spline                     LineStrips2D: the predicted dense curve (px)
+    P/image                      the frame, JPEG-compressed (quality 80)
+    P/spline                     LineStrips2D: the predicted dense curve (px; every 2nd point and the last)
     P/control_points             Points2D: the B-spline control points (px)
     P/tip                        Points2D: the predicted tip (px)
     P/target                     Points2D: the target site, when known
-    P/attention/encoder          Image (coarse, uint8): encoder attention, on the frames the worker made maps for
-    P/attention/cross            Tensor (n, h, w) uint8: decoder cross-attention per token, same frames
-                                 (every 5th frame, every frame while a browser shows the overlay)
+    P/attention/encoder          Image (64 x 64 uint8): encoder attention, at most once per `attention_every_s`
+    P/attention/cross            Tensor (n, 32, 32) uint8: decoder cross-attention per predicted token, same frames
+                                 (tokens 1.. come from the 16 x 16 patch grid, so 32 px keeps all of them;
+                                 token 0, the tip CNN's heatmap, is finer but keeps its peak)
     P/eos_confidence             Scalars
     action/advance, action/rotate   Scalars: the command sent after this frame (normalised)
     action/source                TextLog: "operator", "policy" or "none"
@@ -23,7 +24,9 @@ Entities (per plane P, e.g. "ap", "lat"):
     mode                         TextLog: every mode change with its reason
     warnings                     TextLog (level WARN)
 Timelines: "frame" (the console's processed-frame counter, from 0) and "time" (wall clock).
-A thread flushes the file every `flush_every_s`, so a crash loses at most about that much.
+A thread flushes the file every `flush_every_s`, so a crash loses at most about that much; Rerun's batcher
+collects each entity's rows for that long too (one chunk per entity per second: little per-chunk overhead).
+Size, policy driving on the simulator: about 21 kB per frame (19 MB per minute at 15 frames/s), 80 % JPEGs.
 """
 
 from __future__ import annotations
@@ -76,20 +79,23 @@ def run_path(runs_dir: Path, now: datetime | None = None) -> Path:
 class RunRecorder:
     """Writes one .rrd file from a background thread; `record_*` calls only enqueue."""
 
-    def __init__(self, path: Path, config: dict, *, jpeg_quality: int = 80, attention_every: int = 5,
-                 flush_every_s: float = 1.0) -> None:
+    def __init__(self, path: Path, config: dict, *, jpeg_quality: int = 80, attention_every_s: float = 1.0,
+                 attention_size_px: int = 32, flush_every_s: float = 1.0) -> None:
         import rerun as rr
 
         self.rr = rr
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self.jpeg_quality = int(jpeg_quality)
-        self.attention_every = max(1, int(attention_every))
+        self.attention_every_s = float(attention_every_s)
+        self.attention_size_px = int(attention_size_px)
+        self._attention_logged_s = -1e18  # wall time of the last frame whose attention maps were recorded
         self.flush_every_s = float(flush_every_s)
         self.frames_recorded = 0
         self.warnings_recorded = 0
         self.error: str | None = None
-        self.rec = rr.RecordingStream(APPLICATION_ID, recording_id=self.path.stem)
+        batcher = rr.ChunkBatcherConfig(flush_tick=self.flush_every_s, flush_num_bytes=4 << 20)
+        self.rec = rr.RecordingStream(APPLICATION_ID, recording_id=self.path.stem, batcher_config=batcher)
         self.rec.save(str(self.path))
         self.rec.log("config", rr.TextDocument(json.dumps(config, indent=2, default=str)), static=True)
         self._queue: queue.Queue = queue.Queue(maxsize=256)
@@ -175,22 +181,27 @@ class RunRecorder:
         self._times(record.index, record.wall_time_s)
         log = self.rec.log
         frame = result.frame
+        has_maps = any(p.encoder_attention is not None or p.cross_attention is not None
+                       for p in result.predictions.values())
+        # 0.8: the worker makes maps about once per attention_every_s for the recording; never skip one of those.
+        attention_due = has_maps and record.wall_time_s - self._attention_logged_s >= 0.8 * self.attention_every_s
+        if attention_due:
+            self._attention_logged_s = record.wall_time_s
         for plane, image in frame.images.items():
-            log(f"{plane}/image", rr.Image(image).compress(jpeg_quality=self.jpeg_quality))
+            log(f"{plane}/image", rr.EncodedImage(contents=jpeg_bytes(image, self.jpeg_quality), media_type="image/jpeg"))
             prediction = result.predictions.get(plane)
             if prediction is not None:
                 colour = (60, 220, 60) if prediction.valid else (160, 160, 160)
-                log(f"{plane}/spline", rr.LineStrips2D([prediction.curve_px], colors=[colour]))
+                log(f"{plane}/spline", rr.LineStrips2D([thin_curve(prediction.curve_px)], colors=[colour]))
                 log(f"{plane}/control_points", rr.Points2D(prediction.control_points_px, colors=[(255, 220, 0)],
                                                            radii=2.0))
                 log(f"{plane}/tip", rr.Points2D([prediction.tip_px], colors=[(255, 40, 40)], radii=4.0))
                 log(f"{plane}/eos_confidence", rr.Scalars(prediction.eos_confidence))
-                if prediction.encoder_attention is not None or prediction.cross_attention is not None:
-                    if prediction.encoder_attention is not None:
-                        log(f"{plane}/attention/encoder", rr.Image(prediction.encoder_attention))
-                    if prediction.cross_attention is not None:
-                        log(f"{plane}/attention/cross", rr.Tensor(prediction.cross_attention,
-                                                                  dim_names=("token", "y", "x")))
+                if attention_due and prediction.encoder_attention is not None:
+                    log(f"{plane}/attention/encoder", rr.Image(prediction.encoder_attention))
+                if attention_due and prediction.cross_attention is not None:
+                    log(f"{plane}/attention/cross", rr.Tensor(
+                        shrink_maps(prediction.cross_attention, self.attention_size_px), dim_names=("token", "y", "x")))
             target = frame.target_px.get(plane)
             if target is not None:
                 log(f"{plane}/target", rr.Points2D([target], colors=[(0, 230, 255)], radii=6.0))
@@ -228,14 +239,42 @@ class RunRecorder:
             self.rec.disconnect()
 
 
+def jpeg_bytes(image: np.ndarray, quality: int) -> bytes:
+    """(H, W) uint8 -> grey JPEG (OpenCV: several times faster than encoding through Rerun)."""
+    import cv2
+
+    ok, data = cv2.imencode(".jpg", image, [int(cv2.IMWRITE_JPEG_QUALITY), int(quality)])
+    if not ok:
+        raise ValueError(f"JPEG encoding failed for a frame of shape {image.shape}")
+    return data.tobytes()
+
+
+def thin_curve(curve_px: np.ndarray) -> np.ndarray:
+    """(S, 2) dense curve -> every 2nd point plus the last (the dense B-spline is smooth at half the points)."""
+    if len(curve_px) <= 3:
+        return curve_px
+    thinned = curve_px[::2]
+    return thinned if (len(curve_px) - 1) % 2 == 0 else np.concatenate([thinned, curve_px[-1:]])
+
+
+def shrink_maps(maps: np.ndarray, size_px: int) -> np.ndarray:
+    """(n, h, w) uint8 -> (n, size, size) uint8 (area average) when the maps are larger than `size_px`."""
+    import cv2
+
+    if maps.shape[1] <= size_px and maps.shape[2] <= size_px:
+        return maps
+    return np.stack([cv2.resize(m, (size_px, size_px), interpolation=cv2.INTER_AREA) for m in maps])
+
+
 # ------------------------------------------------------------------------------------------ reading back
 
 
-def read_columns(path: Path) -> dict[str, dict[str, list]]:
-    """entity path -> {"frame": [...], component column: [...]} for every temporal chunk of a .rrd file.
+RRD_MAGIC = b"RRF2"  # the first four bytes of every .rrd file Rerun writes
 
-    Static entities (the config) are returned with an empty "frame" list.
-    """
+
+def _read_chunks(path: Path, limit: int | None = None) -> list:
+    """The chunks of a .rrd (the first `limit` of them); a file that is not one raises ValueError saying so."""
+    import itertools
     import warnings
 
     from rerun.chunk import RrdReader
@@ -243,10 +282,41 @@ def read_columns(path: Path) -> dict[str, dict[str, list]]:
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"{path}: recording not found")
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")  # a run still being written has no footer yet
-        reader = RrdReader(path)
-        chunks = list(reader.stream())
+    with path.open("rb") as file:
+        head = file.read(len(RRD_MAGIC))
+    if head != RRD_MAGIC:
+        raise ValueError(f"{path}: not a Rerun recording (the file does not start with {RRD_MAGIC.decode()})")
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # a run still being written (or cut off by a crash) has no footer
+            return list(itertools.islice(RrdReader(path).stream(), limit))
+    except RuntimeError as error:
+        raise ValueError(f"{path}: unreadable Rerun recording ({str(error).splitlines()[0]})") from None
+
+
+def check_recording(path: Path) -> None:
+    """Raise FileNotFoundError / ValueError (one clear line) unless `path` starts like a .rrd file.
+
+    Only the header is checked: the viewer also shows a run cut off mid-write by a crash, which Rerun's
+    Python reader (and so the export) refuses as a whole.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: recording not found (recordings are in runs/ by default)")
+    with path.open("rb") as file:
+        head = file.read(64)
+    if not head.startswith(RRD_MAGIC):
+        raise ValueError(f"{path}: not a Rerun recording (the file does not start with {RRD_MAGIC.decode()})")
+    if len(head) < 64:
+        raise ValueError(f"{path}: empty Rerun recording ({len(head)} bytes: nothing was logged)")
+
+
+def read_columns(path: Path) -> dict[str, dict[str, list]]:
+    """entity path -> {"frame": [...], component column: [...]} for every temporal chunk of a .rrd file.
+
+    Static entities (the config) are returned with an empty "frame" list.
+    """
+    chunks = _read_chunks(path)
     out: dict[str, dict[str, list]] = {}
     for chunk in chunks:
         batch = chunk.to_record_batch()

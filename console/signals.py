@@ -2,14 +2,16 @@
 
 `multiprocessing.Event.set()` blocks forever when a process died while waiting on that Event (its
 condition variable counts the dead sleeper), which would freeze the STOP button. These flags are plain
-shared memory (no locks): setting one is a single store, reading one is a single load. The STOP flag
-also writes a byte into a pipe so the control process's stop watcher wakes at once instead of polling.
+shared memory (no locks): setting one is a single store, reading one is a single load. A WakeFlag (the
+STOP flag, the inference worker's frame request) also writes a byte into a pipe so the one waiting thread
+wakes at once instead of polling.
 """
 
 from __future__ import annotations
 
 import contextlib
 import os
+import signal
 import time
 
 POLL_S = 0.002  # how often a waiting SharedFlag looks again
@@ -44,25 +46,21 @@ class SharedFlag:
         return True
 
 
-class StopSignal(SharedFlag):
-    """The STOP latch shared by the GUI and the control process, with the time it was set and a wake-up pipe.
-
-    `set()` (GUI) stores the flag and the time, then nudges the pipe; `wait()` (control process) sleeps on
-    the pipe, so a STOP is seen within microseconds, and falls back to the flag if the pipe is gone.
+class WakeFlag(SharedFlag):
+    """A SharedFlag whose `set()` also writes a byte into a pipe, so the one process waiting on it wakes at
+    once instead of polling. Setting never blocks (the pipe is non-blocking; a full or dead pipe is ignored).
     """
 
     def __init__(self, ctx) -> None:
         super().__init__(ctx)
-        self.set_time = ctx.RawValue("d", 0.0)  # monotonic time of the last set()
         self._reader, self._writer = ctx.Pipe(duplex=False)
         self._writer_ready = False
 
     def set(self) -> None:
-        self.set_time.value = time.monotonic()
         self._value.value = 1
         if not self._writer_ready:
             with contextlib.suppress(OSError, ValueError):
-                os.set_blocking(self._writer.fileno(), False)  # a full or dead pipe must never block STOP
+                os.set_blocking(self._writer.fileno(), False)  # a full or dead pipe must never block the setter
             self._writer_ready = True
         with contextlib.suppress(OSError, ValueError):
             self._writer.send_bytes(b"s")
@@ -75,5 +73,29 @@ class StopSignal(SharedFlag):
                 while self._reader.poll(0):
                     self._reader.recv_bytes()
         except (EOFError, OSError):
-            return super().wait(timeout)  # the GUI side is gone: poll the flag
+            return super().wait(timeout)  # the setting side is gone: poll the flag
         return bool(self._value.value)
+
+
+class StopSignal(WakeFlag):
+    """The STOP latch shared by the GUI and the control process, with the time it was set.
+
+    `set()` (GUI) stores the time, then the flag, then nudges the pipe; `wait()` (control process) sleeps on
+    the pipe, so a STOP is seen within microseconds, and falls back to the flag if the pipe is gone.
+    """
+
+    def __init__(self, ctx) -> None:
+        super().__init__(ctx)
+        self.set_time = ctx.RawValue("d", 0.0)  # monotonic time of the last set()
+
+    def set(self) -> None:
+        self.set_time.value = time.monotonic()
+        super().set()
+
+
+def leave_on_signals(shutdown: SharedFlag) -> None:
+    """In a worker process: SIGTERM sets `shutdown` (the loop ends the clean way: robot stopped, port
+    closed); SIGINT is ignored, since Ctrl-C in a terminal reaches every process of the console and the
+    GUI process shuts the workers down in order."""
+    signal.signal(signal.SIGTERM, lambda _signum, _frame: shutdown.set())
+    signal.signal(signal.SIGINT, signal.SIG_IGN)

@@ -15,6 +15,7 @@ fault, never a hang.
 from __future__ import annotations
 
 import collections
+import contextlib
 import errno
 import math
 import os
@@ -659,25 +660,33 @@ class GrblRobot(Robot):
                         self._host_queue.append((axis, chunks[index]))
             self._changed.notify_all()
 
-    def stop(self) -> None:
-        """Cancel all motion: drop the host queue, jog-cancel (0x85) until GRBL leaves Jog, else soft reset."""
+    @contextlib.contextmanager
+    def _stopping_motion(self, what: str, *, replan: bool):
+        """Around a stop: counts it as in progress (no new motion is sent meanwhile), drops the host queue,
+        logs a GrblError instead of raising it (a stop never raises: the fault is in status()), and at the
+        end, with `replan`, takes the machine position as where GRBL ends up."""
         with self._lock:
             self._stop_depth += 1
         self._host_queue.clear()
         try:
+            yield
+        except GrblError as error:
+            self._event(f"{what}: {error}")
+        finally:
+            with self._changed:
+                if replan and self._mpos is not None and self._planned is not None:
+                    self._planned = list(self._mpos)
+                self._stop_depth -= 1
+                self._changed.notify_all()
+
+    def stop(self) -> None:
+        """Cancel all motion: drop the host queue, jog-cancel (0x85) until GRBL leaves Jog, else soft reset."""
+        with self._stopping_motion("stop", replan=True):
             if self._serial is None or self._fault is not None:
                 return
             if not self._write_realtime(JOG_CANCEL):
                 return
             self._wait_jog_cancelled()
-        except GrblError as error:
-            self._event(f"stop: {error}")  # the fault is in status(); a stop never raises
-        finally:
-            with self._changed:
-                if self._mpos is not None and self._planned is not None:
-                    self._planned = list(self._mpos)
-                self._stop_depth -= 1
-                self._changed.notify_all()
 
     def _wait_jog_cancelled(self) -> None:
         deadline = time.monotonic() + self.config.stop_timeout_s
@@ -718,20 +727,11 @@ class GrblRobot(Robot):
 
     def emergency_stop(self) -> None:
         """Soft reset (0x18) at once: GRBL halts the steppers; position is lost (ALARM:3 if it was moving)."""
-        with self._lock:
-            self._stop_depth += 1
-        self._host_queue.clear()
-        try:
+        with self._stopping_motion("emergency stop", replan=False):  # an error: the port is gone
             if self._serial is None or self._fault is not None:
                 return
             self._event("emergency stop: soft reset")
             self._reset_and_wait_banner(min(self.config.banner_timeout_s, 2.0), raise_on_timeout=False)
-        except GrblError as error:
-            self._event(f"emergency stop: {error}")  # the port is gone: nothing more can be sent
-        finally:
-            with self._changed:
-                self._stop_depth -= 1
-                self._changed.notify_all()
 
     # ------------------------------------------------------------------ operator actions
     def unlock(self) -> None:

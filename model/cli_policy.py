@@ -36,6 +36,9 @@ def register(subparsers) -> None:
     p.add_argument("--mix-gt", action="store_true",
                    help="spline policy: add the ground-truth state of every frame to the predicted-state samples "
                    "(more data, robustness to the shape model's errors; implies --no-pooled)")
+    p.add_argument("--hidden", type=int, default=None, help="spline policy: MLP width (default PolicyConfig.hidden)")
+    p.add_argument("--layers", type=int, default=None, help="spline policy: hidden layers (default PolicyConfig.layers)")
+    p.add_argument("--dropout", type=float, default=None, help="spline policy: dropout (default PolicyConfig.dropout)")
     p.add_argument("--image-px", type=int, default=96, help="image-bc: frame size fed to the CNN")
     p.add_argument("--threads", type=int, default=1, help="torch CPU threads")
     p.add_argument("--json", action="store_true", help="print a JSON summary")
@@ -93,7 +96,8 @@ def _train_spline(args, train, log) -> dict:
     if not args.no_pooled and not args.mix_gt and args.state == "predicted":
         first = next(iter(states.values()))
         pooled_dim = 0 if first.pooled is None else int(first.pooled.shape[1])
-    config = PolicyConfig(pooled_dim=pooled_dim)
+    overrides = {k: getattr(args, k) for k in ("hidden", "layers", "dropout") if getattr(args, k, None) is not None}
+    config = PolicyConfig(pooled_dim=pooled_dim, **overrides)
     arrays = build_policy_arrays(records, states, config, stride=args.frame_stride)
     if args.mix_gt and args.state == "predicted":
         gt_states = cached_states(records, base.views, state="gt")

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import asdict, dataclass, fields
+from typing import NamedTuple
 
 import torch
 import torch.nn.functional as F
@@ -227,42 +228,89 @@ class DecoderLayer(nn.Module):
         x = self.norm3(x + self.dropout(self.ffn(x)))
         return x, weights
 
-    def fused_self_qkv(self) -> tuple[torch.Tensor, torch.Tensor]:
-        """Self-attention query, key and value projections as one (3d, d) weight and (3d,) bias."""
-        sa = self.self_attn
-        return torch.cat([sa.q_proj.weight, sa.kv_proj.weight]), torch.cat([sa.q_proj.bias, sa.kv_proj.bias])
+    def step_weights(self) -> StepWeights:
+        """This layer's weights laid out for step_cached; remade only when a parameter changed."""
+        return _remade_on_change(self, self._make_step_weights)
+
+    def _make_step_weights(self) -> StepWeights:
+        sa, ca, ffn = self.self_attn, self.cross_attn, self.ffn
+        return StepWeights(
+            torch.cat([sa.q_proj.weight, sa.kv_proj.weight]).t().contiguous(),
+            torch.cat([sa.q_proj.bias, sa.kv_proj.bias]),
+            sa.out_proj.weight.t().contiguous(), sa.out_proj.bias, self.norm1.weight, self.norm1.bias,
+            ca.q_proj.weight.t().contiguous(), ca.q_proj.bias,
+            ca.out_proj.weight.t().contiguous(), ca.out_proj.bias, self.norm2.weight, self.norm2.bias,
+            ffn.fc1.weight.t().contiguous(), ffn.fc1.bias, ffn.fc2.weight.t().contiguous(), ffn.fc2.bias,
+            self.norm3.weight, self.norm3.bias, self.norm1.eps, sa.num_heads,
+        )
 
     def step_cached(
         self,
-        x: torch.Tensor,  # (B, 1, d) the newest position
+        x: torch.Tensor,  # (B, d) the newest position
         cache: torch.Tensor,  # (2, B, h, L, dh) this layer's self-attention keys/values; row `step` is written
         step: int,
         cross_kv: tuple[torch.Tensor, torch.Tensor],  # (B, h, N, dh) each
-        self_qkv: tuple[torch.Tensor, torch.Tensor],  # fused_self_qkv(), made once per generation
+        weights: StepWeights,  # step_weights()
         need_weights: bool = False,
     ) -> tuple[torch.Tensor, torch.Tensor | None]:
-        """One decoding step in eval mode, the same maths as forward() in fewer, functional calls."""
-        sa, ca = self.self_attn, self.cross_attn
-        batch, _, d = x.shape
-        heads, head_dim = sa.num_heads, sa.head_dim
-        qkv = F.linear(x, *self_qkv).view(batch, 3, heads, head_dim)  # query, key, value of the new token
-        q = qkv[:, 0, :, None]  # (B, h, 1, dh)
+        """One decoding step in eval mode: the maths of forward() for one new token, as few CPU ops (and
+        Python look-ups) as it takes: a token step is a chain of tiny matrix-vector products, so per-op
+        overhead is most of its cost."""
+        (qkv_t, qkv_b, so_t, so_b, n1_w, n1_b, cq_t, cq_b, co_t, co_b, n2_w, n2_b,
+         f1_t, f1_b, f2_t, f2_b, n3_w, n3_b, eps, heads) = weights
+        batch, d = x.shape
+        shape = (d,)
+        qkv = torch.addmm(qkv_b, x, qkv_t).view(batch, 3, heads, d // heads)
         cache[:, :, :, step] = qkv[:, 1:].transpose(0, 1)
-        att = F.scaled_dot_product_attention(q, cache[0, :, :, : step + 1], cache[1, :, :, : step + 1])
-        att = F.linear(att.reshape(batch, 1, d), sa.out_proj.weight, sa.out_proj.bias)
-        x = F.layer_norm(x + att, (d,), self.norm1.weight, self.norm1.bias, self.norm1.eps)
-        q = F.linear(x, ca.q_proj.weight, ca.q_proj.bias).view(batch, heads, 1, head_dim)
-        weights = None
+        att = F.scaled_dot_product_attention(qkv[:, 0, :, None], cache[0, :, :, : step + 1], cache[1, :, :, : step + 1])
+        x = F.layer_norm(torch.addmm(so_b, att.reshape(batch, d), so_t).add_(x), shape, n1_w, n1_b, eps)
+        q = torch.addmm(cq_b, x, cq_t).view(batch, heads, 1, d // heads)
+        attention = None
         if need_weights:
-            weights = (q @ cross_kv[0].transpose(-2, -1) / math.sqrt(head_dim)).softmax(dim=-1)  # (B, h, 1, N)
-            att = weights @ cross_kv[1]
+            attention = (q @ cross_kv[0].transpose(-2, -1) / math.sqrt(d // heads)).softmax(dim=-1)  # (B, h, 1, N)
+            att = attention @ cross_kv[1]
         else:
             att = F.scaled_dot_product_attention(q, cross_kv[0], cross_kv[1])
-        att = F.linear(att.reshape(batch, 1, d), ca.out_proj.weight, ca.out_proj.bias)
-        x = F.layer_norm(x + att, (d,), self.norm2.weight, self.norm2.bias, self.norm2.eps)
-        hidden = F.gelu(F.linear(x, self.ffn.fc1.weight, self.ffn.fc1.bias))
-        x = x + F.linear(hidden, self.ffn.fc2.weight, self.ffn.fc2.bias)
-        return F.layer_norm(x, (d,), self.norm3.weight, self.norm3.bias, self.norm3.eps), weights
+        x = F.layer_norm(torch.addmm(co_b, att.reshape(batch, d), co_t).add_(x), shape, n2_w, n2_b, eps)
+        x = torch.addmm(f2_b, F.gelu(torch.addmm(f1_b, x, f1_t)), f2_t).add_(x)
+        return F.layer_norm(x, shape, n3_w, n3_b, eps), attention
+
+
+def _remade_on_change(module: nn.Module, make):
+    """make() once, again only when a parameter of `module` was replaced or changed in place."""
+    params = module.__dict__.get("_params") or module.__dict__.setdefault("_params", tuple(module.parameters()))
+    key = tuple((p.data_ptr(), p._version) for p in params)
+    cached = module.__dict__.get("_remade")
+    if cached is None or cached[0] != key:
+        with torch.no_grad():
+            cached = module.__dict__["_remade"] = (key, make())
+    return cached[1]
+
+
+class StepWeights(NamedTuple):
+    """A decoder layer's tensors for step_cached: matrices transposed for `addmm(bias, x, W^T)`, the
+    self-attention query, key and value projections in one. A tuple, so a step unpacks it in one go."""
+
+    qkv_t: torch.Tensor  # (d, 3d)
+    qkv_b: torch.Tensor  # (3d,)
+    self_out_t: torch.Tensor  # (d, d)
+    self_out_b: torch.Tensor
+    norm1_w: torch.Tensor
+    norm1_b: torch.Tensor
+    cross_q_t: torch.Tensor  # (d, d)
+    cross_q_b: torch.Tensor
+    cross_out_t: torch.Tensor  # (d, d)
+    cross_out_b: torch.Tensor
+    norm2_w: torch.Tensor
+    norm2_b: torch.Tensor
+    fc1_t: torch.Tensor  # (d, ffn)
+    fc1_b: torch.Tensor
+    fc2_t: torch.Tensor  # (ffn, d)
+    fc2_b: torch.Tensor
+    norm3_w: torch.Tensor
+    norm3_b: torch.Tensor
+    eps: float
+    heads: int
 
 
 # ---------------------------------------------------------------- tip predictor
@@ -377,6 +425,20 @@ class SplineFormer(nn.Module):
         length = tokens.shape[1]
         return self.embed_dropout(self.token_embed(tokens) + self.decoder_pos[start : start + length])
 
+    def _head_matrices(self) -> tuple[torch.Tensor, ...]:
+        """knot_head and point_head linear weights transposed, for heads_step."""
+        return tuple(m.weight.t().contiguous() for m in (self.knot_head[0], self.knot_head[2], self.point_head[0],
+                                                          self.point_head[2], self.token_embed))
+
+    def heads_step(self, hidden: torch.Tensor, previous: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """heads() for one position: hidden (B, d), previous (B, 3) -> next token (B, 3), EOS logit (B,)."""
+        knot1, knot2, point1, point2, _ = _remade_on_change(self.knot_head, self._head_matrices)
+        kh, ph = self.knot_head, self.point_head
+        knot = F.softplus(torch.addmm(kh[2].bias, F.gelu(torch.addmm(kh[0].bias, hidden, knot1)), knot2)).add_(previous[:, :1])
+        inner = F.gelu(torch.addmm(ph[0].bias, torch.cat([knot, hidden], dim=-1), point1))
+        point = torch.addmm(ph[2].bias, inner, point2).add_(previous[:, 1:])
+        return torch.cat([knot, point], dim=-1), self.eos_head(hidden[:, None])[:, 0, 0]
+
     def heads(self, hidden: torch.Tensor, previous: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """hidden (B, L, d) at token i, previous tokens (B, L, 3) -> next tokens (B, L, 3), EOS logits (B, L)."""
         knot = previous[..., :1] + self.knot_head(hidden)  # never decreases
@@ -440,20 +502,22 @@ class SplineFormer(nn.Module):
         """The same decoding without a cache: the whole prefix (and the memory projection) every step."""
         return self.generate(image, need_weights=need_weights, use_cache=False)
 
-    def _stop_rule(self, step: int, eos_prob: torch.Tensor) -> torch.Tensor:
-        """(B,) bool: stop after token `step` (0-based)."""
+    def _stop_rule(self, step: int, eos_prob: torch.Tensor) -> torch.Tensor | None:
+        """(B,) bool: which samples stop after token `step` (0-based); None when none may stop yet."""
         count = step + 1
         if count >= self.config.max_tokens:
             return torch.ones_like(eos_prob, dtype=torch.bool)
         if count < self.config.min_tokens or getattr(self, "_ignore_eos", False):
-            return torch.zeros_like(eos_prob, dtype=torch.bool)
+            return None
         return eos_prob > self.config.eos_threshold
 
     def _generate_cached(self, first: torch.Tensor, memory: torch.Tensor, need_weights: bool):
         batch = first.shape[0]
         max_len = self.config.max_tokens
         cross_kv = [layer.cross_attn.project_kv(memory) for layer in self.decoder]
-        self_qkv = [layer.fused_self_qkv() for layer in self.decoder]
+        step_weights = [layer.step_weights() for layer in self.decoder]
+        embed_t = _remade_on_change(self.knot_head, self._head_matrices)[-1]  # (3, d)
+        embed_bias = self.token_embed.bias + self.decoder_pos  # (L, d) bias and position of every step
         heads, head_dim = self.config.num_heads, self.config.d_model // self.config.num_heads
         # Self-attention cache: (layers, 2, B, h, L, dh); step i writes row i and attends to rows 0..i.
         cache = memory.new_zeros(len(self.decoder), 2, batch, heads, max_len, head_dim)
@@ -462,25 +526,28 @@ class SplineFormer(nn.Module):
         cross = memory.new_zeros(batch, max_len, self.config.num_heads, memory.shape[1]) if need_weights else None
         lengths = torch.zeros(batch, dtype=torch.long, device=memory.device)
         done = torch.zeros(batch, dtype=torch.bool, device=memory.device)
-        current = first[:, None, :]  # (B, 1, 3)
+        current = first  # (B, 3)
         for step in range(max_len):
-            tokens[:, step] = torch.where(done[:, None], tokens[:, step], current[:, 0])
-            lengths = torch.where(done, lengths, lengths + 1)
-            x = self.embed_tokens(current, start=step)  # (B, 1, d)
+            # Rows written after a sample is done lie past its length: _finish zeroes them.
+            tokens[:, step] = current
+            lengths += ~done
+            x = torch.addmm(embed_bias[step], current, embed_t)  # (B, d); dropout is off in eval
             weights = None
             for index, layer in enumerate(self.decoder):
                 last = index == len(self.decoder) - 1
                 x, weights = layer.step_cached(
-                    x, cache[index], step, cross_kv[index], self_qkv[index], need_weights=need_weights and last
+                    x, cache[index], step, cross_kv[index], step_weights[index], need_weights=need_weights and last
                 )
-            next_token, eos_logit = self.heads(x, current)
-            prob = torch.sigmoid(eos_logit[:, 0])
-            eos_prob[:, step] = torch.where(done, eos_prob[:, step], prob)
+            next_token, eos_logit = self.heads_step(x, current)
+            prob = torch.sigmoid(eos_logit)
+            eos_prob[:, step] = prob
             if cross is not None and step + 1 < max_len:
                 cross[:, step + 1] = weights[:, :, 0]  # the query at token i places token i+1
-            done = done | self._stop_rule(step, prob)
-            if bool(done.all()):
-                break
+            stop = self._stop_rule(step, prob)
+            if stop is not None:
+                done |= stop
+                if bool(done.all()):
+                    break
             current = next_token
         return self._finish(tokens, lengths, eos_prob, cross)
 
@@ -501,9 +568,11 @@ class SplineFormer(nn.Module):
             eos_prob[:, step] = torch.where(done, eos_prob[:, step], prob)
             if cross is not None and step + 1 < max_len:
                 cross[:, step + 1] = weights[:, :, -1]
-            done = done | self._stop_rule(step, prob)
-            if bool(done.all()):
-                break
+            stop = self._stop_rule(step, prob)
+            if stop is not None:
+                done = done | stop
+                if bool(done.all()):
+                    break
             prefix = torch.cat([prefix, next_tokens[:, -1:]], dim=1)
         return self._finish(tokens, lengths, eos_prob, cross)
 

@@ -4,7 +4,8 @@ Rules (after DESIGN.md section 6):
 - Plan a path: aorta centreline from the access point to the target's junction, then the target branch.
 - Steer: rotate the tip bend (tip direction relative to the wire ~18 mm behind the tip) toward the path
   point ~14 mm ahead; push only while the angle error is under 35 degrees (otherwise rotate in place).
-- While passing the ostium of a vessel that is not the target, point the tip bend away from that ostium
+- While passing the ostium of a vessel that is not the target, push at full speed (a slow tip catches on
+  its rim), point the tip bend away from that ostium
   and aim further along the arch (otherwise the wire falls into the LSA almost every time). If the tip
   still starts to slip into it (> 2.5 mm), back out a little and retry with another bend orientation;
   after three slips pull back 15 mm and re-approach.
@@ -47,6 +48,7 @@ class ExpertConfig:
     engage_blind_push: float = 0.3  # push while engaging even when the tip is not yet aligned
     engage_depth_mm: float = 10.0  # aim at the branch centreline this deep
     slow_push: float = 0.5
+    avoid_push: float = 1.0  # push while passing a non-target ostium (full speed glides past its rim)
     avoid_before_mm: float = 18.0  # point away from a non-target ostium from this far before it ...
     avoid_after_mm: float = 8.0  # ... until this far past it
     avoid_lookahead_mm: float = 30.0  # while avoiding, aim this far ahead along the path ...
@@ -193,7 +195,7 @@ class ScriptedExpert:
             return self._engage_action(aorta_s - s_j, error_deg, rotate)
         push = 0.0
         if abs(error_deg) < cfg.push_angle_deg:
-            push = cfg.slow_push if (where == self.target or self._avoiding) else 1.0
+            push = cfg.slow_push if where == self.target else cfg.avoid_push if self._avoiding else 1.0
         # Rotating in place for too long (the tip whips instead of turning): back off a little and retry.
         if push == 0.0:
             self._idle += 1

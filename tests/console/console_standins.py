@@ -58,7 +58,7 @@ class ToyPlant:
                           rotate_deg=self.rotation_deg, frame=frame if self.config.publish_frames else None, target=self.target,
                           distance_to_target_mm=frame.distance_to_target_mm, tip_force_n=0.0)
 
-    def start_frames(self, publish, shutdown) -> None:
+    def start_frames(self, publish, shutdown, request=None) -> None:
         pass  # frames come with every tick
 
     def stop_now(self) -> bool:

@@ -125,6 +125,10 @@ def unlock(page, passcode):
     button(page, "Unlock").click()
 
 
+def _text_security(locator) -> str:
+    return locator.evaluate("e => getComputedStyle(e).webkitTextSecurity")
+
+
 def frame_src(page):
     images = page.locator("img[src^='blob:']")
     return images.first.get_attribute("src") if images.count() else None
@@ -133,12 +137,24 @@ def frame_src(page):
 def test_page_loads_locked(console, browser, pages):
     page = browser()
     pages["a"] = page
+
+    def passcode_box():
+        return page.locator("xpath=//*[text()='Passcode']/following::input[1]")
+
     page.goto(f"http://127.0.0.1:{console.port}")
     button(page, "Unlock").wait_for(timeout=30000)
     page.screenshot(path=str(SHOTS / "01_locked.png"))
     # Nothing but the passcode box before unlocking: no frame, no controls.
     assert page.locator("img[src^='blob:']").count() == 0
     assert button(page, "STOP").count() == 0 or not button(page, "STOP").is_visible()
+    # The passcode is masked as it is typed (dots), and it is the only masked input.
+    passcode_box().fill("typed-secret")
+    assert _text_security(passcode_box()) == "disc"
+    masked = page.evaluate("""() => [...document.querySelectorAll('input')]
+        .filter(e => getComputedStyle(e).webkitTextSecurity === 'disc').length""")
+    assert masked == 1
+    page.screenshot(path=str(SHOTS / "01b_passcode_masked.png"))
+    passcode_box().fill("")
 
 
 def test_wrong_passcode_controls_nothing(console, pages):
@@ -161,6 +177,9 @@ def test_unlocked_browser_holds_control_and_frames_update(console, pages):
     seen = {frame_src(page)}
     wait_for(lambda: (seen.add(frame_src(page)) or len(seen)) >= 3, 20, "two more frames")
     assert mode_shown(page) == "IDLE"
+    inputs = page.evaluate("""() => [...document.querySelectorAll('input')].filter(e => e.offsetParent !== null)
+        .map(e => getComputedStyle(e).webkitTextSecurity)""")
+    assert len(inputs) > 1 and "disc" not in inputs  # the controls' inputs show what they hold
     page.screenshot(path=str(SHOTS / "02_unlocked.png"))
 
 
@@ -212,6 +231,32 @@ def test_autonomous_moves_the_simulated_wire(console, pages):
     assert console.modes.mode is Mode.AUTONOMOUS, console.modes.reason
     assert any(s.applied_source == "policy" for s in list(console.status_history))
     page.screenshot(path=str(SHOTS / "04_autonomous.png"))
+
+
+def test_jog_during_autonomy_hands_over_to_the_operator_at_once(console, pages):
+    """Human override: holding a jog button while the policy drives switches to TELEOP on the first
+    callback, the policy's moves stop, and the operator's jog drives the wire."""
+    page = pages["a"]
+    if console.modes.mode is not Mode.AUTONOMOUS:
+        button(page, "AUTONOMOUS").click()
+        wait_for(lambda: console.modes.mode is Mode.AUTONOMOUS, 10, "autonomy")
+    wait_for(lambda: any(s.applied_source == "policy" for s in list(console.status_history)[-20:]), 20,
+             "the policy driving")
+    before = console.latest_status.advance_mm
+    button(page, "Advance").hover()
+    page.mouse.down()
+    wait_for(lambda: console.modes.mode is Mode.TELEOP, 5, "TELEOP on the first jog callback")
+    switched_s = time.monotonic()
+    page.wait_for_timeout(1500)
+    page.mouse.up()
+    assert "human override: jog button" in console.modes.reason
+    wait_for(lambda: mode_shown(page) == "TELEOP", 5, "TELEOP shown in the browser")
+    # Ticks that started after the switch (plus one in flight) carry the operator's moves, never the policy's.
+    after = [s for s in list(console.status_history) if s.tick_started_s > switched_s + 0.15]
+    assert after and all(s.applied_source in ("operator", "none") for s in after)
+    assert any(s.applied_source == "operator" and s.applied_action[0] > 0 for s in after)
+    wait_for(lambda: console.latest_status.advance_mm > before + 1.0, 10, "the operator's jog to advance the wire")
+    page.screenshot(path=str(SHOTS / "04b_override.png"))
 
 
 def test_stop_stops_within_one_tick_and_latches(console, pages):
@@ -269,7 +314,13 @@ def test_recording_holds_every_processed_frame(console):
         assert entity in columns, f"{entity} missing from {path}"
     assert len(columns["/ap/image"]["frame"]) == console.frames_processed
     assert len(set(columns["/ap/image"]["frame"])) == console.frames_processed
-    modes = " ".join(str(t) for t in columns["/mode"]["TextLog:text"])
-    assert "AUTONOMOUS" in modes and "STOPPED" in modes
+    modes = [str(t[0] if isinstance(t, list) else t) for t in columns["/mode"]["TextLog:text"]]
+    for change in ("IDLE -> TELEOP", "TELEOP -> AUTONOMOUS", "AUTONOMOUS -> TELEOP: human override: jog button",
+                   "AUTONOMOUS -> STOPPED", "STOPPED -> IDLE"):
+        assert any(change in m for m in modes), (change, modes)
     sources = {str(t[0] if isinstance(t, list) else t) for t in columns["/action/source"]["TextLog:text"]}
     assert {"operator", "policy"} <= sources
+    # The moves the control loop applied, each with its source, on the frame timeline.
+    applied = [str(t[0] if isinstance(t, list) else t) for t in columns["/control/applied"]["source"]]
+    assert {"operator", "policy"} <= set(applied)
+    assert len(columns["/control/applied"]["frame"]) == len(applied)

@@ -179,6 +179,13 @@ def test_recording_and_export_as_demonstrations(tmp_path):
     first = episode.steps[0]
     assert (out / first.frame_ids["ap"]).exists() and (out / first.frame_ids["lat"]).exists()
     assert all(-1.0 <= a <= 1.0 for s in episode.steps for a in s.action)
+    # The export is what `splineformer train-policy` reads: it loads it and trains on every exported step
+    # (the image-only kind here: the shape model's predictions of the toy frames would say nothing).
+    run = tmp_path / "policy"
+    assert cli_main(["train-policy", "--data", str(out), "--kind", "image-bc", "--epochs", "1", "--image-px", "32",
+                     "--batch-size", "8", "--out", str(run)]) == 0
+    summary = json.loads((run / "summary.json").read_text())
+    assert summary["train_steps"] + summary["val_steps"] == len(episode.steps)
 
 
 def test_cli_errors_are_one_clear_line(tmp_path, capsys):

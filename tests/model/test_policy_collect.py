@@ -2,11 +2,10 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 import pytest
 import torch
+from policy_standins import DarkestPixelPredictor
 
 from model.demos import read_episodes
 from model.policy import PolicyConfig, SplinePolicy, build_network
@@ -16,27 +15,6 @@ from model.policy_train import FrameStates, cached_states, load_episode_records
 
 torch.set_num_threads(1)
 SEED = 1234
-
-
-@dataclass
-class _Pred:
-    curve_px: np.ndarray
-    tip_px: np.ndarray
-    pooled_features: np.ndarray
-    eos_confidence: float = 0.9
-    valid: bool = True
-
-
-class _DarkestPixelPredictor:
-    """Stands in for the shape model: a short vertical curve from the darkest pixel."""
-
-    def predict_batch(self, images, attention=True):
-        out = []
-        for image in images:
-            y, x = np.unravel_index(int(np.argmin(image)), image.shape)
-            curve = np.stack([np.full(8, float(x)), np.linspace(float(y), float(y) + 40.0, 8)], axis=1)
-            out.append(_Pred(curve, curve[0], np.full(6, float(image.mean()), np.float32)))
-        return out
 
 
 @pytest.fixture(scope="module")
@@ -78,7 +56,7 @@ def test_dagger_with_shape_model_in_the_loop_caches_predictions(env, tmp_path):
     cfg = PolicyConfig(pooled_dim=6, hidden=16, layers=1)
     net = build_network(cfg)
     net.eval()
-    agent = SplineAgent(SplinePolicy(cfg, net, {}), _DarkestPixelPredictor())
+    agent = SplineAgent(SplinePolicy(cfg, net, {}), DarkestPixelPredictor())
     config = CollectConfig(seeds=(SEED,), targets=("bca",), mode="dagger", beta=0.0, max_steps=5)
     stats = collect(tmp_path, config, env=env, agent=agent, shape_checkpoint_id="fake", progress=False,
                     log=lambda m: None)
@@ -97,6 +75,23 @@ def test_dagger_with_shape_model_in_the_loop_caches_predictions(env, tmp_path):
     assert len(states[tmp_path].index) == 10
 
 
+def test_dagger_handover_lets_the_expert_drive_until_close(env, tmp_path):
+    cfg = PolicyConfig(hidden=16, layers=1)
+    net = build_network(cfg)
+    net.eval()
+    agent = SplineAgent(SplinePolicy(cfg, net, {}), DarkestPixelPredictor())
+    # The tip starts far (> 1 mm) from the target: with a 1 mm hand-over distance the expert drives throughout.
+    config = CollectConfig(seeds=(SEED,), targets=("bca",), mode="dagger", beta=0.0, max_steps=5, handover_mm=1.0)
+    collect(tmp_path, config, env=env, agent=agent, progress=False, log=lambda m: None)
+    (demo,) = read_episodes(tmp_path)
+    executed = np.array(demo.meta["executed_actions"])
+    labels = np.array([s.action for s in demo.steps])
+    assert np.allclose(executed, labels, atol=1e-3)
+    assert demo.meta["handover_mm"] == 1.0
+    with pytest.raises(ValueError, match="handover_mm"):
+        CollectConfig(seeds=(1,), mode="dagger", handover_mm=0.0)
+
+
 def test_trial_metrics_and_recording(env, tmp_path):
     from model.policy_eval import run_trial, summarise
     from model.policy_recording import TrialRecorder
@@ -104,7 +99,7 @@ def test_trial_metrics_and_recording(env, tmp_path):
     cfg = PolicyConfig(hidden=16, layers=1)
     net = build_network(cfg)
     net.eval()
-    agent = SplineAgent(SplinePolicy(cfg, net, {}), _DarkestPixelPredictor())
+    agent = SplineAgent(SplinePolicy(cfg, net, {}), DarkestPixelPredictor())
     recorder = TrialRecorder(tmp_path, every_n_steps=2)
     result = run_trial(env, agent, trial=0, seed=SEED, target="bca", recorder=recorder, policy_name="splineformer")
     assert result.steps == 5 and result.reason == "time_limit" and not result.success

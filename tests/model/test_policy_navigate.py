@@ -4,11 +4,10 @@ from __future__ import annotations
 
 import json
 import warnings
-from dataclasses import dataclass
 
-import numpy as np
 import pytest
 import torch
+from policy_standins import DarkestPixelPredictor
 
 from console.cli import main
 from model.image_bc import ImageBCConfig, ImageBCPolicy
@@ -16,25 +15,6 @@ from model.image_bc import build_network as build_cnn
 from model.policy import PolicyConfig, SplinePolicy, build_network
 
 torch.set_num_threads(1)
-
-
-@dataclass
-class _Pred:
-    curve_px: np.ndarray
-    tip_px: np.ndarray
-    pooled_features: np.ndarray
-    eos_confidence: float = 0.9
-    valid: bool = True
-
-
-class _FakeShapeModel:
-    def predict_batch(self, images, attention=True):
-        out = []
-        for image in images:
-            y, x = np.unravel_index(int(np.argmin(image)), image.shape)
-            curve = np.stack([np.full(8, float(x)), np.linspace(float(y), float(y) + 40.0, 8)], axis=1)
-            out.append(_Pred(curve, curve[0], np.zeros(4, np.float32)))
-        return out
 
 
 def _entities(path) -> set[str]:
@@ -50,7 +30,7 @@ def test_navigate_splineformer_runs_the_shape_model_and_records(tmp_path, monkey
 
     seen = []
     monkeypatch.setattr(model.predictor.ShapePredictor, "load",
-                        classmethod(lambda cls, path=None, device="cpu": seen.append(path) or _FakeShapeModel()))
+                        classmethod(lambda cls, path=None, device="cpu": seen.append(path) or DarkestPixelPredictor(pooled_dim=4)))
     cfg = PolicyConfig(hidden=16, layers=1)
     net = build_network(cfg)
     net.eval()

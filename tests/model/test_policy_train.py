@@ -138,9 +138,11 @@ def test_train_policy_cli_image_bc_and_gt_state(dataset, tmp_path, capsys):
     assert len(summary["history"]) == 2
     assert (out / "policy.safetensors").exists() and (dataset / "cache" / "frames_32.npz").exists()
     code = main(["train-policy", "--data", str(dataset), "--out", str(tmp_path / "gt"), "--state", "gt",
-                 "--epochs", "2"])
+                 "--epochs", "2", "--hidden", "32", "--layers", "2", "--dropout", "0.3"])
     assert code == 0
     assert "training steps" in capsys.readouterr().out
+    config = json.loads((tmp_path / "gt" / "policy.json").read_text())["config"]
+    assert (config["hidden"], config["layers"], config["dropout"]) == (32, 2, 0.3)
 
 
 def test_train_policy_cli_reports_bad_input(tmp_path, capsys):

@@ -61,6 +61,11 @@ def test_train_resume_evaluate_bench(data, tmp_path, capsys):
             assert "median" in method[key] or "mean" in method[key]
         assert 0.0 <= method["tip_under_2mm"] <= 1.0
     assert result["fragments"] == {"mean": 1.0, "max": 1}  # one spline per frame
+    assert result["refined"] is True  # scored as the console sees it: snapped onto the wire
+    assert main(["evaluate", "--checkpoint", str(run / "best.safetensors"), "--data", str(data), "--no-refine",
+                 "--json"]) == 0
+    raw = json.loads(capsys.readouterr().out)
+    assert raw["refined"] is False and raw["frames"] == 24 and "baseline" not in raw
     assert main(["bench", "--checkpoint", str(run / "best.safetensors"), "--frames", "3", "--threads", "1", "--json"]) == 0
     bench = json.loads(capsys.readouterr().out)
     assert bench["fps"] > 0 and bench["latency_ms"]["median"] > 0 and bench["cache_speedup"] > 0

@@ -1,0 +1,80 @@
+"""The simulated fluoroscope on demand (the console's mode): the real MuJoCo simulator in the control loop,
+one frame per request of the model, never faster than its frame rate, a physics step's own frame first."""
+
+from __future__ import annotations
+
+import queue
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from console.control_process import ControlConfig, ControlLoop, make_channels
+from console.messages import MoveRequest
+
+FPS = 20.0
+
+
+def _wait_for(predicate, timeout_s, what):
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if predicate():
+            return
+        time.sleep(0.05)
+    raise AssertionError(f"timed out waiting for {what}")
+
+
+@pytest.fixture()
+def sim_loop():
+    channels = make_channels()
+    loop = ControlLoop(ControlConfig(frames_on_demand=True, fluoro_fps=FPS, seed=500000), channels)
+    thread = threading.Thread(target=loop.run, daemon=True)
+    thread.start()
+    _wait_for(lambda: loop.plant is not None and loop.plant._frame_thread is not None, 120, "the simulator")
+    yield loop, channels
+    channels.shutdown.set()
+    thread.join(timeout=10)
+    for q in (channels.commands, channels.status, channels.events, channels.frames):
+        q.cancel_join_thread()
+
+
+def _frame(channels, timeout_s=10.0):
+    return channels.frames.get(timeout=timeout_s)
+
+
+def test_frames_come_on_request_at_most_at_the_frame_rate(sim_loop):
+    loop, channels = sim_loop
+    with pytest.raises(queue.Empty):
+        channels.frames.get(timeout=0.5)  # nobody asked: nothing is rendered
+    acquired = []
+    for _ in range(4):
+        asked = time.monotonic()
+        channels.frame_request.set()
+        frame = _frame(channels)
+        assert frame.acquired_s >= asked  # acquired after the request, not taken from a queue
+        acquired.append(frame.acquired_s)
+        assert set(frame.images) == {"ap", "lat"} and frame.images["ap"].dtype == np.uint8
+    with pytest.raises(queue.Empty):
+        channels.frames.get(timeout=0.3)  # one frame per request
+    gaps = np.diff(acquired)
+    assert np.all(gaps >= 1.0 / FPS - 0.01), gaps  # the imager's rate is a ceiling (render time may vary)
+
+
+def test_a_physics_step_shows_its_own_frame_next(sim_loop):
+    loop, channels = sim_loop
+    channels.frame_request.set()
+    first = _frame(channels)
+    steps = loop.plant.steps
+    channels.commands.put(MoveRequest((1.0, 0.0), "operator", time.monotonic()))
+    _wait_for(lambda: loop.plant.steps > steps, 30, "a physics step")
+    # The wire settles for a few steps, then physics pauses; nobody asked for a frame meanwhile.
+    settled = []
+    _wait_for(lambda: settled.append(loop.plant.steps) or settled[-12:].count(settled[-1]) == 12, 30, "physics to pause")
+    snapshot = loop.plant.snapshot
+    channels.frame_request.set()
+    frame = _frame(channels)
+    assert frame.step_index == snapshot.step_index > first.step_index
+    # Exactly the env's own rendering of that step (what `splineformer navigate` gives the policy).
+    assert np.array_equal(frame.images["ap"], snapshot.step_images["ap"])
+    assert frame.inserted_mm > first.inserted_mm
