@@ -71,8 +71,13 @@ def run(args: argparse.Namespace) -> int:
         last = summary["history"][-1] if summary["history"] else {}
         print(f"policy {summary['checkpoint']}: {summary['train_steps']} training steps, "
               f"{summary['val_steps']} validation steps, best epoch {summary['best_epoch']} "
-              f"val loss {summary['best_val_loss']:.4f} (last epoch train {last.get('train_loss', float('nan')):.4f})")
+              f"val loss {_fmt_loss(summary['best_val_loss'])} (last epoch train {last.get('train_loss', float('nan')):.4f})")
     return 0
+
+
+def _fmt_loss(value) -> str:
+    """A loss for the console line; "-" when there was no validation set (--val-fraction 0)."""
+    return "-" if value is None or value != value else f"{value:.4f}"
 
 
 def _train_spline(args, train, log) -> dict:

@@ -391,7 +391,8 @@ def train_spline_policy(arrays: PolicyArrays, config: PolicyConfig, train: Train
         score = val_loss if idx_val.size else total / max(count, 1)
         if score < best:
             best = score
-            policy.meta.update({"epoch": epoch + 1, "val_loss": val_loss, "train_loss": total / max(count, 1)})
+            policy.meta.update({"epoch": epoch + 1, "val_loss": val_loss if idx_val.size else None,
+                                "train_loss": total / max(count, 1)})
             net.eval()
             policy.save(Path(out_dir) / "policy")
     policy.meta["train_seconds"] = round(time.monotonic() - start, 1)
@@ -549,7 +550,8 @@ def train_image_bc(frames: np.ndarray, side: np.ndarray, actions: np.ndarray, se
         score = val_loss if idx_val.size else total / max(count, 1)
         if score < best:
             best = score
-            policy.meta.update({"epoch": epoch + 1, "val_loss": val_loss, "train_loss": total / max(count, 1)})
+            policy.meta.update({"epoch": epoch + 1, "val_loss": val_loss if idx_val.size else None,
+                                "train_loss": total / max(count, 1)})
             policy.save(Path(out_dir) / "policy")
     seconds = round(time.monotonic() - start, 1)
     (Path(out_dir) / "history.json").write_text(json.dumps(history, indent=1))

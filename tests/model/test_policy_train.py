@@ -138,11 +138,12 @@ def test_train_policy_cli_image_bc_and_gt_state(dataset, tmp_path, capsys):
     assert len(summary["history"]) == 2
     assert (out / "policy.safetensors").exists() and (dataset / "cache" / "frames_32.npz").exists()
     code = main(["train-policy", "--data", str(dataset), "--out", str(tmp_path / "gt"), "--state", "gt",
-                 "--epochs", "2", "--hidden", "32", "--layers", "2", "--dropout", "0.3"])
+                 "--epochs", "2", "--hidden", "32", "--layers", "2", "--dropout", "0.3", "--val-fraction", "0"])
     assert code == 0
-    assert "training steps" in capsys.readouterr().out
-    config = json.loads((tmp_path / "gt" / "policy.json").read_text())["config"]
-    assert (config["hidden"], config["layers"], config["dropout"]) == (32, 2, 0.3)
+    assert "val loss -" in capsys.readouterr().out  # no held-out anatomies: no validation loss
+    payload = json.loads((tmp_path / "gt" / "policy.json").read_text())
+    assert (payload["config"]["hidden"], payload["config"]["layers"], payload["config"]["dropout"]) == (32, 2, 0.3)
+    assert payload["meta"]["val_loss"] is None
 
 
 def test_train_policy_cli_reports_bad_input(tmp_path, capsys):
