@@ -241,6 +241,8 @@ def train(config: TrainConfig, resume: bool = False, progress: bool = True, init
         if env.main:
             print(f"resumed at epoch {state['epoch'] + 1}, batch {state['batch']}, step {state['step']}", flush=True)
     generator = torch.Generator().manual_seed(config.seed + 7919 * state["step"])
+    if resume:  # a resumed run still started from whatever its first launch was given
+        init = json.loads((out / "last.json").read_text()).get("meta", {}).get("init")
     meta = {"train_config": {**asdict(config), "data_dirs": list(config.data_dirs)}, "frames_train": int(len(train_idx)),
             "init": init}
 

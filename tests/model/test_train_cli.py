@@ -46,6 +46,10 @@ def test_train_resume_evaluate_bench(data, tmp_path, capsys):
     assert tuned_doc["meta"]["train_config"]["token_noise_px"] == 1.0
     assert tuned_doc["meta"]["train_config"]["control_spacing_px"] == 8.0
     assert (data / ".splineformer_cache_32px_10tok_8sp.pt").is_file()  # spaced targets cached apart
+    assert tuned_doc["meta"]["init"] == str(run / "last.safetensors")
+    assert main(["train", "--out", str(tuned), "--resume", "--epochs", "2", "--no-progress"]) == 0
+    resumed_doc = json.loads((tuned / "last.json").read_text())
+    assert resumed_doc["meta"]["epoch"] == 2 and resumed_doc["meta"]["init"] == str(run / "last.safetensors")
 
     unet_run = tmp_path / "unet"
     assert main(["train", "--model", "unet", "--data", str(data), "--out", str(unet_run), "--epochs", "1",
