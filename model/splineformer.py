@@ -276,14 +276,17 @@ class DecoderLayer(nn.Module):
         return F.layer_norm(x, shape, n3_w, n3_b, eps), attention
 
 
-def _remade_on_change(module: nn.Module, make):
-    """make() once, again only when a parameter of `module` was replaced or changed in place."""
-    params = module.__dict__.get("_params") or module.__dict__.setdefault("_params", tuple(module.parameters()))
+def _remade_on_change(owner: nn.Module, make, sources: tuple[nn.Module, ...] | None = None):
+    """make() once (kept on `owner`), again only when a parameter of `sources` (default: `owner`) was
+    replaced or changed in place. make() must read only those parameters (and constant buffers)."""
+    params = owner.__dict__.get("_params")
+    if params is None:
+        params = owner.__dict__["_params"] = tuple(p for m in (sources or (owner,)) for p in m.parameters())
     key = tuple((p.data_ptr(), p._version) for p in params)
-    cached = module.__dict__.get("_remade")
+    cached = owner.__dict__.get("_remade")
     if cached is None or cached[0] != key:
         with torch.no_grad():
-            cached = module.__dict__["_remade"] = (key, make())
+            cached = owner.__dict__["_remade"] = (key, make())
     return cached[1]
 
 
@@ -311,6 +314,17 @@ class StepWeights(NamedTuple):
     norm3_b: torch.Tensor
     eps: float
     heads: int
+
+
+class HeadWeights(NamedTuple):
+    """The token embedding and the knot / point heads laid out for one decoding step (see StepWeights)."""
+
+    embed_t: torch.Tensor  # (3, d)
+    embed_bias: torch.Tensor  # (L, d) embedding bias plus the position of every step
+    knot1_t: torch.Tensor  # (d, d)
+    knot2_t: torch.Tensor  # (d, 1)
+    point1_t: torch.Tensor  # (d + 1, d)
+    point2_t: torch.Tensor  # (d, 2)
 
 
 # ---------------------------------------------------------------- tip predictor
@@ -425,18 +439,26 @@ class SplineFormer(nn.Module):
         length = tokens.shape[1]
         return self.embed_dropout(self.token_embed(tokens) + self.decoder_pos[start : start + length])
 
-    def _head_matrices(self) -> tuple[torch.Tensor, ...]:
-        """knot_head and point_head linear weights transposed, for heads_step."""
-        return tuple(m.weight.t().contiguous() for m in (self.knot_head[0], self.knot_head[2], self.point_head[0],
-                                                          self.point_head[2], self.token_embed))
+    def step_head_weights(self) -> HeadWeights:
+        """HeadWeights for heads_step and the cached embedding; remade only when their parameters changed."""
+        def make() -> HeadWeights:
+            return HeadWeights(
+                self.token_embed.weight.t().contiguous(), self.token_embed.bias + self.decoder_pos,
+                *(m.weight.t().contiguous() for m in (self.knot_head[0], self.knot_head[2], self.point_head[0],
+                                                       self.point_head[2])),
+            )
 
-    def heads_step(self, hidden: torch.Tensor, previous: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        return _remade_on_change(self, make, (self.token_embed, self.knot_head, self.point_head))
+
+    def heads_step(
+        self, hidden: torch.Tensor, previous: torch.Tensor, weights: HeadWeights
+    ) -> tuple[torch.Tensor, torch.Tensor]:
         """heads() for one position: hidden (B, d), previous (B, 3) -> next token (B, 3), EOS logit (B,)."""
-        knot1, knot2, point1, point2, _ = _remade_on_change(self.knot_head, self._head_matrices)
         kh, ph = self.knot_head, self.point_head
-        knot = F.softplus(torch.addmm(kh[2].bias, F.gelu(torch.addmm(kh[0].bias, hidden, knot1)), knot2)).add_(previous[:, :1])
-        inner = F.gelu(torch.addmm(ph[0].bias, torch.cat([knot, hidden], dim=-1), point1))
-        point = torch.addmm(ph[2].bias, inner, point2).add_(previous[:, 1:])
+        hidden_knot = F.gelu(torch.addmm(kh[0].bias, hidden, weights.knot1_t))
+        knot = F.softplus(torch.addmm(kh[2].bias, hidden_knot, weights.knot2_t)).add_(previous[:, :1])
+        inner = F.gelu(torch.addmm(ph[0].bias, torch.cat([knot, hidden], dim=-1), weights.point1_t))
+        point = torch.addmm(ph[2].bias, inner, weights.point2_t).add_(previous[:, 1:])
         return torch.cat([knot, point], dim=-1), self.eos_head(hidden[:, None])[:, 0, 0]
 
     def heads(self, hidden: torch.Tensor, previous: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
@@ -516,8 +538,7 @@ class SplineFormer(nn.Module):
         max_len = self.config.max_tokens
         cross_kv = [layer.cross_attn.project_kv(memory) for layer in self.decoder]
         step_weights = [layer.step_weights() for layer in self.decoder]
-        embed_t = _remade_on_change(self.knot_head, self._head_matrices)[-1]  # (3, d)
-        embed_bias = self.token_embed.bias + self.decoder_pos  # (L, d) bias and position of every step
+        head_weights = self.step_head_weights()
         heads, head_dim = self.config.num_heads, self.config.d_model // self.config.num_heads
         # Self-attention cache: (layers, 2, B, h, L, dh); step i writes row i and attends to rows 0..i.
         cache = memory.new_zeros(len(self.decoder), 2, batch, heads, max_len, head_dim)
@@ -531,14 +552,14 @@ class SplineFormer(nn.Module):
             # Rows written after a sample is done lie past its length: _finish zeroes them.
             tokens[:, step] = current
             lengths += ~done
-            x = torch.addmm(embed_bias[step], current, embed_t)  # (B, d); dropout is off in eval
+            x = torch.addmm(head_weights.embed_bias[step], current, head_weights.embed_t)  # (B, d); no dropout in eval
             weights = None
             for index, layer in enumerate(self.decoder):
                 last = index == len(self.decoder) - 1
                 x, weights = layer.step_cached(
                     x, cache[index], step, cross_kv[index], step_weights[index], need_weights=need_weights and last
                 )
-            next_token, eos_logit = self.heads_step(x, current)
+            next_token, eos_logit = self.heads_step(x, current, head_weights)
             prob = torch.sigmoid(eos_logit)
             eos_prob[:, step] = prob
             if cross is not None and step + 1 < max_len:

@@ -108,3 +108,17 @@ def test_configs_validate():
         SplineFormerConfig(min_tokens=3)
     with pytest.raises(ValueError, match="unknown"):
         SplineFormerConfig.from_dict({"bogus": 1})
+
+
+def test_cached_generation_follows_weights_changed_in_place(model):
+    """The cached path keeps transposed copies of the weights; a change to any of them must reach it."""
+    images = torch.randn(3, 1, 32, 32)
+    model.generate(images)  # builds the copies
+    with torch.no_grad():
+        model.point_head[-1].weight.add_(0.05)
+        model.token_embed.bias.add_(0.1)
+        model.decoder[0].ffn.fc2.weight.mul_(1.5)
+    cached = model.generate(images)
+    uncached = model.generate_uncached(images)
+    assert torch.equal(cached.lengths, uncached.lengths)
+    assert torch.allclose(cached.tokens, uncached.tokens, atol=1e-5)
