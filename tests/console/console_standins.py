@@ -4,6 +4,7 @@
 
 from __future__ import annotations
 
+import time
 from types import SimpleNamespace
 
 import numpy as np
@@ -12,6 +13,16 @@ from console.control_process import TickResult
 from console.messages import FrameMsg
 
 SIZE = 128
+
+
+def wait_for(predicate, timeout_s=10.0, what="condition"):
+    """Poll predicate() every 50 ms until it is true; AssertionError naming `what` after timeout_s."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if predicate():
+            return
+        time.sleep(0.05)
+    raise AssertionError(f"timed out waiting for {what}")
 
 
 class ToyPlant:

@@ -18,7 +18,7 @@ import pytest
 
 pytest.importorskip("playwright.sync_api")
 
-from console_standins import TOY_FACTORIES  # noqa: E402
+from console_standins import TOY_FACTORIES, wait_for  # noqa: E402
 
 from console.app import ConsoleApp, ConsoleConfig  # noqa: E402
 from console.modes import Mode  # noqa: E402
@@ -109,15 +109,6 @@ def button(page, name):
 
 def mode_shown(page) -> str:
     return page.locator("#sf-mode").first.get_attribute("data-mode")
-
-
-def wait_for(predicate, timeout_s=10.0, what="condition"):
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if predicate():
-            return
-        time.sleep(0.05)
-    raise AssertionError(f"timed out waiting for {what}")
 
 
 def unlock(page, passcode):

@@ -14,7 +14,7 @@ os.environ["PYGAME_HIDE_SUPPORT_PROMPT"] = "1"
 
 import pygame  # noqa: E402
 import pytest  # noqa: E402
-from console_standins import TOY_FACTORIES  # noqa: E402
+from console_standins import TOY_FACTORIES, wait_for  # noqa: E402
 
 from console.app import ConsoleApp, ConsoleConfig  # noqa: E402
 from console.modes import Mode  # noqa: E402
@@ -53,15 +53,6 @@ class Pad:
             self.attached = False
             self.sdl.SDL_JoystickClose(self.handle)
             self.sdl.SDL_JoystickDetachVirtual(self.index)
-
-
-def wait_for(predicate, timeout_s=10.0, what="condition"):
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if predicate():
-            return
-        time.sleep(0.02)
-    raise AssertionError(f"timed out waiting for {what}")
 
 
 def test_no_controller_is_a_clear_error(tmp_path):

@@ -9,20 +9,12 @@ import time
 
 import numpy as np
 import pytest
+from console_standins import wait_for
 
 from console.control_process import ControlConfig, ControlLoop, make_channels
 from console.messages import MoveRequest
 
 FPS = 20.0
-
-
-def _wait_for(predicate, timeout_s, what):
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if predicate():
-            return
-        time.sleep(0.05)
-    raise AssertionError(f"timed out waiting for {what}")
 
 
 @pytest.fixture()
@@ -31,7 +23,7 @@ def sim_loop():
     loop = ControlLoop(ControlConfig(frames_on_demand=True, fluoro_fps=FPS, seed=500000), channels)
     thread = threading.Thread(target=loop.run, daemon=True)
     thread.start()
-    _wait_for(lambda: loop.plant is not None and loop.plant._frame_thread is not None, 120, "the simulator")
+    wait_for(lambda: loop.plant is not None and loop.plant._frame_thread is not None, 120, "the simulator")
     yield loop, channels
     channels.shutdown.set()
     thread.join(timeout=10)
@@ -67,10 +59,10 @@ def test_a_physics_step_shows_its_own_frame_next(sim_loop):
     first = _frame(channels)
     steps = loop.plant.steps
     channels.commands.put(MoveRequest((1.0, 0.0), "operator", time.monotonic()))
-    _wait_for(lambda: loop.plant.steps > steps, 30, "a physics step")
+    wait_for(lambda: loop.plant.steps > steps, 30, "a physics step")
     # The wire settles for a few steps, then physics pauses; nobody asked for a frame meanwhile.
     settled = []
-    _wait_for(lambda: settled.append(loop.plant.steps) or settled[-12:].count(settled[-1]) == 12, 30, "physics to pause")
+    wait_for(lambda: settled.append(loop.plant.steps) or settled[-12:].count(settled[-1]) == 12, 30, "physics to pause")
     snapshot = loop.plant.snapshot
     channels.frame_request.set()
     frame = _frame(channels)

@@ -12,22 +12,13 @@ import threading
 import time
 
 import pytest
-from console_standins import TOY_FACTORIES, ToyPlant
+from console_standins import TOY_FACTORIES, ToyPlant, wait_for
 
 from console.app import ConsoleApp, ConsoleConfig
 from console.cli import main as cli_main
 from console.control_process import ControlConfig, ControlLoop, make_channels
 from console.messages import ControlStatus, MoveRequest, ResetStop, StopAck
 from console.modes import Mode
-
-
-def wait_for(predicate, timeout_s=10.0, what="condition"):
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if predicate():
-            return
-        time.sleep(0.01)
-    raise AssertionError(f"timed out waiting for {what}")
 
 
 class LoopHarness:
