@@ -492,7 +492,8 @@ class ConsoleApp:
             if options not in encoded:
                 encoded[options] = encode_frame({
                     plane: render_plane(result.frame.images[plane], result.predictions.get(plane),
-                                        result.frame.target_px.get(plane), options, plane.upper())
+                                        result.frame.target_px.get(plane), options, plane.upper(),
+                                        route_px=result.frame.route_px.get(plane))
                     for plane in self.planes
                 }, self.config.jpeg_quality)
             self._show_frames(session, encoded[options], info)

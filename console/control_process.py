@@ -102,6 +102,7 @@ class _SimSnapshot:
     rng: object  # np.random.Generator for those frames (noise, dose: drawn per frame as the env does)
     step_images: dict  # view -> (H, W) uint8: the env's own frame after this step (what `navigate` sees)
     step_target_px: dict  # view -> (2,)
+    route_px: dict  # view -> (R, 2) planned route to the target
     contrast: bool
     wire_mm: np.ndarray  # (N, 3) tip first
     target_point_mm: np.ndarray  # (3,)
@@ -205,6 +206,7 @@ class SimPlant(_SafetyPlant):
         self.snapshot = _SimSnapshot(
             renderer=self._renderer, rng=self._rng, step_images=dict(observation.images),
             step_target_px={k: np.asarray(v, float) for k, v in observation.target_px.items()},
+            route_px={k: np.asarray(v, float) for k, v in getattr(observation, "route_px", {}).items()},
             contrast=bool(env.contrast), wire_mm=wire,
             target_point_mm=target_point, target=self.target, step_index=self.steps,
             sim_time_s=float(env.data.time), inserted_mm=float(env.inserted_mm()),
@@ -270,6 +272,7 @@ class SimPlant(_SafetyPlant):
             images=images,
             target=snap.target,
             target_px=target_px,
+            route_px=snap.route_px,
             distance_to_target_mm=snap.distance_to_target_mm,
             inserted_mm=snap.inserted_mm,
             rotation_deg=snap.rotation_deg,

@@ -169,6 +169,9 @@ class PolicyRunner:
         no_target = [v for v in self.views if v not in frame.target_px]
         if no_target:
             return f"target site not marked in plane(s) {no_target}"
+        no_route = [v for v in self.views if v not in frame.route_px] if self.policy.config.route_features else []
+        if no_route:
+            return f"planned route not drawn in plane(s) {no_route}"
         inserted = frame.inserted_mm if frame.inserted_mm is not None else (position[0] if position else None)
         rotation = frame.rotation_deg if frame.rotation_deg is not None else (position[1] if position else None)
         if inserted is None or rotation is None:
@@ -176,7 +179,7 @@ class PolicyRunner:
         views = []
         for v in self.views:
             h, w = frame.images[v].shape[:2]
-            views.append(ViewState.from_prediction(raw[v], (w, h), frame.target_px[v]))
+            views.append(ViewState.from_prediction(raw[v], (w, h), frame.target_px[v], frame.route_px.get(v)))
         compact, pooled = self.builder.build(views, target, float(inserted), float(rotation))
         return np.clip(np.asarray(self.policy.act(compact, pooled), np.float64).reshape(2), -1.0, 1.0)
 

@@ -104,6 +104,7 @@ class FrameMsg:
     images: dict[str, np.ndarray]  # plane -> (H, W) uint8
     target: str | None = None
     target_px: dict[str, np.ndarray] = field(default_factory=dict)  # plane -> (2,)
+    route_px: dict[str, np.ndarray] = field(default_factory=dict)  # plane -> (R, 2) planned route (roadmap)
     distance_to_target_mm: float | None = None
     inserted_mm: float | None = None
     rotation_deg: float | None = None

@@ -20,6 +20,7 @@ YELLOW = (0, 220, 255)
 RED = (40, 40, 255)
 CYAN = (255, 230, 0)
 GREY = (160, 160, 160)
+ROUTE = (140, 120, 0)  # dim cyan: the planned route under the target marker
 
 
 @dataclass(frozen=True)
@@ -81,6 +82,7 @@ def render_plane(
     target_px: np.ndarray | None,  # (2,)
     options: OverlayOptions,
     label: str = "",
+    route_px: np.ndarray | None = None,  # (R, 2) planned route to the target
 ) -> np.ndarray:
     """(S, S*W/H, 3) uint8 BGR for the browser, S = options.display_size_px."""
     h, w = image.shape[:2]
@@ -96,6 +98,9 @@ def render_plane(
             bgr = cv2.addWeighted(colour, alpha, bgr, 1.0 - alpha, 0.0)
     shift = 4  # sub-pixel drawing: coordinates in 1/16 px
     k = scale * (1 << shift)
+    if route_px is not None and len(route_px) >= 2 and np.all(np.isfinite(route_px)):
+        pts = np.round(np.asarray(route_px, float) * k).astype(np.int32).reshape(-1, 1, 2)
+        cv2.polylines(bgr, [pts], False, ROUTE, 1, cv2.LINE_AA, shift)
     if target_px is not None and np.all(np.isfinite(target_px)):
         c = tuple(int(v) for v in np.round(np.asarray(target_px, float) * k))
         r = int(8 * (1 << shift))

@@ -39,6 +39,9 @@ def register(subparsers) -> None:
     p.add_argument("--hidden", type=int, default=None, help="spline policy: MLP width (default PolicyConfig.hidden)")
     p.add_argument("--layers", type=int, default=None, help="spline policy: hidden layers (default PolicyConfig.layers)")
     p.add_argument("--dropout", type=float, default=None, help="spline policy: dropout (default PolicyConfig.dropout)")
+    p.add_argument("--route", action="store_true",
+                   help="spline policy: also read where the tip is relative to the planned route (needs the route "
+                        "in each episode's meta or a simulator seed; the console gets it from the source)")
     p.add_argument("--image-px", type=int, default=96, help="image-bc: frame size fed to the CNN")
     p.add_argument("--threads", type=int, default=1, help="torch CPU threads")
     p.add_argument("--json", action="store_true", help="print a JSON summary")
@@ -102,7 +105,7 @@ def _train_spline(args, train, log) -> dict:
         first = next(iter(states.values()))
         pooled_dim = 0 if first.pooled is None else int(first.pooled.shape[1])
     overrides = {k: getattr(args, k) for k in ("hidden", "layers", "dropout") if getattr(args, k, None) is not None}
-    config = PolicyConfig(pooled_dim=pooled_dim, **overrides)
+    config = PolicyConfig(pooled_dim=pooled_dim, route_features=bool(getattr(args, "route", False)), **overrides)
     arrays = build_policy_arrays(records, states, config, stride=args.frame_stride)
     if args.mix_gt and args.state == "predicted":
         gt_states = cached_states(records, base.views, state="gt")

@@ -42,6 +42,8 @@ class PolicyConfig:
     history: int = 6  # previous steps whose executed move (read off the encoders) is appended
     tip_history: bool = False  # also append the predicted tip displacement of those steps (needs every frame)
     angle_features: bool = True  # per view: tip/shaft/to-target directions and their signed angles
+    route_features: bool = False  # where the tip is relative to the planned route (needs ViewState.route_px)
+    route_lookahead_mm: tuple[float, ...] = (5.0, 10.0, 20.0, 40.0)  # route points this far past the nearest
     pooled_dim: int = 0  # length of the shape model's pooled features per view (0 = not used)
     pooled_proj: int = 32  # pooled features (all views) are projected to this many values
     hidden: int = 256  # width of the MLP layers
@@ -60,6 +62,9 @@ class PolicyConfig:
             raise ValueError("PolicyConfig.translation_bins and rotation_bins must be >= 2")
         object.__setattr__(self, "views", tuple(self.views))
         object.__setattr__(self, "targets", tuple(self.targets))
+        object.__setattr__(self, "route_lookahead_mm", tuple(float(d) for d in self.route_lookahead_mm))
+        if any(d <= 0 for d in self.route_lookahead_mm):
+            raise ValueError("PolicyConfig.route_lookahead_mm must be positive distances")
         if not self.views:
             raise ValueError("PolicyConfig.views must name at least one plane")
         if not self.targets:
@@ -81,11 +86,20 @@ class PolicyConfig:
         return 2 + 2 * self.tip_points + 2 * self.body_points + 2 + 2 + 2 + (13 if self.angle_features else 0)
 
     @property
+    def route_dim(self) -> int:
+        # per view: offset of the tip from the nearest route point (2), route direction there (2), each
+        # lookahead point relative to the tip (2 each); once: joint distance, progress share, remaining length
+        if not self.route_features:
+            return 0
+        return len(self.views) * (4 + 2 * len(self.route_lookahead_mm)) + 3
+
+    @property
     def compact_dim(self) -> int:
         """Length of the compact state vector (everything except the pooled features)."""
         per_history = 2 + (2 * len(self.views) if self.tip_history else 0)  # move (+ tip displacement per view)
         return (
             len(self.views) * self.per_view_dim
+            + self.route_dim
             + len(self.targets)
             + 3  # sin, cos of rotation; inserted length
             + self.history * per_history
@@ -117,9 +131,10 @@ class ViewState:
     eos_confidence: float = 1.0
     valid: bool = True
     pooled: np.ndarray | None = None  # (d,) pooled encoder features, None when unavailable
+    route_px: np.ndarray | None = None  # (R, 2) planned route in this view (hardware/sim/route.py), or None
 
     @staticmethod
-    def from_prediction(prediction, image_size_px: tuple[int, int], target_px) -> ViewState:
+    def from_prediction(prediction, image_size_px: tuple[int, int], target_px, route_px=None) -> ViewState:
         """From a model.predictor.ShapePrediction (curve_px, tip_px, eos_confidence, valid, pooled_features)."""
         curve = np.asarray(prediction.curve_px, dtype=np.float64).reshape(-1, 2)
         tip = np.asarray(prediction.tip_px, dtype=np.float64).reshape(2)
@@ -135,6 +150,7 @@ class ViewState:
             eos_confidence=float(getattr(prediction, "eos_confidence", 1.0)),
             valid=bool(getattr(prediction, "valid", True)),
             pooled=None if pooled is None else np.asarray(pooled, dtype=np.float32).reshape(-1),
+            route_px=None if route_px is None else np.asarray(route_px, dtype=np.float64).reshape(-1, 2),
         )
 
 
@@ -213,6 +229,33 @@ def encode_view(view: ViewState, config: PolicyConfig) -> np.ndarray:
     return np.concatenate([np.asarray(p, dtype=np.float64).reshape(-1) for p in parts]).astype(np.float32)
 
 
+def route_features(views: list[ViewState], config: PolicyConfig, spacing_mm: float = 1.0) -> np.ndarray:
+    """(route_dim,) where the tip is relative to the planned route. The route's projections are index-aligned
+    across views (the same 3-D point at the same index), so the nearest route point is found in all views at
+    once: a tip that looks on the route in one plane but lies off it in the other (dropped into a side branch
+    seen end-on) is off the route."""
+    routes, tips, scales = [], [], []
+    for view in views:
+        if view.route_px is None or len(view.route_px) < 2:
+            raise ValueError("this policy needs the planned route (route_px) in every view")
+        routes.append(np.asarray(view.route_px, np.float64).reshape(-1, 2))
+        tips.append(np.asarray(view.curve_px[0], np.float64))
+        scales.append(float(max(view.image_size_px)))
+    n = min(len(r) for r in routes)
+    d2 = sum(((r[:n] - t) / s) ** 2 for r, t, s in zip(routes, tips, scales, strict=True)).sum(axis=1)  # (n,)
+    i = int(np.argmin(d2))
+    parts = []
+    for route, tip, scale in zip(routes, tips, scales, strict=True):
+        parts.append((tip - route[i]) / scale * 2.0)
+        ahead = route[min(i + 2, n - 1)] - route[max(i - 2, 0)]
+        parts.append(_unit(ahead))
+        for d in config.route_lookahead_mm:
+            j = min(i + int(round(d / spacing_mm)), n - 1)
+            parts.append((route[j] - tip) / scale * 2.0)
+    parts.append([math.sqrt(float(d2[i])) * 2.0, i / max(n - 1, 1), (n - 1 - i) * spacing_mm / 100.0])
+    return np.concatenate([np.asarray(p, np.float64).reshape(-1) for p in parts]).astype(np.float32)
+
+
 @dataclass
 class PolicyStateBuilder:
     """Turns one episode's stream of observations into policy inputs, keeping the short history.
@@ -282,6 +325,8 @@ class PolicyStateBuilder:
         one_hot[cfg.targets.index(target)] = 1.0
         rot = math.radians(rotation_deg)
         parts = [encode_view(v, cfg) for v in views]
+        if cfg.route_features:
+            parts.append(route_features(views, cfg))
         parts.append(one_hot)
         parts.append(np.array([math.sin(rot), math.cos(rot), inserted_mm / INSERTED_SCALE_MM], np.float32))
         if cfg.history:
@@ -308,7 +353,7 @@ class PolicyStateBuilder:
 def _as_stale(last: ViewState, now: ViewState) -> ViewState:
     """The last valid view state, marked invalid, with the current target and pooled features."""
     return ViewState(last.curve_px, now.image_size_px, now.target_px, now.eos_confidence, False,
-                     now.pooled if now.pooled is not None else last.pooled)
+                     now.pooled if now.pooled is not None else last.pooled, now.route_px)
 
 
 # ----------------------------------------------------------------------------------------------- network

@@ -10,7 +10,7 @@ and `rotation_deg` (hardware.sim.env.Observation) and return `a in [-1, 1]^2`.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -38,6 +38,12 @@ def _target_px(obs, view: str) -> np.ndarray:
     if target is None or view not in target:
         raise ValueError(f"observation has no target_px for view {view!r}")
     return np.asarray(target[view], np.float64).reshape(2)
+
+
+def _route_px(obs, view: str) -> np.ndarray | None:
+    """The planned route in `view` (None when the source has none; policies with route features refuse)."""
+    route = getattr(obs, "route_px", None) or {}
+    return None if view not in route else np.asarray(route[view], np.float64).reshape(-1, 2)
 
 
 def _ground_truth_curve(obs, view: str) -> np.ndarray:
@@ -96,9 +102,9 @@ class SplineAgent:
             predictions = self.predictor.predict_batch([images[v] for v in views], attention=False)
             for v, p in zip(views, predictions, strict=True):
                 h, w = images[v].shape[:2]
-                s = ViewState.from_prediction(p, (w, h), _target_px(obs, v))
+                s = ViewState.from_prediction(p, (w, h), _target_px(obs, v), _route_px(obs, v))
                 if not self.policy.config.pooled_dim:
-                    s = ViewState(s.curve_px, s.image_size_px, s.target_px, s.eos_confidence, s.valid, None)
+                    s = replace(s, pooled=None)
                 states.append(s)
                 pooled[v] = np.asarray(getattr(p, "pooled_features", np.zeros(0)), np.float32)
         else:
@@ -108,7 +114,7 @@ class SplineAgent:
                 ok = len(curve) >= 2
                 if not ok:  # the wire is out of view: an invalid state (the builder keeps the last valid one)
                     curve = np.array([[w / 2.0, h / 2.0]])
-                states.append(ViewState(curve, (w, h), _target_px(obs, v), 1.0, ok))
+                states.append(ViewState(curve, (w, h), _target_px(obs, v), 1.0, ok, route_px=_route_px(obs, v)))
                 pooled[v] = np.zeros(0, np.float32)
         for v, s in zip(views, states, strict=True):
             curves[v], tips[v], eos[v], valid[v] = s.curve_px, s.curve_px[0], s.eos_confidence, s.valid

@@ -151,6 +151,7 @@ def collect(out_dir: Path, config: CollectConfig, *, env=None, agent=None, shape
         success = bool(info.success)
         meta = {
             "target_px": {v: np.asarray(p, float).tolist() for v, p in obs.target_px.items()},
+            "route_px": {v: np.round(np.asarray(p, float), 2).tolist() for v, p in obs.route_px.items()},
             "source": config.mode,
             "executed_actions": executed,
             "reason": info.reason,

@@ -11,7 +11,7 @@ from __future__ import annotations
 import hashlib
 import json
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -39,6 +39,7 @@ class EpisodeRecord:
     target_px: dict[str, np.ndarray]  # view -> (2,) target site, pixels
     steps: list[StepRecord]
     source: str  # "expert", "dart", "dagger", ...
+    route_px: dict[str, np.ndarray] | None = None  # view -> (R, 2) planned route, pixels (None: unknown)
 
 
 def simulator_target_px(seed: int, target: str, views: tuple[str, ...], size_px: int) -> dict[str, np.ndarray]:
@@ -63,6 +64,39 @@ def simulator_target_px(seed: int, target: str, views: tuple[str, ...], size_px:
 
 
 _TARGET_CACHE: dict[tuple, dict[str, np.ndarray]] = {}
+
+
+def simulator_route_px(seed: int, target: str, views: tuple[str, ...], size_px: int) -> dict[str, np.ndarray]:
+    """The planned route of a simulator anatomy in each view (as NavigationEnv gives it)."""
+    from hardware.sim.fluoro import view_geometries
+    from hardware.sim.phantom import generate_phantom
+    from hardware.sim.route import planned_route_mm
+
+    key = ("route", int(seed), target, tuple(views), int(size_px))
+    if key not in _TARGET_CACHE:
+        tree = generate_phantom(int(seed))
+        route = planned_route_mm(tree, target)
+        geometries = view_geometries(tree, views, int(size_px))
+        _TARGET_CACHE[key] = {v: geometries[v].project(route) for v in views}
+    return _TARGET_CACHE[key]
+
+
+def episode_route_px(folder: Path, demo, views: tuple[str, ...]) -> dict[str, np.ndarray] | None:
+    """The planned route per view from the episode's meta, else from the simulator anatomy seed, else None."""
+    meta = demo.meta or {}
+    where = f"{folder}/demonstrations/episode_{demo.episode:05d}.json"
+    route = meta.get("route_px")
+    if isinstance(route, dict):
+        out = {}
+        for view in views:
+            value = np.asarray(route.get(view, []), dtype=np.float64)
+            if value.ndim != 2 or value.shape[1] != 2 or len(value) < 2 or not np.all(np.isfinite(value)):
+                raise ValueError(f"{where}: meta.route_px[{view!r}] is not a finite (R >= 2, 2) polyline")
+            out[view] = value
+        return out
+    if demo.seed is not None and "size_px" in meta:
+        return simulator_route_px(int(demo.seed), demo.target, views, int(meta["size_px"]))
+    return None
 
 
 def episode_target_px(folder: Path, demo, views: tuple[str, ...]) -> dict[str, np.ndarray]:
@@ -109,7 +143,8 @@ def load_episode_records(dirs: list[Path], views: tuple[str, ...], *, min_steps:
                 steps.append(StepRecord({v: s.frame_ids[v] for v in views}, np.asarray(s.action, np.float32),
                                         float(s.inserted_mm), float(s.rotation_deg)))
             source = str(demo.meta.get("source", demo.steps[0].source if demo.steps else "expert"))
-            records.append(EpisodeRecord(folder, demo.episode, demo.target, demo.seed, target_px, steps, source))
+            records.append(EpisodeRecord(folder, demo.episode, demo.target, demo.seed, target_px, steps, source,
+                                         episode_route_px(folder, demo, views)))
     if not records:
         raise ValueError(f"no usable episodes in {[str(d) for d in dirs]}")
     return records
@@ -149,12 +184,13 @@ class FrameStates:
     valid: np.ndarray  # (N,) bool
     pooled: np.ndarray | None  # (N, d) or None
 
-    def view_state(self, name: str, target_px: np.ndarray) -> ViewState:
+    def view_state(self, name: str, target_px: np.ndarray, route_px: np.ndarray | None = None) -> ViewState:
         i = self.index.get(name)
         if i is None:
             raise KeyError(f"no cached state for frame {name!r}")
         return ViewState(self.curves[i], (int(self.sizes[i, 0]), int(self.sizes[i, 1])), target_px,
-                         float(self.eos[i]), bool(self.valid[i]), None if self.pooled is None else self.pooled[i])
+                         float(self.eos[i]), bool(self.valid[i]), None if self.pooled is None else self.pooled[i],
+                         route_px)
 
     def save(self, path: Path) -> None:
         path.parent.mkdir(parents=True, exist_ok=True)
@@ -294,6 +330,10 @@ def build_policy_arrays(records: list[EpisodeRecord], states: dict[Path, FrameSt
     compact, pooled, actions, episode, seeds = [], [], [], [], []
     builder = PolicyStateBuilder(config)
     for e, record in enumerate(records):
+        if config.route_features and record.route_px is None:
+            raise ValueError(f"{record.folder}: episode {record.episode} has no planned route (meta.route_px or "
+                             "a simulator seed), which this policy's route features need")
+        route = record.route_px or {}
         builder.reset()
         fs = states[record.folder]
         used = set(used_steps(record, stride))
@@ -301,10 +341,9 @@ def build_policy_arrays(records: list[EpisodeRecord], states: dict[Path, FrameSt
             if k not in used:
                 builder.observe_robot(step.inserted_mm, step.rotation_deg)
                 continue
-            views = [fs.view_state(step.frame_names[v], record.target_px[v]) for v in config.views]
+            views = [fs.view_state(step.frame_names[v], record.target_px[v], route.get(v)) for v in config.views]
             if not config.pooled_dim:
-                views = [ViewState(v.curve_px, v.image_size_px, v.target_px, v.eos_confidence, v.valid, None)
-                         for v in views]
+                views = [replace(v, pooled=None) for v in views]
             c, p = builder.build(views, record.target, step.inserted_mm, step.rotation_deg)
             compact.append(c)
             pooled.append(p)

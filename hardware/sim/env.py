@@ -8,6 +8,10 @@ Success: the tip lies inside the target branch's lumen at least `success_depth_m
 centreline past its ostium. Episodes also end when the tip contact force exceeds `force_limit_n`
 (reason "force"), at `max_steps` (reason "time_limit"), or if the simulation leaves the lumen
 (reason "left_lumen"; should never happen in normal use).
+
+Every observation carries the target site and the planned route (hardware/sim/route.py) projected into each
+view, as marked on a roadmap; with `render=False` the frames are skipped but the projections (including the
+ground-truth wire) are still given.
 """
 
 from __future__ import annotations
@@ -20,6 +24,7 @@ import numpy as np
 from hardware.robot import MAX_ADVANCE_MM_PER_STEP, MAX_ROTATE_DEG_PER_STEP
 from hardware.sim.lumen import cumulative_length, lumen_clearance, project_points
 from hardware.sim.phantom import generate_phantom
+from hardware.sim.route import planned_route_mm
 from hardware.sim.scene import WIRE_TYPES, SceneConfig, SceneInfo, WireConfig, build_scene
 from hardware.sim.vessels import BRANCH_NAMES, VesselTree
 
@@ -40,7 +45,7 @@ class EnvConfig:
     force_limit_n: float = 3.0  # tip contact force that ends the episode (reason "force")
     tip_force_length_mm: float = 20.0  # distal length whose contact forces count as tip force
     success_depth_mm: float = 5.0  # success: tip this far into the target branch past the ostium
-    render: bool = True  # render fluoroscopy frames (False: physics only, images/ground truth empty)
+    render: bool = True  # render fluoroscopy frames (False: physics and projections only, no images)
     contrast: bool | None = None  # None: contrast on or off at random per episode
     wire_length_mm: float = 280.0
     wire_joints: str = "ball"  # "ball" or "hinge3" (see scene.WireConfig)
@@ -80,6 +85,7 @@ class Observation:
     distance_to_target_mm: float  # tip to the target point (straight line)
     contrast: bool = False  # whether the frame shows contrast-filled vessels
     wire_force_n: float = 0.0  # max total contact force on the whole wire over the last control step
+    route_px: dict[str, np.ndarray] = field(default_factory=dict)  # view -> (R, 2) planned route (route.py)
 
 
 @dataclass(frozen=True)
@@ -132,6 +138,10 @@ class NavigationEnv:
         self._episode: _Episode | None = None
         self._cache_key: tuple | None = None
         self._renderer_key: tuple | None = None
+        self._geometry_key: tuple | None = None
+        self._geometries: dict = {}
+        self._route_px: dict[str, np.ndarray] = {}
+        self._target_px: dict[str, np.ndarray] = {}
         self._last_obs: Observation | None = None
 
     # --- public API --------------------------------------------------------------------------------------
@@ -188,6 +198,15 @@ class NavigationEnv:
                 self.renderer = FluoroRenderer(self.tree, views=cfg.views, size_px=cfg.image_size_px, seed=int(seed))
                 self._renderer_key = rkey
         self._target_point = self.target_point_mm(target)
+        gkey = (key[0], tuple(cfg.views), cfg.image_size_px)
+        if gkey != self._geometry_key:
+            from hardware.sim.fluoro import view_geometries
+
+            self._geometries = view_geometries(self.tree, cfg.views, cfg.image_size_px)
+            self._geometry_key = gkey
+        route = planned_route_mm(self.tree, target)
+        self._route_px = {v: g.project(route) for v, g in self._geometries.items()}
+        self._target_px = {v: g.project(self._target_point[None])[0] for v, g in self._geometries.items()}
         obs = self._observe(tip_force=0.0, wire_force=0.0)
         self._episode.tip_path.append(obs.tip_mm)
         return obs
@@ -384,7 +403,14 @@ class NavigationEnv:
             for name, view in views.items():
                 images[name] = view.image
                 truth[name] = view.wire_px
-                target_px[name] = self.renderer.target_px(name, self._target_point)
+                target_px[name] = self._target_px[name]
+        else:  # physics only: the projections are cheap, so the ground truth is still there
+            from hardware.sim.fluoro import cut_polyline_to_image
+
+            size = (self.config.image_size_px, self.config.image_size_px)
+            for name, geometry in self._geometries.items():
+                truth[name] = cut_polyline_to_image(geometry.project(wire), size)
+                target_px[name] = self._target_px[name]
         obs = Observation(
             images=images,
             ground_truth_px=truth,
@@ -398,6 +424,7 @@ class NavigationEnv:
             distance_to_target_mm=float(np.linalg.norm(tip - self._target_point)),
             contrast=ep.contrast,
             wire_force_n=float(wire_force),
+            route_px=self._route_px,
         )
         self._last_obs = obs
         return obs

@@ -159,3 +159,44 @@ def test_image_bc_builder_network_and_checkpoint(tmp_path):
         SplinePolicy.load(tmp_path / "cnn")
     with pytest.raises(ValueError, match="lacks views"):
         builder.build({"ap": images["ap"]}, target_px, "bca", 0.0, 0.0)
+
+
+def _route_views(tip_ap, tip_lat, route_ap, route_lat):
+    return [ViewState(_curve(tip_ap), (256, 256), np.array([150.0, 20.0]), 0.9, True, None, route_ap),
+            ViewState(_curve(tip_lat), (256, 256), np.array([150.0, 20.0]), 0.9, True, None, route_lat)]
+
+
+def test_route_features_find_the_nearest_route_point_in_both_views_at_once():
+    from model.policy import route_features
+
+    cfg = PolicyConfig(route_features=True, route_lookahead_mm=(5.0, 10.0))
+    s = np.arange(100, dtype=float)  # 100 route points, 1 mm apart
+    # AP: the route runs straight up; lateral: it goes up, then back down (points 40-59 overlap points 20-39).
+    route_ap = np.stack([np.full(100, 100.0), 200.0 - s], axis=1)
+    lat_y = np.where(s < 40, 200.0 - s, np.where(s < 60, 160.0 + (s - 40), 180.0 - (s - 60)))
+    route_lat = np.stack([np.full(100, 50.0), lat_y], axis=1)
+    # Tip exactly on route point 50: in the lateral view point 30 looks the same; the AP view tells them apart.
+    f = route_features(_route_views(route_ap[50], route_lat[50], route_ap, route_lat), cfg)
+    assert f.shape == (cfg.route_dim,)
+    per_view = 4 + 2 * 2
+    np.testing.assert_allclose(f[0:2], 0.0, atol=1e-9)  # on the route in AP
+    np.testing.assert_allclose(f[per_view:per_view + 2], 0.0, atol=1e-9)  # and in lateral
+    np.testing.assert_allclose(f[4:6], np.array([0.0, -5.0]) / 256 * 2, atol=1e-6)  # 5 mm ahead in AP
+    assert f[-3] == pytest.approx(0.0, abs=1e-9)  # joint distance
+    assert f[-2] == pytest.approx(50 / 99) and f[-1] == pytest.approx(0.49)  # progress, 49 mm left
+    # Off the route by 20 px in the lateral view only (a tip dropped into a side branch seen end-on in AP).
+    off = route_features(_route_views(route_ap[50], route_lat[50] + [20.0, 0.0], route_ap, route_lat), cfg)
+    assert off[-3] == pytest.approx(20.0 / 256 * 2, rel=1e-6)
+    np.testing.assert_allclose(off[per_view:per_view + 2], [20.0 / 256 * 2, 0.0], atol=1e-9)
+
+
+def test_route_policy_builds_its_state_and_refuses_a_missing_route():
+    cfg = PolicyConfig(route_features=True)
+    route = np.stack([np.full(60, 100.0), 200.0 - np.arange(60.0)], axis=1)
+    builder = PolicyStateBuilder(cfg)
+    compact, _ = builder.build(_route_views((100.0, 160.0), (100.0, 160.0), route, route), "bca", 0.0, 0.0)
+    assert compact.shape == (cfg.compact_dim,) == (PolicyConfig().compact_dim + cfg.route_dim,)
+    with pytest.raises(ValueError, match="planned route"):
+        builder.build(_views(), "bca", 0.0, 0.0)
+    net = build_network(cfg)
+    assert net.actions(torch.as_tensor(compact)[None]).shape == (1, 2)

@@ -11,7 +11,7 @@ from model.demos import read_episodes
 from model.policy import PolicyConfig, SplinePolicy, build_network
 from model.policy_agents import SplineAgent
 from model.policy_collect import CollectConfig, collect
-from model.policy_train import FrameStates, cached_states, load_episode_records
+from model.policy_train import FrameStates, build_policy_arrays, cached_states, load_episode_records
 
 torch.set_num_threads(1)
 SEED = 1234
@@ -44,12 +44,16 @@ def test_dart_episode_labels_expert_and_executes_noise(env, tmp_path):
     executed = np.array(demo.meta["executed_actions"])
     assert executed.shape == labels.shape == (5, 2)
     assert not np.allclose(labels, executed)  # noise was executed, the expert's action is the label
-    assert set(demo.meta["target_px"]) == {"ap", "lat"}
+    assert set(demo.meta["target_px"]) == set(demo.meta["route_px"]) == {"ap", "lat"}
     assert (tmp_path / demo.steps[0].frame_ids["ap"]).exists()
     records = load_episode_records([tmp_path], ("ap", "lat"))
+    np.testing.assert_allclose(records[0].route_px["lat"], env._route_px["lat"], atol=0.01)
     states = cached_states(records, ("ap", "lat"), state="gt")
     fs = states[tmp_path]
     assert fs.valid.any()
+    route_cfg = PolicyConfig(route_features=True)
+    arrays = build_policy_arrays(records, states, route_cfg)
+    assert arrays.compact.shape == (5, route_cfg.compact_dim)
 
 
 def test_dagger_with_shape_model_in_the_loop_caches_predictions(env, tmp_path):

@@ -29,7 +29,8 @@ def test_config_validation(kwargs, fragment):
 def test_reset_and_step_contract(env):
     obs = env.reset(seed=0, target="lcca", wire="angled")
     assert env.target == "lcca" and env.tree["lcca"].parent == "aorta"
-    assert obs.images == {} and obs.ground_truth_px == {}
+    assert obs.images == {}  # render=False: no frames, but the projections are still there
+    assert set(obs.ground_truth_px) == set(obs.target_px) == set(obs.route_px) == {"ap", "lat"}
     assert obs.wire_mm.ndim == 2 and obs.wire_mm.shape[1] == 3
     np.testing.assert_array_equal(obs.tip_mm, obs.wire_mm[0])
     assert obs.inserted_mm == pytest.approx(20.0, abs=0.5)
@@ -114,3 +115,25 @@ def test_rendered_observation_matches_ground_truth():
         if len(truth):
             np.testing.assert_allclose(truth[0], tip_px, atol=1e-6)
         assert obs.target_px[view].shape == (2,)
+        np.testing.assert_allclose(obs.target_px[view], env.renderer.target_px(view, env.target_point_mm()))
+
+
+def test_route_projections_are_index_aligned_and_end_in_the_target_branch():
+    from hardware.sim.lumen import project_points
+    from hardware.sim.route import ROUTE_SPACING_MM, planned_route_mm
+
+    env = NavigationEnv(EnvConfig(render=False, max_steps=5))
+    obs = env.reset(seed=11, target="lcca")
+    route = planned_route_mm(env.tree, "lcca")  # (R, 3)
+    steps = np.linalg.norm(np.diff(route, axis=0), axis=1)
+    assert np.all(steps <= ROUTE_SPACING_MM + 1e-6) and np.median(steps) > 0.8 * ROUTE_SPACING_MM
+    # Starts where the wire enters (near the tip at reset), ends inside the target branch.
+    assert np.linalg.norm(route[0] - obs.tip_mm) < 40.0
+    vessel = env.tree["lcca"]
+    end = project_points(route[-1:], vessel.centerline_mm, vessel.radius_mm)
+    assert end.distance[0] < 0.5 and end.arclength[0] > 10.0
+    for view, route_px in obs.route_px.items():
+        assert route_px.shape == (len(route), 2)
+        np.testing.assert_allclose(route_px, env._geometries[view].project(route))
+    with pytest.raises(ValueError, match="no target branch"):
+        planned_route_mm(env.tree, "aorta")
