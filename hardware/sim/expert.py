@@ -9,10 +9,11 @@ Rules (after DESIGN.md section 6):
   and aim further along the arch (otherwise the wire falls into the LSA almost every time). If the tip
   still starts to slip into it (> 2.5 mm), back out a little and retry with another bend orientation;
   after three slips pull back 15 mm and re-approach.
-- Near the target ostium (from 12 mm before it, or once past the rim of the previous ostium unless that one
-  is within 10 mm, when the two are treated as one) slow down, aim the tip at a point 10 mm inside the branch and dither around the
-  ostium (creep forward before it, pull back slowly past it) while turning the bend toward it; a bend
-  that cannot turn (pressed against the roof of the arch) is swept round.
+- Near the target ostium (from 12 mm before it, or once past the rim of the previous ostium, however close
+  that one is) slow down, aim the tip at a point 10 mm inside the branch and dither around the ostium (creep
+  forward before it, pull back slowly past it) while turning the bend toward it; a bend that cannot turn
+  (pressed against the roof of the arch) is swept round. After 6 s of this without entering, pull back and
+  re-approach.
 - Pull back from wrong vessels (> 8 mm into a non-target branch, or 12 mm past the target along the aorta)
   and when stuck (pushing without progress, or rotating in place too long).
 
@@ -41,7 +42,8 @@ class ExpertConfig:
     bend_base_mm: float = 18.0  # the wire direction just proximal to the tip bend is measured from here
     engage_before_mm: float = 12.0  # from this far before the target junction (aorta arc length) ...
     engage_pullback_after_mm: float = 3.0  # ... push toward the ostium; past junction + this pull back slowly
-    close_ostia_mm: float = 10.0  # a non-target junction closer than this before the target's is not avoided
+    close_ostia_mm: float = 0.0  # a non-target junction closer than this before the target's is not avoided
+    engage_max_steps: int = 60  # engaging this long without entering the target: pull back and re-approach
     engage_hold_mm: float = 3.0  # within this of the junction only creep
     sweep_above_deg: float = 90.0  # bend this far off while engaging: sweep the rotation one way
     sweep_rotate: float = 0.5
@@ -120,6 +122,7 @@ class ScriptedExpert:
         self._slips = 0
         self._idle = 0
         self._sweep_sign = 0.0
+        self._engage_steps = 0
         # Engage the target only once past the last non-target ostium before it (their rims are avoided first).
         s_j = self._junction_s[target]
         start = s_j - self.config.engage_before_mm
@@ -192,7 +195,15 @@ class ScriptedExpert:
             desired = self._desired_direction(tip, bend_base, path_s, where, aorta_s, depth)
         error_deg, rotate = self._steer(tip_dir, shaft_dir, desired, force=engaging or self._avoiding)
         if engaging:
+            self._engage_steps += 1
+            if self._engage_steps > cfg.engage_max_steps:
+                # Dithering at the ostium without the tip dropping in: come again from further back.
+                self._engage_steps = 0
+                self._attempts += 1
+                self._retreat_until = s_j - cfg.retreat_mm
+                return np.array([-1.0, cfg.retreat_rotate])
             return self._engage_action(aorta_s - s_j, error_deg, rotate)
+        self._engage_steps = 0
         push = 0.0
         if abs(error_deg) < cfg.push_angle_deg:
             push = cfg.slow_push if where == self.target else cfg.avoid_push if self._avoiding else 1.0
