@@ -200,3 +200,25 @@ def test_route_policy_builds_its_state_and_refuses_a_missing_route():
         builder.build(_views(), "bca", 0.0, 0.0)
     net = build_network(cfg)
     assert net.actions(torch.as_tensor(compact)[None]).shape == (1, 2)
+
+
+def test_console_policy_runner_feeds_the_route_and_refuses_frames_without_one():
+    from console.inference_worker import PolicyRunner
+    from console.messages import FrameMsg
+
+    cfg = PolicyConfig(route_features=True, hidden=16, layers=1)
+    runner = PolicyRunner(SplinePolicy(cfg, build_network(cfg).eval(), {}))
+    runner.reset("bca")
+    from policy_standins import StandInPrediction
+
+    curve = _curve((100.0, 120.0), n=8)
+    raw = {v: StandInPrediction(curve, curve[0], np.zeros(0, np.float32)) for v in ("ap", "lat")}
+    images = {v: np.zeros((256, 256), np.uint8) for v in ("ap", "lat")}
+    target = {v: np.array([150.0, 20.0]) for v in ("ap", "lat")}
+    route = np.stack([np.full(80, 100.0), 200.0 - np.arange(80.0)], axis=1)
+    no_route = FrameMsg(1, 0.0, images, "bca", target, inserted_mm=30.0, rotation_deg=0.0)
+    assert runner.act(no_route, {}, raw, None) == "planned route not drawn in plane(s) ['ap', 'lat']"
+    with_route = FrameMsg(2, 0.0, images, "bca", target, {"ap": route, "lat": route}, inserted_mm=30.0,
+                          rotation_deg=0.0)
+    action = runner.act(with_route, {}, raw, None)
+    assert isinstance(action, np.ndarray) and action.shape == (2,) and np.all(np.abs(action) <= 1.0)
