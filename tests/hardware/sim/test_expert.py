@@ -63,3 +63,31 @@ def test_expert_runs_with_both_wires(wire):
         if done:
             break
     assert obs.inserted_mm > start + 30.0  # it advances up the aorta
+
+
+def test_expert_passes_a_close_ostium_before_engaging_and_gives_up_a_stalled_engagement():
+    # Anatomy 10019: the LSA's junction lies 8 mm before the LCCA's. The LSA is avoided like any other
+    # ostium; engaging the LCCA starts once past the LSA's rim.
+    env = NavigationEnv(EnvConfig(render=False, max_steps=200))
+    expert = ScriptedExpert(env)
+    obs = env.reset(seed=10019, target="lcca")
+    expert.reset("lcca", "angled")
+    lsa_s, lcca_s = expert._junction_s["lsa"], expert._junction_s["lcca"]
+    assert 0 < lcca_s - lsa_s < 10.0
+    assert expert._engage_from_s == pytest.approx(min(lsa_s + float(env.tree["lsa"].radius_mm[0]) + 1.0,
+                                                      lcca_s - 2.0))
+    for _ in range(200):  # drive until the expert starts engaging the target
+        action = expert.act(obs)
+        if expert._engage_steps == 1:
+            break
+        obs, done, _ = env.step(action)
+        assert not done
+    else:
+        pytest.fail("the expert never engaged the LCCA")
+    _, _, aorta_s = expert._locate(obs.tip_mm)
+    assert aorta_s > expert._engage_from_s > lsa_s
+    # The tip stays where it is (a stalled engagement): after engage_max_steps the expert pulls back.
+    actions = [expert.act(obs) for _ in range(expert.config.engage_max_steps)]
+    assert all(a[0] > -1.0 for a in actions[:-1])
+    np.testing.assert_allclose(actions[-1], [-1.0, expert.config.retreat_rotate])
+    assert expert._retreat_until == pytest.approx(lcca_s - expert.config.retreat_mm)
