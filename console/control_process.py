@@ -206,7 +206,7 @@ class SimPlant(_SafetyPlant):
         self.snapshot = _SimSnapshot(
             renderer=self._renderer, rng=self._rng, step_images=dict(observation.images),
             step_target_px={k: np.asarray(v, float) for k, v in observation.target_px.items()},
-            route_px={k: np.asarray(v, float) for k, v in getattr(observation, "route_px", {}).items()},
+            route_px={k: np.asarray(v, float) for k, v in observation.route_px.items()},
             contrast=bool(env.contrast), wire_mm=wire,
             target_point_mm=target_point, target=self.target, step_index=self.steps,
             sim_time_s=float(env.data.time), inserted_mm=float(env.inserted_mm()),

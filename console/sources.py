@@ -255,6 +255,6 @@ def to_frame_msg(frame: Frame, target: str | None = None) -> FrameMsg:
         images=dict(frame.images),
         target=target,
         target_px={k: np.asarray(v, float) for k, v in frame.target_px.items()},
-        route_px={k: np.asarray(v, float) for k, v in getattr(frame, "route_px", {}).items()},
+        route_px={k: np.asarray(v, float) for k, v in frame.route_px.items()},
         distance_to_target_mm=frame.distance_to_target_mm,
     )

@@ -24,6 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from hardware.robot import MAX_ADVANCE_MM_PER_STEP, MAX_ROTATE_DEG_PER_STEP
+from hardware.sim.route import ROUTE_SPACING_MM
 
 POLICY_KIND = "splineformer-policy"
 VIEWS = ("ap", "lat")
@@ -229,7 +230,8 @@ def encode_view(view: ViewState, config: PolicyConfig) -> np.ndarray:
     return np.concatenate([np.asarray(p, dtype=np.float64).reshape(-1) for p in parts]).astype(np.float32)
 
 
-def route_features(views: list[ViewState], config: PolicyConfig, spacing_mm: float = 1.0) -> np.ndarray:
+def route_features(views: list[ViewState], config: PolicyConfig,
+                   spacing_mm: float = ROUTE_SPACING_MM) -> np.ndarray:
     """(route_dim,) where the tip is relative to the planned route. The route's projections are index-aligned
     across views (the same 3-D point at the same index), so the nearest route point is found in all views at
     once: a tip that looks on the route in one plane but lies off it in the other (dropped into a side branch

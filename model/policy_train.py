@@ -8,6 +8,7 @@ and cached in `DIR/cache/`. Episodes are split into training and validation by a
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import time
@@ -42,43 +43,37 @@ class EpisodeRecord:
     route_px: dict[str, np.ndarray] | None = None  # view -> (R, 2) planned route, pixels (None: unknown)
 
 
+@functools.lru_cache(maxsize=32)
+def _simulator_anatomy(seed: int, views: tuple[str, ...], size_px: int):
+    """(vessel tree, view geometries) of a simulator anatomy, generated once per seed."""
+    from hardware.sim.fluoro import view_geometries
+    from hardware.sim.phantom import generate_phantom
+
+    tree = generate_phantom(int(seed))
+    return tree, view_geometries(tree, views, int(size_px))
+
+
 def simulator_target_px(seed: int, target: str, views: tuple[str, ...], size_px: int) -> dict[str, np.ndarray]:
     """The target site of a simulator anatomy in each view (as NavigationEnv computes it), for demonstration
     folders written without meta.target_px (`splineformer simulate`)."""
     from hardware.sim.env import EnvConfig
-    from hardware.sim.fluoro import view_geometries
     from hardware.sim.lumen import cumulative_length
-    from hardware.sim.phantom import generate_phantom
 
-    key = (int(seed), target, tuple(views), int(size_px))
-    if key not in _TARGET_CACHE:
-        tree = generate_phantom(int(seed))
-        centreline = tree[target].centerline_mm
-        cum = cumulative_length(centreline)
-        s = min(EnvConfig().success_depth_mm, cum[-1])
-        point = np.array([np.interp(s, cum, centreline[:, k]) for k in range(3)])
-        geometries = view_geometries(tree, views, int(size_px))
-        out = {v: geometries[v].project(point[None])[0] for v in views}
-        _TARGET_CACHE[key] = out
-    return _TARGET_CACHE[key]
-
-
-_TARGET_CACHE: dict[tuple, dict[str, np.ndarray]] = {}
+    tree, geometries = _simulator_anatomy(int(seed), tuple(views), int(size_px))
+    centreline = tree[target].centerline_mm
+    cum = cumulative_length(centreline)
+    s = min(EnvConfig().success_depth_mm, cum[-1])
+    point = np.array([np.interp(s, cum, centreline[:, k]) for k in range(3)])
+    return {v: geometries[v].project(point[None])[0] for v in views}
 
 
 def simulator_route_px(seed: int, target: str, views: tuple[str, ...], size_px: int) -> dict[str, np.ndarray]:
     """The planned route of a simulator anatomy in each view (as NavigationEnv gives it)."""
-    from hardware.sim.fluoro import view_geometries
-    from hardware.sim.phantom import generate_phantom
     from hardware.sim.route import planned_route_mm
 
-    key = ("route", int(seed), target, tuple(views), int(size_px))
-    if key not in _TARGET_CACHE:
-        tree = generate_phantom(int(seed))
-        route = planned_route_mm(tree, target)
-        geometries = view_geometries(tree, views, int(size_px))
-        _TARGET_CACHE[key] = {v: geometries[v].project(route) for v in views}
-    return _TARGET_CACHE[key]
+    tree, geometries = _simulator_anatomy(int(seed), tuple(views), int(size_px))
+    route = planned_route_mm(tree, target)
+    return {v: geometries[v].project(route) for v in views}
 
 
 def episode_route_px(folder: Path, demo, views: tuple[str, ...]) -> dict[str, np.ndarray] | None:
