@@ -355,7 +355,8 @@ def _text_by_frame(columns: dict, entity: str) -> dict[int, str]:
     return {int(f): str(v[0] if isinstance(v, list) else v) for f, v in zip(col["frame"], values, strict=False)}
 
 
-def _any_values(columns: dict, entity: str, field: str) -> list:
+def any_values(columns: dict, entity: str, field: str) -> list:
+    """The values of one field of an AnyValues entity (read_columns), one per logged row."""
     col = columns.get(entity, {})
     return [v[0] if isinstance(v, list) and len(v) == 1 else v for v in col.get(field, [])]
 
@@ -384,8 +385,8 @@ def export_demonstrations(rrd_path: Path, out_dir: Path, *, episode: int | None 
     force = _scalar_by_frame(columns, "/sim/tip_force_n")
     distance = _scalar_by_frame(columns, "/sim/distance_to_target_mm")
     meta_frames = [int(f) for f in columns.get("/meta/frame", {}).get("frame", [])]
-    meta_target = dict(zip(meta_frames, _any_values(columns, "/meta/frame", "target"), strict=False))
-    meta_step = dict(zip(meta_frames, _any_values(columns, "/meta/frame", "step_index"), strict=False))
+    meta_target = dict(zip(meta_frames, any_values(columns, "/meta/frame", "target"), strict=False))
+    meta_step = dict(zip(meta_frames, any_values(columns, "/meta/frame", "step_index"), strict=False))
     images: dict[str, dict[int, bytes]] = {}
     for plane in planes:
         col = columns[f"/{plane}/image"]
@@ -394,16 +395,16 @@ def export_demonstrations(rrd_path: Path, out_dir: Path, *, episode: int | None 
     with_images = set.intersection(*(set(images[p]) for p in planes))
     # (frame index, action, source) per demonstration step.
     chosen: list[tuple[int, tuple[float, float], str]] = []
-    applied_steps = _any_values(columns, "/control/applied", "step_index")
+    applied_steps = any_values(columns, "/control/applied", "step_index")
     if applied_steps and any(int(k) >= 0 for k in applied_steps) and any(int(k) >= 0 for k in meta_step.values()):
         first_frame_of_step: dict[int, int] = {}
         for f in sorted(meta_step):
             k = int(meta_step[f])
             if k >= 0 and f in with_images and f in inserted and f in rotation:
                 first_frame_of_step.setdefault(k, f)
-        adv = _any_values(columns, "/control/applied", "advance")
-        rot = _any_values(columns, "/control/applied", "rotate")
-        src = _any_values(columns, "/control/applied", "source")
+        adv = any_values(columns, "/control/applied", "advance")
+        rot = any_values(columns, "/control/applied", "rotate")
+        src = any_values(columns, "/control/applied", "source")
         taken = set()
         for k_after, a0, a1, source in zip(applied_steps, adv, rot, src, strict=False):
             k = int(k_after) - 1  # the tick moved the wire from step k to step k + 1

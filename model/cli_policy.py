@@ -42,6 +42,9 @@ def register(subparsers) -> None:
     p.add_argument("--route", action="store_true",
                    help="spline policy: also read where the tip is relative to the planned route (needs the route "
                         "in each episode's meta or a simulator seed; the console gets it from the source)")
+    p.add_argument("--progress", action="store_true",
+                   help="spline policy: also read how long since the wire last got deeper (robot encoders), so a "
+                        "stalled approach can be told from a fresh one")
     p.add_argument("--image-px", type=int, default=96, help="image-bc: frame size fed to the CNN")
     p.add_argument("--threads", type=int, default=1, help="torch CPU threads")
     p.add_argument("--json", action="store_true", help="print a JSON summary")
@@ -105,7 +108,8 @@ def _train_spline(args, train, log) -> dict:
         first = next(iter(states.values()))
         pooled_dim = 0 if first.pooled is None else int(first.pooled.shape[1])
     overrides = {k: getattr(args, k) for k in ("hidden", "layers", "dropout") if getattr(args, k, None) is not None}
-    config = PolicyConfig(pooled_dim=pooled_dim, route_features=bool(getattr(args, "route", False)), **overrides)
+    config = PolicyConfig(pooled_dim=pooled_dim, route_features=bool(getattr(args, "route", False)),
+                          progress_features=bool(getattr(args, "progress", False)), **overrides)
     arrays = build_policy_arrays(records, states, config, stride=args.frame_stride)
     if args.mix_gt and args.state == "predicted":
         gt_states = cached_states(records, base.views, state="gt")

@@ -29,6 +29,8 @@ from hardware.sim.route import ROUTE_SPACING_MM
 POLICY_KIND = "splineformer-policy"
 VIEWS = ("ap", "lat")
 INSERTED_SCALE_MM = 400.0  # inserted length is divided by this before entering the network
+PROGRESS_WINDOW_STEPS = 20  # progress features: executed moves averaged over this many steps
+PROGRESS_DEEPER_MM = 1.0  # progress features: the wire "got deeper" when it passes its deepest point by this
 
 
 @dataclass(frozen=True)
@@ -45,6 +47,7 @@ class PolicyConfig:
     angle_features: bool = True  # per view: tip/shaft/to-target directions and their signed angles
     route_features: bool = False  # where the tip is relative to the planned route (needs ViewState.route_px)
     route_lookahead_mm: tuple[float, ...] = (5.0, 10.0, 20.0, 40.0)  # route points this far past the nearest
+    progress_features: bool = False  # how long since the wire last got deeper (robot encoders; see progress_vector)
     pooled_dim: int = 0  # length of the shape model's pooled features per view (0 = not used)
     pooled_proj: int = 32  # pooled features (all views) are projected to this many values
     hidden: int = 256  # width of the MLP layers
@@ -95,12 +98,17 @@ class PolicyConfig:
         return len(self.views) * (4 + 2 * len(self.route_lookahead_mm)) + 3
 
     @property
+    def progress_dim(self) -> int:
+        return 4 if self.progress_features else 0
+
+    @property
     def compact_dim(self) -> int:
         """Length of the compact state vector (everything except the pooled features)."""
         per_history = 2 + (2 * len(self.views) if self.tip_history else 0)  # move (+ tip displacement per view)
         return (
             len(self.views) * self.per_view_dim
             + self.route_dim
+            + self.progress_dim
             + len(self.targets)
             + 3  # sin, cos of rotation; inserted length
             + self.history * per_history
@@ -273,6 +281,10 @@ class PolicyStateBuilder:
     _last_tips: np.ndarray | None = field(init=False, default=None)
     _last_robot: tuple[float, float] | None = field(init=False, default=None)
     _last_valid: list | None = field(init=False, default=None)
+    _recent_moves: deque = field(init=False)
+    _deepest_mm: float = field(init=False, default=-math.inf)
+    _steps_since_deeper: int = field(init=False, default=0)
+    _inserted_now_mm: float = field(init=False, default=0.0)
 
     def __post_init__(self) -> None:
         self.reset()
@@ -285,10 +297,16 @@ class PolicyStateBuilder:
         self._last_tips = None
         self._last_robot = None
         self._last_valid = None
+        self._recent_moves = deque(maxlen=PROGRESS_WINDOW_STEPS)
+        self._deepest_mm = -math.inf
+        self._steps_since_deeper = 0
+        self._inserted_now_mm = 0.0
 
     def observe_robot(self, inserted_mm: float, rotation_deg: float, tips: np.ndarray | None = None) -> None:
         """Advance the history by one control step. `build` calls it; call it alone for steps whose frames
         are skipped (training on a subsample of frames; only without `tip_history`)."""
+        if self.config.progress_features:
+            self._observe_progress(inserted_mm, rotation_deg)
         if self.config.history and self._last_robot is not None:
             move = np.array(
                 [(inserted_mm - self._last_robot[0]) / MAX_ADVANCE_MM_PER_STEP,
@@ -301,6 +319,28 @@ class PolicyStateBuilder:
         if tips is not None:
             self._last_tips = tips
         self._last_robot = (float(inserted_mm), float(rotation_deg))
+
+    def _observe_progress(self, inserted_mm: float, rotation_deg: float) -> None:
+        if self._last_robot is not None:
+            self._recent_moves.append(np.array(
+                [(inserted_mm - self._last_robot[0]) / MAX_ADVANCE_MM_PER_STEP,
+                 (rotation_deg - self._last_robot[1]) / MAX_ROTATE_DEG_PER_STEP], np.float64))
+        if inserted_mm > self._deepest_mm + PROGRESS_DEEPER_MM:
+            self._deepest_mm = float(inserted_mm)
+            self._steps_since_deeper = 0
+        else:
+            self._steps_since_deeper += 1
+        self._inserted_now_mm = float(inserted_mm)
+
+    def progress_vector(self) -> np.ndarray:
+        """(4,) from the encoders: how far the wire is pulled back from its deepest insertion (per 50 mm), steps
+        since it last got 1 mm deeper (per 50, capped at 3), and the mean executed move (translation, rotation)
+        over the last PROGRESS_WINDOW_STEPS steps. They tell a wire dithering at an ostium it cannot enter
+        (the expert then pulls back and re-approaches) from one that has just arrived there."""
+        mean_move = np.mean(self._recent_moves, axis=0) if self._recent_moves else np.zeros(2)
+        pulled_back = (self._deepest_mm - self._inserted_now_mm) if math.isfinite(self._deepest_mm) else 0.0
+        return np.array([pulled_back / 50.0, min(self._steps_since_deeper / 50.0, 3.0),
+                         *np.clip(mean_move, -3.0, 3.0)], np.float32)
 
     def build(
         self, views: list[ViewState], target: str, inserted_mm: float, rotation_deg: float
@@ -329,6 +369,8 @@ class PolicyStateBuilder:
         parts = [encode_view(v, cfg) for v in views]
         if cfg.route_features:
             parts.append(route_features(views, cfg))
+        if cfg.progress_features:
+            parts.append(self.progress_vector())
         parts.append(one_hot)
         parts.append(np.array([math.sin(rot), math.cos(rot), inserted_mm / INSERTED_SCALE_MM], np.float32))
         if cfg.history:

@@ -8,7 +8,8 @@ Rules (after DESIGN.md section 6):
   its rim), point the tip bend away from that ostium
   and aim further along the arch (otherwise the wire falls into the LSA almost every time). If the tip
   still starts to slip into it (> 2.5 mm), back out a little and retry with another bend orientation;
-  after three slips pull back 15 mm and re-approach.
+  after three slips pull back 15 mm and re-approach. A tip caught on the rim for 4 s (no progress along the
+  arch) also pulls back and re-approaches with another bend orientation.
 - Near the target ostium (from 12 mm before it, or once past the rim of the previous ostium, however close
   that one is) slow down, aim the tip at a point 10 mm inside the branch and dither around the ostium (creep
   forward before it, pull back slowly past it) while turning the bend toward it; a bend that cannot turn
@@ -55,6 +56,7 @@ class ExpertConfig:
     avoid_after_mm: float = 8.0  # ... until this far past it
     avoid_lookahead_mm: float = 30.0  # while avoiding, aim this far ahead along the path ...
     avoid_weight: float = 1.0  # ... plus this much of the unit vector pointing away from the ostium
+    avoid_max_steps: int = 40  # passing an ostium this long without getting 1 mm further: pull back, new bend
     slip_depth_mm: float = 2.5  # this deep into a non-target branch: back out a little, new orientation
     slips_before_retreat: int = 3  # after this many slips, pull back retreat_mm and re-approach
     wrong_depth_mm: float = 8.0  # this deep into a non-target branch = wrong vessel
@@ -123,6 +125,8 @@ class ScriptedExpert:
         self._idle = 0
         self._sweep_sign = 0.0
         self._engage_steps = 0
+        self._avoid_stall = 0
+        self._avoid_best_s = -np.inf
         # Engage the target only once past the last non-target ostium before it (their rims are avoided first).
         s_j = self._junction_s[target]
         start = s_j - self.config.engage_before_mm
@@ -193,6 +197,12 @@ class ScriptedExpert:
             desired = desired / max(np.linalg.norm(desired), 1e-9)
         else:
             desired = self._desired_direction(tip, bend_base, path_s, where, aorta_s, depth)
+            if self._avoid_stalled(aorta_s):
+                # Caught on the rim of an ostium it should pass (rotating back and forth in its mouth): come
+                # again from further back with the next bend orientation.
+                self._attempts += 1
+                self._retreat_until = aorta_s - cfg.retreat_mm
+                return np.array([-1.0, cfg.retreat_rotate])
         error_deg, rotate = self._steer(tip_dir, shaft_dir, desired, force=engaging or self._avoiding)
         if engaging:
             self._engage_steps += 1
@@ -249,6 +259,20 @@ class ScriptedExpert:
         else:
             push = -cfg.engage_blind_push
         return np.array([push, rotate])
+
+    def _avoid_stalled(self, aorta_s: float) -> bool:
+        """True once the tip has been passing a non-target ostium for `avoid_max_steps` without progress."""
+        if not self._avoid_flag:
+            self._avoid_stall, self._avoid_best_s = 0, -np.inf
+            return False
+        if aorta_s > self._avoid_best_s + 1.0:
+            self._avoid_stall, self._avoid_best_s = 0, aorta_s
+            return False
+        self._avoid_stall += 1
+        if self._avoid_stall < self.config.avoid_max_steps:
+            return False
+        self._avoid_stall, self._avoid_best_s = 0, -np.inf
+        return True
 
     def _avoid_offset_deg(self) -> float:
         """Angle added to the 'away from the ostium' direction; changes with every pull-back so that a retry

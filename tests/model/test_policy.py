@@ -89,6 +89,27 @@ def test_builder_history_reads_moves_off_the_encoders():
         builder.build(_views(), "aorta", 0.0, 0.0)
 
 
+def test_progress_features_tell_a_stalled_wire_from_an_advancing_one():
+    cfg = PolicyConfig(history=0, progress_features=True)
+    assert cfg.compact_dim == PolicyConfig(history=0).compact_dim + 4
+    builder = PolicyStateBuilder(cfg)
+    for k in range(10):  # advancing 2 mm per step
+        builder.build(_views(), "bca", inserted_mm=20.0 + 2.0 * k, rotation_deg=0.0)
+    np.testing.assert_allclose(builder.progress_vector(), [0.0, 0.0, 1.0, 0.0], atol=1e-6)
+    for k in range(30):  # dithering 5 mm behind the deepest point (38 mm) while rotating 7.5 deg per step
+        compact, _ = builder.build(_views(), "bca", inserted_mm=33.0 + (k % 2), rotation_deg=7.5 * (k + 1))
+    pulled_back, stalled, mean_advance, mean_rotate = builder.progress_vector()
+    assert pulled_back == pytest.approx(4.0 / 50.0)  # 38 mm deepest, 34 mm now
+    assert stalled == pytest.approx(30 / 50.0)
+    assert abs(mean_advance) < 0.05 and mean_rotate == pytest.approx(0.5)
+    np.testing.assert_allclose(compact[-6 - 4:-6], builder.progress_vector())  # before target one-hot, robot
+    builder.build(_views(), "bca", inserted_mm=40.0, rotation_deg=0.0)  # deeper than ever: the stall ends
+    assert builder.progress_vector()[1] == 0.0
+    builder.reset()
+    builder.build(_views(), "bca", inserted_mm=10.0, rotation_deg=0.0)
+    np.testing.assert_allclose(builder.progress_vector(), 0.0)
+
+
 def test_builder_falls_back_to_last_valid_view():
     cfg = PolicyConfig(history=0)
     builder = PolicyStateBuilder(cfg)

@@ -91,3 +91,33 @@ def test_expert_passes_a_close_ostium_before_engaging_and_gives_up_a_stalled_eng
     assert all(a[0] > -1.0 for a in actions[:-1])
     np.testing.assert_allclose(actions[-1], [-1.0, expert.config.retreat_rotate])
     assert expert._retreat_until == pytest.approx(lcca_s - expert.config.retreat_mm)
+
+
+def test_expert_pulls_back_from_a_rim_it_cannot_pass():
+    # Anatomy 12150, LCCA: the tip has to pass the LSA's ostium first. Held where it is while passing it (caught
+    # on the rim), the expert pulls back after avoid_max_steps and re-approaches with the next bend orientation.
+    env = NavigationEnv(EnvConfig(render=False, max_steps=200))
+    expert = ScriptedExpert(env)
+    obs = env.reset(seed=12150, target="lcca")
+    expert.reset("lcca", "angled")
+    for _ in range(200):  # drive until the expert is passing the LSA
+        action = expert.act(obs)
+        if expert._avoiding:
+            break
+        obs, done, _ = env.step(action)
+        assert not done
+    else:
+        pytest.fail("the expert never passed a non-target ostium")
+    _, _, aorta_s = expert._locate(obs.tip_mm)
+    attempts = expert._attempts
+    pulled_back_at = None
+    for k in range(3 * expert.config.avoid_max_steps):
+        action = expert.act(obs)
+        if expert._attempts > attempts:
+            pulled_back_at = k
+            break
+    assert pulled_back_at is not None, "the expert never gave up the stalled pass"
+    assert pulled_back_at >= expert.config.avoid_max_steps - 1  # not before the stall has lasted
+    np.testing.assert_allclose(action, [-1.0, expert.config.retreat_rotate])
+    assert expert._attempts == attempts + 1  # the next approach uses another bend orientation
+    assert expert._retreat_until == pytest.approx(aorta_s - expert.config.retreat_mm)
