@@ -15,6 +15,7 @@ Exit status 0 when the target was reached and the recording holds the run.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import shutil
 import sys
@@ -26,7 +27,8 @@ from console.bench_console import _free_port
 
 
 def run(*, teleop_mm: float = 60.0, autonomy_s: float = 240.0, seed: int | None = None, target: str = "bca",
-        checkpoint: str | None = None, policy_checkpoint: str | None = None, runs_dir: Path | None = None) -> dict:
+        checkpoint: str | None = None, policy_checkpoint: str | None = None, runs_dir: Path | None = None,
+        factories: dict | None = None) -> dict:
     from console.app import ConsoleApp, ConsoleConfig
     from console.modes import Mode
     from console.recorder import any_values, read_columns
@@ -35,8 +37,10 @@ def run(*, teleop_mm: float = 60.0, autonomy_s: float = 240.0, seed: int | None 
     runs = Path(runs_dir) if keep_runs else Path(tempfile.mkdtemp(prefix="check-procedure-"))
     extra = {} if seed is None else {"seed": seed}
     app = ConsoleApp(ConsoleConfig(http_port=_free_port(), runs_dir=runs, checkpoint=checkpoint,
-                                   policy_checkpoint=policy_checkpoint, target=target, **extra))
-    app.start()
+                                   policy_checkpoint=policy_checkpoint, target=target,
+                                   control_factories=factories or {}, **extra))
+    with contextlib.redirect_stdout(sys.stderr):  # the web server's banner: keep stdout for the result
+        app.start()
     out: dict = {"seed": app.seed, "target": target}
     try:
         if not app.wait_ready(timeout_s=300):
@@ -76,7 +80,8 @@ def run(*, teleop_mm: float = 60.0, autonomy_s: float = 240.0, seed: int | None 
         frames = app.frames_processed
         run_path = app.run_path
     finally:
-        app.close()
+        with contextlib.redirect_stdout(sys.stderr):
+            app.close()
     # --- 3. the recording, with Rerun's own reader -------------------------------------------------------
     columns = read_columns(run_path)
     applied = any_values(columns, "/control/applied", "source")
