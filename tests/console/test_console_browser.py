@@ -61,6 +61,8 @@ def console(tmp_path_factory):
     config = ConsoleConfig(http_port=_free_port(), passcode=PASSCODE, runs_dir=runs, checkpoint=CHECKPOINT,
                            control_factories=_factories())
     app = ConsoleApp(config)
+    app.transitions_seen = []  # every mode change and refusal, for the tests below
+    app.modes.add_listener(app.transitions_seen.append)
     app.start()
     assert app.wait_ready(timeout_s=180), "the console never processed a frame"
     yield app
@@ -118,6 +120,29 @@ def unlock(page, passcode):
 
 def _text_security(locator) -> str:
     return locator.evaluate("e => getComputedStyle(e).webkitTextSecurity")
+
+
+def engage_autonomy(console, page, what="autonomy", tries=4):
+    """Click AUTONOMOUS until the console is in it. The console may refuse for a moment (a frame whose
+    prediction is unsure, a fresh frame still on its way on a loaded machine): click again, as an operator
+    would, and name every refusal if it never engages."""
+    first = len(console.transitions_seen)
+    for _ in range(tries):
+        if console.modes.mode is Mode.AUTONOMOUS:
+            return
+        button(page, "AUTONOMOUS").click()
+        try:
+            wait_for(lambda: console.modes.mode is Mode.AUTONOMOUS, 5, what)
+            return
+        except AssertionError:
+            continue
+    refusals = sorted({t.reason for t in console.transitions_seen[first:] if not t.accepted})
+    raise AssertionError(f"timed out waiting for {what}; refusals: {refusals}")
+
+
+def last_change_to(console, mode, since: int):
+    """The newest accepted transition into `mode` after transitions_seen[since], or None."""
+    return next((t for t in reversed(console.transitions_seen[since:]) if t.accepted and t.mode is mode), None)
 
 
 def frame_src(page):
@@ -228,18 +253,23 @@ def test_jog_during_autonomy_hands_over_to_the_operator_at_once(console, pages):
     """Human override: holding a jog button while the policy drives switches to TELEOP on the first
     callback, the policy's moves stop, and the operator's jog drives the wire."""
     page = pages["a"]
-    if console.modes.mode is not Mode.AUTONOMOUS:
-        button(page, "AUTONOMOUS").click()
-        wait_for(lambda: console.modes.mode is Mode.AUTONOMOUS, 10, "autonomy")
-    wait_for(lambda: any(s.applied_source == "policy" for s in list(console.status_history)[-20:]), 20,
-             "the policy driving")
-    before = console.latest_status.advance_mm
-    button(page, "Advance").hover()
-    page.mouse.down()
-    wait_for(lambda: console.modes.mode is Mode.TELEOP, 5, "TELEOP on the first jog callback")
-    switched_s = time.monotonic()
-    page.wait_for_timeout(1500)
-    page.mouse.up()
+    for _ in range(3):
+        engage_autonomy(console, page)
+        wait_for(lambda: any(s.applied_source == "policy" for s in list(console.status_history)[-20:]), 20,
+                 "the policy driving")
+        since = len(console.transitions_seen)
+        before = console.latest_status.advance_mm
+        button(page, "Advance").hover()
+        page.mouse.down()
+        wait_for(lambda: console.modes.mode is Mode.TELEOP, 5, "TELEOP on the first jog callback")
+        switched_s = time.monotonic()
+        page.wait_for_timeout(1500)
+        page.mouse.up()
+        change = last_change_to(console, Mode.TELEOP, since)
+        if change is not None and change.previous is Mode.AUTONOMOUS:
+            break
+        # Autonomy had stopped on its own first (a stale frame on a loaded machine): the jog started TELEOP
+        # from IDLE. That is the safety rule working, not the override under test: try again.
     assert "human override: jog button" in console.modes.reason
     wait_for(lambda: mode_shown(page) == "TELEOP", 5, "TELEOP shown in the browser")
     # Ticks that started after the switch (plus one in flight) carry the operator's moves, never the policy's.
@@ -252,12 +282,19 @@ def test_jog_during_autonomy_hands_over_to_the_operator_at_once(console, pages):
 
 def test_stop_stops_within_one_tick_and_latches(console, pages):
     page = pages["a"]
-    if console.modes.mode is not Mode.AUTONOMOUS:
-        button(page, "AUTONOMOUS").click()
-        wait_for(lambda: console.modes.mode is Mode.AUTONOMOUS, 10, "autonomy again")
-    acks = len(console.stop_latency_ms)
-    button(page, "STOP").click()
-    wait_for(lambda: len(console.stop_latency_ms) > acks, 5, "the control process to acknowledge STOP")
+    for _ in range(3):
+        engage_autonomy(console, page, "autonomy again")
+        since = len(console.transitions_seen)
+        acks = len(console.stop_latency_ms)
+        button(page, "STOP").click()
+        wait_for(lambda acks=acks: len(console.stop_latency_ms) > acks, 5, "the control process to acknowledge STOP")
+        change = last_change_to(console, Mode.STOPPED, since)
+        if change is not None and change.previous is Mode.AUTONOMOUS:
+            break
+        # Autonomy had stopped on its own just before (stale frame): STOP latched from IDLE. Again, driving.
+        wait_for(lambda: mode_shown(page) == "STOPPED", 5, "STOPPED shown")
+        button(page, "Reset stop").click()
+        wait_for(lambda: console.modes.mode is Mode.IDLE, 5, "IDLE after Reset stop")
     stop_s = console.channels.stop_time.value
     wait_for(lambda: mode_shown(page) == "STOPPED", 5, "STOPPED shown")
     wait_for(lambda: sum(s.tick_started_s > stop_s for s in list(console.status_history)) >= 5, 10, "ticks after STOP")
@@ -281,8 +318,7 @@ def test_stop_stops_within_one_tick_and_latches(console, pages):
 
 def test_controlling_browser_leaving_stops_autonomy(console, pages):
     page = pages["a"]
-    button(page, "AUTONOMOUS").click()
-    wait_for(lambda: console.modes.mode is Mode.AUTONOMOUS, 10, "autonomy")
+    engage_autonomy(console, page)
     page.context.close()
     wait_for(lambda: console.modes.mode is Mode.IDLE, 10, "autonomy to stop")
     assert "disconnected" in console.modes.reason
