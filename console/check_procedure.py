@@ -6,8 +6,8 @@ What an operator does with `splineformer console` on the simulator, done through
 browser drives (no browser, so the two CPU cores go to the simulator, the model and the policy):
 1. TELEOP: push the wire up the descending aorta (operator moves, as the jog buttons send them) until it is
    `--teleop-mm` deeper;
-2. AUTONOMOUS: the shipped policy drives from there, on its own predictions, until the target is reached,
-   autonomy stops (it is asked again, and the refusal is counted), or `--autonomy-s` pass;
+2. AUTONOMOUS: the shipped policy drives from there, on its own predictions, until the target is reached or
+   `--autonomy-s` pass; when autonomy stops on its own or is refused it is asked again (both are counted);
 3. the run's `.rrd` is read back with Rerun's reader: frames, the policy's and the operator's actions.
 Exit status 0 when the target was reached and the recording holds the run.
 """
@@ -57,6 +57,9 @@ def run(*, teleop_mm: float = 60.0, autonomy_s: float = 240.0, seed: int | None 
         out["teleop_s"] = time.monotonic() - t0
         # --- 2. autonomy -------------------------------------------------------------------------------
         refusals: list[str] = []
+        stops: list[str] = []  # autonomy ending on its own (stale frame, unsure prediction, ...), then asked again
+        app.modes.add_listener(
+            lambda t: stops.append(t.reason) if t.accepted and t.previous is Mode.AUTONOMOUS else None)
         t1 = time.monotonic()
         ticks0 = teleop.tick
         while time.monotonic() - t1 < autonomy_s:
@@ -74,8 +77,9 @@ def run(*, teleop_mm: float = 60.0, autonomy_s: float = 240.0, seed: int | None 
         out["autonomy_ticks"] = status.tick - ticks0
         out["target_reached"] = bool(status.episode_done and status.episode_success)
         out["distance_to_target_mm"] = status.distance_to_target_mm
-        out["autonomy_stops"] = len(refusals)
-        out["autonomy_stop_reasons"] = sorted(set(refusals))[:5]
+        out["autonomy_refusals"] = len(refusals)
+        out["autonomy_stops"] = len(stops)
+        out["autonomy_stop_reasons"] = sorted(set(refusals + stops))[:5]
         app.modes.request_idle("procedure check finished")
         frames = app.frames_processed
         run_path = app.run_path

@@ -284,7 +284,6 @@ class PolicyStateBuilder:
     _recent_moves: deque = field(init=False)
     _deepest_mm: float = field(init=False, default=-math.inf)
     _steps_since_deeper: int = field(init=False, default=0)
-    _inserted_now_mm: float = field(init=False, default=0.0)
 
     def __post_init__(self) -> None:
         self.reset()
@@ -300,37 +299,32 @@ class PolicyStateBuilder:
         self._recent_moves = deque(maxlen=PROGRESS_WINDOW_STEPS)
         self._deepest_mm = -math.inf
         self._steps_since_deeper = 0
-        self._inserted_now_mm = 0.0
 
     def observe_robot(self, inserted_mm: float, rotation_deg: float, tips: np.ndarray | None = None) -> None:
         """Advance the history by one control step. `build` calls it; call it alone for steps whose frames
         are skipped (training on a subsample of frames; only without `tip_history`)."""
+        move = None
+        if self._last_robot is not None:  # the executed move since the last step, in action units
+            move = np.array([(inserted_mm - self._last_robot[0]) / MAX_ADVANCE_MM_PER_STEP,
+                             (rotation_deg - self._last_robot[1]) / MAX_ROTATE_DEG_PER_STEP])
         if self.config.progress_features:
-            self._observe_progress(inserted_mm, rotation_deg)
-        if self.config.history and self._last_robot is not None:
-            move = np.array(
-                [(inserted_mm - self._last_robot[0]) / MAX_ADVANCE_MM_PER_STEP,
-                 (rotation_deg - self._last_robot[1]) / MAX_ROTATE_DEG_PER_STEP],
-                np.float32,
-            )
-            self._moves.append(np.clip(move, -3.0, 3.0))
+            self._observe_progress(inserted_mm, move)
+        if self.config.history and move is not None:
+            self._moves.append(np.clip(move.astype(np.float32), -3.0, 3.0))
             if tips is not None and self._last_tips is not None:
                 self._tip_deltas.append(np.clip((tips - self._last_tips) * 10.0, -3.0, 3.0).astype(np.float32))
         if tips is not None:
             self._last_tips = tips
         self._last_robot = (float(inserted_mm), float(rotation_deg))
 
-    def _observe_progress(self, inserted_mm: float, rotation_deg: float) -> None:
-        if self._last_robot is not None:
-            self._recent_moves.append(np.array(
-                [(inserted_mm - self._last_robot[0]) / MAX_ADVANCE_MM_PER_STEP,
-                 (rotation_deg - self._last_robot[1]) / MAX_ROTATE_DEG_PER_STEP], np.float64))
+    def _observe_progress(self, inserted_mm: float, move: np.ndarray | None) -> None:
+        if move is not None:
+            self._recent_moves.append(move)
         if inserted_mm > self._deepest_mm + PROGRESS_DEEPER_MM:
             self._deepest_mm = float(inserted_mm)
             self._steps_since_deeper = 0
         else:
             self._steps_since_deeper += 1
-        self._inserted_now_mm = float(inserted_mm)
 
     def progress_vector(self) -> np.ndarray:
         """(4,) from the encoders: how far the wire is pulled back from its deepest insertion (per 50 mm), steps
@@ -338,7 +332,7 @@ class PolicyStateBuilder:
         over the last PROGRESS_WINDOW_STEPS steps. They tell a wire dithering at an ostium it cannot enter
         (the expert then pulls back and re-approaches) from one that has just arrived there."""
         mean_move = np.mean(self._recent_moves, axis=0) if self._recent_moves else np.zeros(2)
-        pulled_back = (self._deepest_mm - self._inserted_now_mm) if math.isfinite(self._deepest_mm) else 0.0
+        pulled_back = self._deepest_mm - self._last_robot[0] if self._last_robot is not None else 0.0
         return np.array([pulled_back / 50.0, min(self._steps_since_deeper / 50.0, 3.0),
                          *np.clip(mean_move, -3.0, 3.0)], np.float32)
 

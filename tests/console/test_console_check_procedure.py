@@ -16,7 +16,7 @@ from console.check_procedure import run
 def test_procedure_records_the_operator_then_the_policy(tmp_path):
     out = run(teleop_mm=5.0, autonomy_s=2.0, runs_dir=tmp_path, factories=TOY_FACTORIES)
     assert out["teleop_mm"] >= 5.0
-    assert not out["target_reached"] and out["autonomy_stops"] == 0
+    assert not out["target_reached"] and out["autonomy_refusals"] == 0 and out["autonomy_stops"] == 0
     assert out["recorded_moves"]["operator"] >= 1 and out["recorded_moves"]["policy"] >= 1
     assert out["recorded_moves"]["policy"] <= out["autonomy_ticks"]
     assert set(out["recorded_frames"]) == {"ap", "lat"}

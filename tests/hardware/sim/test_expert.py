@@ -65,6 +65,17 @@ def test_expert_runs_with_both_wires(wire):
     assert obs.inserted_mm > start + 30.0  # it advances up the aorta
 
 
+def _drive_until(env, expert, obs, condition, what: str, max_steps: int = 200):
+    """Let the expert drive until `condition()` holds right after it chose an action; the observation then."""
+    for _ in range(max_steps):
+        action = expert.act(obs)
+        if condition():
+            return obs
+        obs, done, _ = env.step(action)
+        assert not done, f"the episode ended before {what}"
+    pytest.fail(f"timed out waiting for {what}")
+
+
 def test_expert_passes_a_close_ostium_before_engaging_and_gives_up_a_stalled_engagement():
     # Anatomy 10019: the LSA's junction lies 8 mm before the LCCA's. The LSA is avoided like any other
     # ostium; engaging the LCCA starts once past the LSA's rim.
@@ -76,14 +87,7 @@ def test_expert_passes_a_close_ostium_before_engaging_and_gives_up_a_stalled_eng
     assert 0 < lcca_s - lsa_s < 10.0
     assert expert._engage_from_s == pytest.approx(min(lsa_s + float(env.tree["lsa"].radius_mm[0]) + 1.0,
                                                       lcca_s - 2.0))
-    for _ in range(200):  # drive until the expert starts engaging the target
-        action = expert.act(obs)
-        if expert._engage_steps == 1:
-            break
-        obs, done, _ = env.step(action)
-        assert not done
-    else:
-        pytest.fail("the expert never engaged the LCCA")
+    obs = _drive_until(env, expert, obs, lambda: expert._engage_steps == 1, "the expert to engage the LCCA")
     _, _, aorta_s = expert._locate(obs.tip_mm)
     assert aorta_s > expert._engage_from_s > lsa_s
     # The tip stays where it is (a stalled engagement): after engage_max_steps the expert pulls back.
@@ -100,14 +104,7 @@ def test_expert_pulls_back_from_a_rim_it_cannot_pass():
     expert = ScriptedExpert(env)
     obs = env.reset(seed=12150, target="lcca")
     expert.reset("lcca", "angled")
-    for _ in range(200):  # drive until the expert is passing the LSA
-        action = expert.act(obs)
-        if expert._avoiding:
-            break
-        obs, done, _ = env.step(action)
-        assert not done
-    else:
-        pytest.fail("the expert never passed a non-target ostium")
+    obs = _drive_until(env, expert, obs, lambda: expert._avoiding, "the expert to pass a non-target ostium")
     _, _, aorta_s = expert._locate(obs.tip_mm)
     attempts = expert._attempts
     pulled_back_at = None
