@@ -45,10 +45,38 @@ def register(subparsers) -> None:
     p.add_argument("--progress", action="store_true",
                    help="spline policy: also read how long since the wire last got deeper (robot encoders), so a "
                         "stalled approach can be told from a fresh one")
+    p.add_argument("--drop-unfollowed-retreats", type=int, default=0, metavar="K",
+                   help="spline policy: leave out pull-back labels the driver had already ignored for K steps in a "
+                        "row (DAgger: the expert's memory of a re-approach the policy never made; 0 keeps all)")
     p.add_argument("--image-px", type=int, default=96, help="image-bc: frame size fed to the CNN")
     p.add_argument("--threads", type=int, default=1, help="torch CPU threads")
     p.add_argument("--json", action="store_true", help="print a JSON summary")
     p.set_defaults(handler=run)
+
+    c = subparsers.add_parser(
+        "combine-policies",
+        help="join spline policies trained apart into one ensemble checkpoint (averaged action probabilities)",
+        description="Every member must read the same state (same policy config, dropout aside) from the same "
+        "shape model; train them with train-policy and different --seed or data.",
+    )
+    c.add_argument("members", type=Path, nargs="+", metavar="POLICY", help="member checkpoints (path/policy)")
+    c.add_argument("--out", type=Path, required=True, metavar="PATH", help="ensemble checkpoint (path/name)")
+    c.add_argument("--note", default="", help="free text kept in the checkpoint's meta")
+    c.set_defaults(handler=run_combine)
+
+
+def run_combine(args: argparse.Namespace) -> int:
+    from console.errors import CommandError
+    from model.policy import SplinePolicy, combine_policies
+
+    try:
+        members = [SplinePolicy.load(path) for path in args.members]
+        policy = combine_policies(members, note=args.note)
+    except (FileNotFoundError, ValueError) as error:
+        raise CommandError(str(error)) from error
+    weights = policy.save(args.out)
+    print(f"ensemble of {policy.config.ensemble} policies -> {weights}")
+    return 0
 
 
 def run(args: argparse.Namespace) -> int:
@@ -94,6 +122,7 @@ def _train_spline(args, train, log) -> dict:
         concat_arrays,
         load_episode_records,
         train_spline_policy,
+        unfollowed_retreat_steps,
     )
 
     base = PolicyConfig()
@@ -110,11 +139,15 @@ def _train_spline(args, train, log) -> dict:
     overrides = {k: getattr(args, k) for k in ("hidden", "layers", "dropout") if getattr(args, k, None) is not None}
     config = PolicyConfig(pooled_dim=pooled_dim, route_features=bool(getattr(args, "route", False)),
                           progress_features=bool(getattr(args, "progress", False)), **overrides)
-    arrays = build_policy_arrays(records, states, config, stride=args.frame_stride)
+    drop = max(0, int(getattr(args, "drop_unfollowed_retreats", 0) or 0))
+    arrays = build_policy_arrays(records, states, config, stride=args.frame_stride, drop_unfollowed_after=drop)
     if args.mix_gt and args.state == "predicted":
         gt_states = cached_states(records, base.views, state="gt")
-        arrays = concat_arrays(arrays, build_policy_arrays(records, gt_states, config))
+        arrays = concat_arrays(arrays, build_policy_arrays(records, gt_states, config, drop_unfollowed_after=drop))
     meta = _meta(args, records, checkpoint_id)
+    if drop:
+        meta["drop_unfollowed_retreats"] = drop
+        meta["dropped_labels"] = sum(len(unfollowed_retreat_steps(r, drop)) for r in records)
     policy, info = train_spline_policy(arrays, config, train, out_dir=args.out, meta=meta, log=log)
     return _summary(args, policy, info)
 

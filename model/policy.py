@@ -18,7 +18,7 @@ from __future__ import annotations
 import json
 import math
 from collections import deque
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 
 import numpy as np
@@ -56,6 +56,7 @@ class PolicyConfig:
     head: str = "bins"  # "bins" (classification over action bins, commits to one mode) or "tanh" (regression)
     translation_bins: int = 5  # bins of the translation action (centres -1, -0.5, 0, 0.5, 1)
     rotation_bins: int = 9  # bins of the rotation action
+    ensemble: int = 1  # networks trained apart whose action probabilities are averaged (combine_policies)
 
     def __post_init__(self) -> None:
         from model.action_head import HEADS
@@ -82,6 +83,8 @@ class PolicyConfig:
             raise ValueError(f"PolicyConfig.tip_spacing must be in (0, 0.5), got {self.tip_spacing}")
         if not 0.0 <= self.dropout < 1.0:
             raise ValueError(f"PolicyConfig.dropout must be in [0, 1), got {self.dropout}")
+        if int(self.ensemble) < 1:
+            raise ValueError(f"PolicyConfig.ensemble must be >= 1, got {self.ensemble}")
 
     @property
     def per_view_dim(self) -> int:
@@ -455,7 +458,37 @@ def build_network(config: PolicyConfig):
                 self.pooled_mean.copy_(torch.as_tensor(pooled.mean(0), dtype=torch.float32))
                 self.pooled_std.copy_(torch.as_tensor(pooled.std(0) + 1e-3, dtype=torch.float32))
 
-    return PolicyNet(config)
+    class EnsembleNet(nn.Module):
+        """Members trained apart on the same inputs; the action comes from their averaged probabilities
+        (bins: the mean of each member's softmax; tanh: the mean action). Each member keeps its own input
+        normalisation. Trained member by member (train-policy), joined with `combine_policies`."""
+
+        def __init__(self, cfg: PolicyConfig) -> None:
+            super().__init__()
+            self.config = cfg
+            member = replace(cfg, ensemble=1)
+            self.members = nn.ModuleList([PolicyNet(member) for _ in range(cfg.ensemble)])
+
+        def forward(self, compact, pooled=None):  # -> (B, O) raw output that decodes to the averaged action
+            raws = torch.stack([m(compact, pooled) for m in self.members])  # (M, B, O)
+            cfg = self.config
+            if cfg.head == "tanh":
+                return torch.atanh(torch.tanh(raws).mean(0).clamp(-1 + 1e-6, 1 - 1e-6))
+            t = cfg.translation_bins
+            log_p = torch.cat([torch.log_softmax(raws[..., :t], -1), torch.log_softmax(raws[..., t:], -1)], -1)
+            return torch.logsumexp(log_p, 0) - math.log(len(self.members))  # log of the mean probabilities
+
+        def actions(self, compact, pooled=None):  # -> (B, 2) in [-1, 1]
+            cfg = self.config
+            return decode(self.forward(compact, pooled), cfg.head, cfg.translation_bins, cfg.rotation_bins)
+
+        def loss(self, raw, targets, rotation_weight: float = 1.0):
+            raise ValueError("an ensemble policy is not trained as a whole: train its members, then combine them")
+
+        def set_normalisation(self, compact: np.ndarray, pooled: np.ndarray | None = None) -> None:
+            raise ValueError("an ensemble policy keeps its members' normalisation")
+
+    return EnsembleNet(config) if config.ensemble > 1 else PolicyNet(config)
 
 
 # -------------------------------------------------------------------------------------------- checkpoints
@@ -567,3 +600,42 @@ class SplinePolicy:
             c = torch.as_tensor(compact, dtype=torch.float32).reshape(1, -1)
             p = torch.as_tensor(pooled, dtype=torch.float32).reshape(1, -1) if self.config.pooled_dim else None
             return self.network.actions(c, p)[0].numpy().astype(np.float64)
+
+
+def combine_policies(members: list[SplinePolicy], note: str = "") -> SplinePolicy:
+    """One ensemble policy from policies trained apart on the same state (every config field equal but
+    dropout, which only acts in training). Members that are ensembles themselves are flattened."""
+    nets, metas = [], []
+    for policy in members:
+        if policy.config.ensemble > 1:
+            nets.extend(policy.network.members)
+            metas.extend(policy.meta.get("members", [policy.meta] * policy.config.ensemble))
+        else:
+            nets.append(policy.network)
+            metas.append(policy.meta)
+    if len(nets) < 2:
+        raise ValueError("an ensemble needs at least two member policies")
+    first = replace(members[0].config, ensemble=1)
+    for i, policy in enumerate(members[1:], start=1):
+        other = replace(policy.config, ensemble=1, dropout=first.dropout)
+        if other != first:
+            differ = [f.name for f in fields(PolicyConfig) if getattr(other, f.name) != getattr(first, f.name)]
+            raise ValueError(f"member {i} reads a different state than member 0 (config fields {differ})")
+    shape_models = {m.get("shape_checkpoint_id") for m in metas}
+    if len(shape_models) > 1:
+        raise ValueError(f"members were trained on different shape models {sorted(map(str, shape_models))}")
+    config = replace(first, ensemble=len(nets))
+    network = build_network(config)
+    for member, net in zip(network.members, nets, strict=True):
+        member.load_state_dict(net.state_dict())
+    network.eval()
+    keep = ("data", "episodes", "steps", "train_seed", "epochs", "shape_checkpoint_id", "note")
+    meta = {
+        "kind": "splineformer", "note": note,
+        "members": [{k: ([Path(d).name for d in m[k]] if k == "data" else m[k]) for k in keep if k in m}
+                    for m in metas],
+        "shape_checkpoint_id": metas[0].get("shape_checkpoint_id"),
+        "state": metas[0].get("state", "predicted"),
+        "episodes": max(int(m.get("episodes", 0)) for m in metas),
+    }
+    return SplinePolicy(config, network, meta)

@@ -316,10 +316,38 @@ class PolicyArrays:
     seeds: np.ndarray  # (N,) anatomy seed of each step (-1 unknown)
 
 
+RETREAT_LABEL = -0.5  # a label translating back at least this fast (action units) is a pull-back
+FOLLOWED_MOVE = -0.25  # an executed move translating back at least this fast followed one
+
+
+def unfollowed_retreat_steps(record: EpisodeRecord, after_steps: int) -> set[int]:
+    """Steps whose label is a pull-back that the driver has already ignored for `after_steps` steps in a row.
+
+    In DAgger the expert labels states it is not driving, and it keeps its own memory: once it decides to pull
+    back and re-approach it says "pull back" until the tip is where it wanted, while the policy drives on.
+    Those labels depend on a history the policy cannot see, and learned as they are they teach it to pull
+    back at random in ordinary approach states. The executed move is read off the encoders."""
+    if after_steps < 1 or len(record.steps) <= after_steps:
+        return set()
+    from hardware.robot import MAX_ADVANCE_MM_PER_STEP
+
+    inserted = np.array([s.inserted_mm for s in record.steps])
+    executed = np.diff(inserted) / MAX_ADVANCE_MM_PER_STEP  # (N-1,) move after step t, action units
+    retreat = np.array([s.action[0] <= RETREAT_LABEL for s in record.steps])
+    ignored = retreat[:-1] & (executed > FOLLOWED_MOVE)  # (N-1,) step t said pull back, the driver did not
+    run, out = 0, set()
+    for t in range(1, len(record.steps)):
+        run = run + 1 if ignored[t - 1] else 0
+        if retreat[t] and run >= after_steps:
+            out.add(t)
+    return out
+
+
 def build_policy_arrays(records: list[EpisodeRecord], states: dict[Path, FrameStates],
-                        config: PolicyConfig, stride: int = 1) -> PolicyArrays:
+                        config: PolicyConfig, stride: int = 1, drop_unfollowed_after: int = 0) -> PolicyArrays:
     """Runs PolicyStateBuilder over every episode in order (the same code path as in the loop); with
-    stride > 1 only every stride-th step is a training sample (the history still sees every step)."""
+    stride > 1 only every stride-th step is a training sample (the history still sees every step).
+    `drop_unfollowed_after` > 0 leaves out the pull-back labels of `unfollowed_retreat_steps`."""
     if stride > 1 and config.tip_history:
         raise ValueError("training on a frame subsample (stride > 1) needs PolicyConfig.tip_history=False")
     compact, pooled, actions, episode, seeds = [], [], [], [], []
@@ -331,7 +359,7 @@ def build_policy_arrays(records: list[EpisodeRecord], states: dict[Path, FrameSt
         route = record.route_px or {}
         builder.reset()
         fs = states[record.folder]
-        used = set(used_steps(record, stride))
+        used = set(used_steps(record, stride)) - unfollowed_retreat_steps(record, drop_unfollowed_after)
         for k, step in enumerate(record.steps):
             if k not in used:
                 builder.observe_robot(step.inserted_mm, step.rotation_deg)

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import pytest
@@ -17,6 +17,7 @@ from model.policy import (
     SplinePolicy,
     ViewState,
     build_network,
+    combine_policies,
     encode_view,
     resample_from_tip,
 )
@@ -119,6 +120,61 @@ def test_builder_falls_back_to_last_valid_view():
     np.testing.assert_allclose(stale[:2], good[:2])  # tip from the last valid prediction
     valid_flag = 2 + 2 * cfg.tip_points + 2 * cfg.body_points + 4 + 1  # after eos, before the angle features
     assert stale[valid_flag] == 0.0 and good[valid_flag] == 1.0
+
+
+def _trained_like(cfg: PolicyConfig, seed: int) -> SplinePolicy:
+    torch.manual_seed(seed)
+    net = build_network(cfg)
+    rng = np.random.default_rng(seed)
+    net.set_normalisation(rng.normal(size=(50, cfg.compact_dim)).astype(np.float32))
+    return SplinePolicy(cfg, net.eval(), {"episodes": 10 + seed, "shape_checkpoint_id": "abc", "data": ["/x/d1"]})
+
+
+def test_ensemble_averages_member_probabilities_and_survives_a_checkpoint(tmp_path):
+    from console.cli import main
+
+    cfg = PolicyConfig(hidden=32, layers=2)
+    a, b = _trained_like(cfg, 1), _trained_like(replace(cfg, dropout=0.3), 2)
+    compact, pooled = PolicyStateBuilder(cfg).build(_views(), "lcca", 40.0, 10.0)
+    c = torch.as_tensor(compact)[None]
+    with torch.no_grad():
+        t = cfg.translation_bins
+        raws = [m.network(c) for m in (a, b)]
+        mean_t = sum(torch.softmax(r[:, :t], 1) for r in raws) / 2  # (1, T)
+        mean_r = sum(torch.softmax(r[:, t:], 1) for r in raws) / 2  # (1, R)
+        from model.action_head import decode_bins
+        expected = np.array([decode_bins(mean_t.log())[0].item(), decode_bins(mean_r.log())[0].item()])
+
+    a.save(tmp_path / "a")
+    b.save(tmp_path / "b")
+    assert main(["combine-policies", str(tmp_path / "a"), str(tmp_path / "b"), "--out", str(tmp_path / "e")]) == 0
+    ensemble = SplinePolicy.load(tmp_path / "e")
+    assert ensemble.config.ensemble == 2 and [m["episodes"] for m in ensemble.meta["members"]] == [11, 12]
+    assert ensemble.meta["members"][0]["data"] == ["d1"]
+    np.testing.assert_allclose(ensemble.act(compact, pooled), expected, atol=1e-5)
+    assert not np.allclose(ensemble.act(compact, pooled), a.act(compact, pooled), atol=1e-3)
+    # an ensemble of one network twice decides exactly as that network
+    np.testing.assert_allclose(combine_policies([a, a]).act(compact, pooled), a.act(compact, pooled), atol=1e-6)
+    # members joining an ensemble again are flattened
+    assert combine_policies([ensemble, a]).config.ensemble == 3
+
+
+def test_ensemble_refuses_members_that_read_a_different_state(tmp_path, capsys):
+    from console.cli import main
+
+    cfg = PolicyConfig(hidden=32, layers=2)
+    with pytest.raises(ValueError, match="route_features"):
+        combine_policies([_trained_like(cfg, 1), _trained_like(replace(cfg, route_features=True), 2)])
+    with pytest.raises(ValueError, match="at least two"):
+        combine_policies([_trained_like(cfg, 1)])
+    other = _trained_like(cfg, 3)
+    other.meta["shape_checkpoint_id"] = "def"
+    with pytest.raises(ValueError, match="different shape models"):
+        combine_policies([_trained_like(cfg, 1), other])
+    with pytest.raises(ValueError, match="not trained as a whole"):
+        combine_policies([_trained_like(cfg, 1), _trained_like(cfg, 2)]).network.loss(None, None)
+    assert main(["combine-policies", str(tmp_path / "nope"), str(tmp_path / "nope2"), "--out", str(tmp_path / "e")]) == 2
+    assert "config not found" in capsys.readouterr().err
 
 
 def test_checkpoint_roundtrip_and_errors(tmp_path):

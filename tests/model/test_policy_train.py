@@ -165,3 +165,29 @@ def test_frame_stride_keeps_the_full_move_history(dataset):
     np.testing.assert_allclose(half.compact, full.compact[::2])  # same inputs at the kept steps
     with pytest.raises(ValueError, match="tip_history"):
         build_policy_arrays(records, states, PolicyConfig(tip_history=True), stride=2)
+
+
+def _record_of(labels: list[float], inserted_mm: list[float]):
+    from model.policy_train import EpisodeRecord, StepRecord
+
+    steps = [StepRecord({"ap": f"{k}.png", "lat": f"{k}.png"}, np.array([t, 0.0], np.float32), mm, 0.0)
+             for k, (t, mm) in enumerate(zip(labels, inserted_mm, strict=True))]
+    return EpisodeRecord(Path("."), 0, "bca", 1, {}, steps, "dagger")
+
+
+def test_pull_back_labels_the_driver_kept_ignoring_are_left_out():
+    from model.policy_train import unfollowed_retreat_steps
+
+    # The expert says "pull back" from step 2 on; the policy pushes on (2 mm per step) until step 6,
+    # then follows it (pulls back 2 mm per step).
+    labels = [1.0, 1.0, -1.0, -1.0, -1.0, -1.0, -1.0, -1.0, -1.0, 1.0]
+    inserted = [0.0, 2.0, 4.0, 6.0, 8.0, 10.0, 12.0, 10.0, 8.0, 6.0]
+    record = _record_of(labels, inserted)
+    # ignored at steps 2-5 (the move after each is +2 mm); steps 5 and 6 come after 3 or more ignored ones,
+    # step 7 after the policy followed
+    assert unfollowed_retreat_steps(record, 3) == {5, 6}
+    assert unfollowed_retreat_steps(record, 1) == {3, 4, 5, 6}
+    assert unfollowed_retreat_steps(record, 0) == set()
+    # a pull-back the driver follows at once keeps every label
+    followed = _record_of(labels, [0.0, 2.0, 4.0, 2.0, 0.0, -2.0, -4.0, -6.0, -8.0, -6.0])
+    assert unfollowed_retreat_steps(followed, 1) == set()
