@@ -146,6 +146,7 @@ class PolicyRunner:
 
         self.policy = policy
         self.builder = PolicyStateBuilder(policy.config)
+        self.recovery = policy.stall_recovery() if hasattr(policy, "stall_recovery") else None
         self.target: str | None = None
 
     @property
@@ -154,6 +155,8 @@ class PolicyRunner:
 
     def reset(self, target: str) -> None:
         self.builder.reset()
+        if self.recovery is not None:
+            self.recovery.reset()
         self.target = target
 
     def act(self, frame: FrameMsg, predictions: dict, raw: dict, position: tuple[float, float] | None):
@@ -181,7 +184,8 @@ class PolicyRunner:
             h, w = frame.images[v].shape[:2]
             views.append(ViewState.from_prediction(raw[v], (w, h), frame.target_px[v], frame.route_px.get(v)))
         compact, pooled = self.builder.build(views, target, float(inserted), float(rotation))
-        return np.clip(np.asarray(self.policy.act(compact, pooled), np.float64).reshape(2), -1.0, 1.0)
+        action = np.clip(np.asarray(self.policy.act(compact, pooled), np.float64).reshape(2), -1.0, 1.0)
+        return action if self.recovery is None else self.recovery.filter(float(inserted), action)
 
 
 def load_policy(config: InferenceConfig):

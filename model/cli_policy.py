@@ -46,7 +46,7 @@ def register(subparsers) -> None:
                    help="spline policy: also read how long since the wire last got deeper (robot encoders), so a "
                         "stalled approach can be told from a fresh one")
     p.add_argument("--drop-unfollowed-retreats", type=int, default=0, metavar="K",
-                   help="spline policy: leave out pull-back labels the driver had already ignored for K steps in a "
+                   help="spline policy: leave out pull-back labels the driver had not followed for K steps in a "
                         "row (DAgger: the expert's memory of a re-approach the policy never made; 0 keeps all)")
     p.add_argument("--image-px", type=int, default=96, help="image-bc: frame size fed to the CNN")
     p.add_argument("--threads", type=int, default=1, help="torch CPU threads")

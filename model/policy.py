@@ -57,6 +57,7 @@ class PolicyConfig:
     translation_bins: int = 5  # bins of the translation action (centres -1, -0.5, 0, 0.5, 1)
     rotation_bins: int = 9  # bins of the rotation action
     ensemble: int = 1  # networks trained apart whose action probabilities are averaged (combine_policies)
+    stall_recovery_steps: int = 0  # run with model/stall_recovery.py: this long standing still -> pull back (0: off)
 
     def __post_init__(self) -> None:
         from model.action_head import HEADS
@@ -83,6 +84,8 @@ class PolicyConfig:
             raise ValueError(f"PolicyConfig.tip_spacing must be in (0, 0.5), got {self.tip_spacing}")
         if not 0.0 <= self.dropout < 1.0:
             raise ValueError(f"PolicyConfig.dropout must be in [0, 1), got {self.dropout}")
+        if int(self.stall_recovery_steps) < 0:
+            raise ValueError(f"PolicyConfig.stall_recovery_steps must be >= 0, got {self.stall_recovery_steps}")
         if int(self.ensemble) < 1:
             raise ValueError(f"PolicyConfig.ensemble must be >= 1, got {self.ensemble}")
 
@@ -466,7 +469,7 @@ def build_network(config: PolicyConfig):
         def __init__(self, cfg: PolicyConfig) -> None:
             super().__init__()
             self.config = cfg
-            member = replace(cfg, ensemble=1)
+            member = replace(cfg, ensemble=1)  # (members' own stall_recovery_steps are not used)
             self.members = nn.ModuleList([PolicyNet(member) for _ in range(cfg.ensemble)])
 
         def forward(self, compact, pooled=None):  # -> (B, O) raw output that decodes to the averaged action
@@ -593,8 +596,14 @@ class SplinePolicy:
     def load(path: Path) -> SplinePolicy:
         return SplinePolicy(*load_policy_parts(path, POLICY_KIND, PolicyConfig.from_json, build_network))
 
+    def stall_recovery(self):
+        """The pull-back rule this policy runs with (model/stall_recovery.py; off when its config says 0)."""
+        from model.stall_recovery import StallRecovery
+
+        return StallRecovery(stall_steps=int(self.config.stall_recovery_steps))
+
     def act(self, compact: np.ndarray, pooled: np.ndarray) -> np.ndarray:
-        """(2,) action in [-1, 1] for one state."""
+        """(2,) action in [-1, 1] for one state (the network alone, without the stall recovery)."""
         torch = _torch()
         with torch.no_grad():
             c = torch.as_tensor(compact, dtype=torch.float32).reshape(1, -1)
@@ -617,7 +626,7 @@ def combine_policies(members: list[SplinePolicy], note: str = "") -> SplinePolic
         raise ValueError("an ensemble needs at least two member policies")
     first = replace(members[0].config, ensemble=1)
     for i, policy in enumerate(members[1:], start=1):
-        other = replace(policy.config, ensemble=1, dropout=first.dropout)
+        other = replace(policy.config, ensemble=1, dropout=first.dropout, stall_recovery_steps=first.stall_recovery_steps)
         if other != first:
             differ = [f.name for f in fields(PolicyConfig) if getattr(other, f.name) != getattr(first, f.name)]
             raise ValueError(f"member {i} reads a different state than member 0 (config fields {differ})")

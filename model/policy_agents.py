@@ -69,6 +69,7 @@ class SplineAgent:
         self.predictor = predictor
         self.state = state
         self.builder = PolicyStateBuilder(policy.config)
+        self.recovery = policy.stall_recovery()
         self.target = "bca"
         self.last: AgentStep | None = None
 
@@ -90,6 +91,7 @@ class SplineAgent:
         self.target = target
         self.wire = wire
         self.builder.reset()
+        self.recovery.reset()
         self.last = None
 
     def view_states(self, obs) -> tuple[list, AgentStep]:
@@ -123,7 +125,7 @@ class SplineAgent:
     def act(self, obs) -> np.ndarray:
         states, step = self.view_states(obs)
         compact, pooled = self.builder.build(states, self.target, float(obs.inserted_mm), float(obs.rotation_deg))
-        action = np.clip(self.policy.act(compact, pooled), -1.0, 1.0)
+        action = self.recovery.filter(float(obs.inserted_mm), np.clip(self.policy.act(compact, pooled), -1.0, 1.0))
         self.last = AgentStep(action, step.curves_px, step.tips_px, step.eos, step.valid, step.pooled)
         return action
 

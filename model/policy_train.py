@@ -321,12 +321,13 @@ FOLLOWED_MOVE = -0.25  # an executed move translating back at least this fast fo
 
 
 def unfollowed_retreat_steps(record: EpisodeRecord, after_steps: int) -> set[int]:
-    """Steps whose label is a pull-back that the driver has already ignored for `after_steps` steps in a row.
+    """Steps whose label is a pull-back that the driver has not followed for `after_steps` steps in a row.
 
     In DAgger the expert labels states it is not driving, and it keeps its own memory: once it decides to pull
-    back and re-approach it says "pull back" until the tip is where it wanted, while the policy drives on.
-    Those labels depend on a history the policy cannot see, and learned as they are they teach it to pull
-    back at random in ordinary approach states. The executed move is read off the encoders."""
+    back and re-approach it says "pull back" until the tip is where it wanted, while the policy pushes on or
+    turns in place. Those labels depend on a history the policy cannot see; learned as they are, they teach
+    it to pull back at random (it then cycled up and down the arch). Leaving them out leaves the network
+    steering, and the pull-back after a long stall to model/stall_recovery.py. Moves are read off the encoders."""
     if after_steps < 1 or len(record.steps) <= after_steps:
         return set()
     from hardware.robot import MAX_ADVANCE_MM_PER_STEP

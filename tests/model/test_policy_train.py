@@ -191,3 +191,6 @@ def test_pull_back_labels_the_driver_kept_ignoring_are_left_out():
     # a pull-back the driver follows at once keeps every label
     followed = _record_of(labels, [0.0, 2.0, 4.0, 2.0, 0.0, -2.0, -4.0, -6.0, -8.0, -6.0])
     assert unfollowed_retreat_steps(followed, 1) == set()
+    # a wire turning in place (standing still) did not follow it either
+    stalled = _record_of(labels, [0.0, 2.0, 4.0, 4.0, 4.0, 4.0, 4.0, 4.0, 4.0, 4.0])
+    assert unfollowed_retreat_steps(stalled, 3) == {5, 6, 7, 8}

@@ -1,0 +1,69 @@
+"""The pull-back rule run beside the learned policy (model/stall_recovery.py) in navigate and the console."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from model.stall_recovery import StallRecovery
+
+TURN = np.array([0.0, 1.0])  # what a policy caught on a rim does: turn in place
+
+
+def test_a_wire_standing_still_is_pulled_back_then_handed_back():
+    rule = StallRecovery(stall_steps=5, pull_back_mm=6.0)
+    inserted = 120.0
+    for _ in range(4):
+        np.testing.assert_array_equal(rule.filter(inserted, TURN), TURN)
+    np.testing.assert_array_equal(rule.filter(inserted + 0.5, TURN), [-1.0, 0.5])  # 5th still step: pull back
+    assert rule.recoveries == 1 and rule.pulling_back
+    taken = []
+    inserted += 0.5
+    while True:
+        inserted -= 2.0  # the robot executes the pull-back, 2 mm a step
+        action = rule.filter(inserted, TURN)
+        taken.append(action[0])
+        if action[0] != -1.0:
+            break
+    assert taken[:-1] == [-1.0, -1.0] and not rule.pulling_back  # 6 mm back, then the policy again
+    # the stall count starts afresh: it takes another 5 still steps
+    for _ in range(3):
+        np.testing.assert_array_equal(rule.filter(inserted, TURN), TURN)
+    assert rule.recoveries == 1
+
+
+def test_a_moving_wire_or_a_policy_without_the_rule_is_left_alone():
+    rule = StallRecovery(stall_steps=5)
+    for k in range(40):  # advancing 1 mm a step, or pulling back on its own: never a stall
+        np.testing.assert_array_equal(rule.filter(100.0 + (k if k < 20 else 40 - k), TURN), TURN)
+    assert rule.recoveries == 0
+    off = StallRecovery(stall_steps=0)
+    for _ in range(100):
+        np.testing.assert_array_equal(off.filter(100.0, TURN), TURN)
+    with pytest.raises(ValueError, match="stall_steps"):
+        StallRecovery(stall_steps=-1)
+
+
+def test_console_policy_runner_and_navigate_agent_run_the_checkpoints_rule():
+    from console.inference_worker import PolicyRunner
+    from console.messages import FrameMsg
+    from policy_standins import StandInPrediction
+
+    from model.policy import PolicyConfig, SplinePolicy, build_network
+    from model.policy_agents import SplineAgent
+
+    cfg = PolicyConfig(hidden=16, layers=1, stall_recovery_steps=3)
+    policy = SplinePolicy(cfg, build_network(cfg).eval(), {})
+    assert SplineAgent(policy, state="gt").recovery.stall_steps == 3
+    runner = PolicyRunner(policy)
+    runner.reset("bca")
+    curve = np.stack([np.full(8, 100.0), np.linspace(120.0, 200.0, 8)], axis=1)
+    raw = {v: StandInPrediction(curve, curve[0], np.zeros(0, np.float32)) for v in ("ap", "lat")}
+    images = {v: np.zeros((256, 256), np.uint8) for v in ("ap", "lat")}
+    target = {v: np.array([150.0, 20.0]) for v in ("ap", "lat")}
+    actions = [runner.act(FrameMsg(i, 0.0, images, "bca", target, inserted_mm=80.0, rotation_deg=0.0), {}, raw, None)
+               for i in range(3)]
+    np.testing.assert_array_equal(actions[-1], [-1.0, 0.5])  # third frame at the same insertion: pull back
+    assert runner.recovery.recoveries == 1
+    runner.reset("bca")
+    assert not runner.recovery.pulling_back and runner.recovery.recoveries == 0
