@@ -45,10 +45,10 @@ def test_a_moving_wire_or_a_policy_without_the_rule_is_left_alone():
 
 
 def test_console_policy_runner_and_navigate_agent_run_the_checkpoints_rule():
-    from console.inference_worker import PolicyRunner
-    from console.messages import FrameMsg
     from policy_standins import StandInPrediction
 
+    from console.inference_worker import PolicyRunner
+    from console.messages import FrameMsg
     from model.policy import PolicyConfig, SplinePolicy, build_network
     from model.policy_agents import SplineAgent
 
