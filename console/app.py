@@ -32,6 +32,7 @@ from console.control_process import ControlConfig, control_main, make_channels
 from console.inference_worker import (
     AttentionWanted,
     InferenceConfig,
+    PolicyDriving,
     PolicyPoke,
     PolicyTarget,
     inference_main,
@@ -432,6 +433,9 @@ class ConsoleApp:
                 if transition.accepted else transition.reason)
         if self.recorder is not None:
             self.recorder.record_mode(self.frames_processed, text)
+        driving = transition.mode is Mode.AUTONOMOUS
+        if transition.accepted and driving != (transition.previous is Mode.AUTONOMOUS):
+            self._put(self.inference_channels.commands, PolicyDriving(driving))
         if not transition.accepted:
             self._warn(transition.reason)
         self._refresh_mode_widgets()

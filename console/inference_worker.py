@@ -60,6 +60,14 @@ class AttentionWanted:
 
 
 @dataclass(frozen=True)
+class PolicyDriving:
+    """GUI -> worker: whether the policy's moves are executed now (AUTONOMOUS). Its stall recovery counts
+    and acts only then, so a wire left still in IDLE or TELEOP does not start a pull-back on engaging."""
+
+    active: bool
+
+
+@dataclass(frozen=True)
 class PolicyPoke:
     """GUI -> worker: answer the current step again (autonomy starts while the wire is still)."""
 
@@ -147,6 +155,7 @@ class PolicyRunner:
         self.policy = policy
         self.builder = PolicyStateBuilder(policy.config)
         self.recovery = policy.stall_recovery() if hasattr(policy, "stall_recovery") else None
+        self.driving = False  # the policy's moves are executed (AUTONOMOUS): only then the stall rule runs
         self.target: str | None = None
 
     @property
@@ -158,6 +167,11 @@ class PolicyRunner:
         if self.recovery is not None:
             self.recovery.reset()
         self.target = target
+
+    def set_driving(self, active: bool) -> None:
+        if active != self.driving and self.recovery is not None:
+            self.recovery.reset()
+        self.driving = bool(active)
 
     def act(self, frame: FrameMsg, predictions: dict, raw: dict, position: tuple[float, float] | None):
         """(2,) action, or a string saying why the policy cannot act on this frame."""
@@ -185,7 +199,7 @@ class PolicyRunner:
             views.append(ViewState.from_prediction(raw[v], (w, h), frame.target_px[v], frame.route_px.get(v)))
         compact, pooled = self.builder.build(views, target, float(inserted), float(rotation))
         action = np.clip(np.asarray(self.policy.act(compact, pooled), np.float64).reshape(2), -1.0, 1.0)
-        return action if self.recovery is None else self.recovery.filter(float(inserted), action)
+        return action if self.recovery is None or not self.driving else self.recovery.filter(float(inserted), action)
 
 
 def load_policy(config: InferenceConfig):
@@ -300,6 +314,9 @@ class InferenceLoop:
                 if self.policy is not None:
                     self.policy.reset(command.target)
                 self.policy_step = None
+            elif isinstance(command, PolicyDriving):
+                if hasattr(self.policy, "set_driving"):
+                    self.policy.set_driving(command.active)
             elif isinstance(command, PolicyPoke):
                 self.policy_step = None
             elif isinstance(command, AttentionWanted):

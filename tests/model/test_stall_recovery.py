@@ -61,9 +61,18 @@ def test_console_policy_runner_and_navigate_agent_run_the_checkpoints_rule():
     raw = {v: StandInPrediction(curve, curve[0], np.zeros(0, np.float32)) for v in ("ap", "lat")}
     images = {v: np.zeros((256, 256), np.uint8) for v in ("ap", "lat")}
     target = {v: np.array([150.0, 20.0]) for v in ("ap", "lat")}
-    actions = [runner.act(FrameMsg(i, 0.0, images, "bca", target, inserted_mm=80.0, rotation_deg=0.0), {}, raw, None)
-               for i in range(3)]
+
+    def still_frames(count: int) -> list:
+        return [runner.act(FrameMsg(i, 0.0, images, "bca", target, inserted_mm=80.0, rotation_deg=0.0), {}, raw,
+                           None) for i in range(count)]
+
+    still_frames(5)  # IDLE / TELEOP: the policy answers but does not drive, so the wire standing still is fine
+    assert runner.recovery.recoveries == 0
+    runner.set_driving(True)  # AUTONOMOUS
+    actions = still_frames(3)
     np.testing.assert_array_equal(actions[-1], [-1.0, 0.5])  # third frame at the same insertion: pull back
     assert runner.recovery.recoveries == 1
+    runner.set_driving(False)  # an override ends the pull-back at once
+    assert not runner.recovery.pulling_back
     runner.reset("bca")
     assert not runner.recovery.pulling_back and runner.recovery.recoveries == 0
