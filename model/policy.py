@@ -469,7 +469,7 @@ def build_network(config: PolicyConfig):
         def __init__(self, cfg: PolicyConfig) -> None:
             super().__init__()
             self.config = cfg
-            member = replace(cfg, ensemble=1)  # (members' own stall_recovery_steps are not used)
+            member = replace(cfg, ensemble=1)
             self.members = nn.ModuleList([PolicyNet(member) for _ in range(cfg.ensemble)])
 
         def forward(self, compact, pooled=None):  # -> (B, O) raw output that decodes to the averaged action
@@ -613,7 +613,8 @@ class SplinePolicy:
 
 def combine_policies(members: list[SplinePolicy], note: str = "") -> SplinePolicy:
     """One ensemble policy from policies trained apart on the same state (every config field equal but
-    dropout, which only acts in training). Members that are ensembles themselves are flattened."""
+    dropout, which only acts in training); the stall recovery is the first member's. Members that are
+    ensembles themselves are flattened."""
     nets, metas = [], []
     for policy in members:
         if policy.config.ensemble > 1:
