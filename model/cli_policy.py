@@ -139,15 +139,16 @@ def _train_spline(args, train, log) -> dict:
     overrides = {k: getattr(args, k) for k in ("hidden", "layers", "dropout") if getattr(args, k, None) is not None}
     config = PolicyConfig(pooled_dim=pooled_dim, route_features=bool(getattr(args, "route", False)),
                           progress_features=bool(getattr(args, "progress", False)), **overrides)
-    drop = max(0, int(getattr(args, "drop_unfollowed_retreats", 0) or 0))
-    arrays = build_policy_arrays(records, states, config, stride=args.frame_stride, drop_unfollowed_after=drop)
+    drop = args.drop_unfollowed_retreats
+    left_out = [unfollowed_retreat_steps(r, drop) for r in records]  # (empty sets when drop < 1)
+    arrays = build_policy_arrays(records, states, config, stride=args.frame_stride, leave_out=left_out)
     if args.mix_gt and args.state == "predicted":
         gt_states = cached_states(records, base.views, state="gt")
-        arrays = concat_arrays(arrays, build_policy_arrays(records, gt_states, config, drop_unfollowed_after=drop))
+        arrays = concat_arrays(arrays, build_policy_arrays(records, gt_states, config, leave_out=left_out))
     meta = _meta(args, records, checkpoint_id)
-    if drop:
+    if drop > 0:
         meta["drop_unfollowed_retreats"] = drop
-        meta["dropped_labels"] = sum(len(unfollowed_retreat_steps(r, drop)) for r in records)
+        meta["dropped_labels"] = sum(len(steps) for steps in left_out)
     policy, info = train_spline_policy(arrays, config, train, out_dir=args.out, meta=meta, log=log)
     return _summary(args, policy, info)
 

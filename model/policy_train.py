@@ -345,10 +345,11 @@ def unfollowed_retreat_steps(record: EpisodeRecord, after_steps: int) -> set[int
 
 
 def build_policy_arrays(records: list[EpisodeRecord], states: dict[Path, FrameStates],
-                        config: PolicyConfig, stride: int = 1, drop_unfollowed_after: int = 0) -> PolicyArrays:
+                        config: PolicyConfig, stride: int = 1,
+                        leave_out: list[set[int]] | None = None) -> PolicyArrays:
     """Runs PolicyStateBuilder over every episode in order (the same code path as in the loop); with
     stride > 1 only every stride-th step is a training sample (the history still sees every step).
-    `drop_unfollowed_after` > 0 leaves out the pull-back labels of `unfollowed_retreat_steps`."""
+    `leave_out[e]`: steps of episode e that are no training sample either (e.g. `unfollowed_retreat_steps`)."""
     if stride > 1 and config.tip_history:
         raise ValueError("training on a frame subsample (stride > 1) needs PolicyConfig.tip_history=False")
     compact, pooled, actions, episode, seeds = [], [], [], [], []
@@ -360,7 +361,7 @@ def build_policy_arrays(records: list[EpisodeRecord], states: dict[Path, FrameSt
         route = record.route_px or {}
         builder.reset()
         fs = states[record.folder]
-        used = set(used_steps(record, stride)) - unfollowed_retreat_steps(record, drop_unfollowed_after)
+        used = set(used_steps(record, stride)) - (leave_out[e] if leave_out else set())
         for k, step in enumerate(record.steps):
             if k not in used:
                 builder.observe_robot(step.inserted_mm, step.rotation_deg)

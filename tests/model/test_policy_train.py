@@ -194,3 +194,18 @@ def test_pull_back_labels_the_driver_kept_ignoring_are_left_out():
     # a wire turning in place (standing still) did not follow it either
     stalled = _record_of(labels, [0.0, 2.0, 4.0, 4.0, 4.0, 4.0, 4.0, 4.0, 4.0, 4.0])
     assert unfollowed_retreat_steps(stalled, 3) == {5, 6, 7, 8}
+
+
+def test_train_policy_cli_leaves_out_the_unfollowed_pull_backs(tmp_path, capsys, monkeypatch):
+    # every label says "pull back" while the toy wire advances 2 mm a step: from step 1 on, each follows an
+    # unfollowed one
+    monkeypatch.setitem(globals(), "_rule", lambda tip: (-1.0, 0.0))
+    data = make_dataset(tmp_path / "demos", episodes=4, steps=8)
+    code = main(["train-policy", "--data", str(data), "--out", str(tmp_path / "d"), "--state", "gt", "--epochs",
+                 "1", "--hidden", "16", "--layers", "1", "--val-fraction", "0", "--drop-unfollowed-retreats", "1",
+                 "--json"])
+    assert code == 0
+    summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert summary["train_steps"] == 4  # the first step of each episode
+    meta = json.loads((tmp_path / "d" / "policy.json").read_text())["meta"]
+    assert (meta["drop_unfollowed_retreats"], meta["dropped_labels"]) == (1, 4 * 7)
