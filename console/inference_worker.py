@@ -199,7 +199,9 @@ class PolicyRunner:
             views.append(ViewState.from_prediction(raw[v], (w, h), frame.target_px[v], frame.route_px.get(v)))
         compact, pooled = self.builder.build(views, target, float(inserted), float(rotation))
         action = np.clip(np.asarray(self.policy.act(compact, pooled), np.float64).reshape(2), -1.0, 1.0)
-        return action if self.recovery is None or not self.driving else self.recovery.filter(float(inserted), action)
+        if self.recovery is None or not self.driving:
+            return action
+        return self.recovery.filter(float(inserted), action, float(rotation))
 
 
 def load_policy(config: InferenceConfig):

@@ -58,6 +58,7 @@ class PolicyConfig:
     rotation_bins: int = 9  # bins of the rotation action
     ensemble: int = 1  # networks trained apart whose action probabilities are averaged (combine_policies)
     stall_recovery_steps: int = 0  # run with model/stall_recovery.py: this long standing still -> pull back (0: off)
+    stall_reapproach: bool = False  # after the pull-back the rule also turns the bend and pushes past the stall
 
     def __post_init__(self) -> None:
         from model.action_head import HEADS
@@ -600,7 +601,8 @@ class SplinePolicy:
         """The pull-back rule this policy runs with (model/stall_recovery.py; off when its config says 0)."""
         from model.stall_recovery import StallRecovery
 
-        return StallRecovery(stall_steps=int(self.config.stall_recovery_steps))
+        return StallRecovery(stall_steps=int(self.config.stall_recovery_steps),
+                             reapproach=bool(self.config.stall_reapproach))
 
     def act(self, compact: np.ndarray, pooled: np.ndarray) -> np.ndarray:
         """(2,) action in [-1, 1] for one state (the network alone, without the stall recovery)."""
@@ -627,7 +629,8 @@ def combine_policies(members: list[SplinePolicy], note: str = "") -> SplinePolic
         raise ValueError("an ensemble needs at least two member policies")
     first = replace(members[0].config, ensemble=1)
     for i, policy in enumerate(members[1:], start=1):
-        other = replace(policy.config, ensemble=1, dropout=first.dropout, stall_recovery_steps=first.stall_recovery_steps)
+        other = replace(policy.config, ensemble=1, dropout=first.dropout, stall_recovery_steps=first.stall_recovery_steps,
+                        stall_reapproach=first.stall_reapproach)
         if other != first:
             differ = [f.name for f in fields(PolicyConfig) if getattr(other, f.name) != getattr(first, f.name)]
             raise ValueError(f"member {i} reads a different state than member 0 (config fields {differ})")

@@ -125,7 +125,8 @@ class SplineAgent:
     def act(self, obs) -> np.ndarray:
         states, step = self.view_states(obs)
         compact, pooled = self.builder.build(states, self.target, float(obs.inserted_mm), float(obs.rotation_deg))
-        action = self.recovery.filter(float(obs.inserted_mm), np.clip(self.policy.act(compact, pooled), -1.0, 1.0))
+        action = self.recovery.filter(float(obs.inserted_mm), np.clip(self.policy.act(compact, pooled), -1.0, 1.0),
+                                      float(obs.rotation_deg))
         self.last = AgentStep(action, step.curves_px, step.tips_px, step.eos, step.valid, step.pooled)
         return action
 

@@ -44,6 +44,62 @@ def test_a_moving_wire_or_a_policy_without_the_rule_is_left_alone():
         StallRecovery(stall_steps=-1)
 
 
+class _Robot:
+    """Executes actions the way the simulator's robot does: 2 mm and 15 degrees a step at full command."""
+
+    def __init__(self, inserted_mm: float, rotation_deg: float) -> None:
+        self.inserted_mm, self.rotation_deg = inserted_mm, rotation_deg
+
+    def execute(self, action: np.ndarray) -> None:
+        self.inserted_mm += 2.0 * float(action[0])
+        self.rotation_deg += 15.0 * float(action[1])
+
+
+def test_the_reapproach_turns_to_the_next_bend_and_pushes_past_where_the_wire_stood_still():
+    rule = StallRecovery(stall_steps=5, pull_back_mm=6.0, reapproach=True, turn_offsets_deg=(90.0, -90.0), pass_mm=3.0)
+    robot = _Robot(120.0, 0.0)
+    log = []  # (phase, inserted_mm, rotation_deg) seen at each step
+    for _ in range(60):  # a policy that only ever turns in place, caught on a rim at 120 mm
+        action = rule.filter(robot.inserted_mm, TURN, robot.rotation_deg)
+        log.append((rule.phase, robot.inserted_mm, robot.rotation_deg))
+        robot.execute(action)
+        if len(log) > 5 and rule.phase is None:
+            break
+    phases = [p for p, _, _ in log]
+    assert [p for i, p in enumerate(phases) if i == 0 or phases[i - 1] != p] == [None, "pull back", "turn", "push",
+                                                                                None]
+    stall_rotation_deg = log[phases.index("pull back")][2]  # where the wire stood still, turning in place
+    first_push = phases.index("push")
+    assert min(m for p, m, _ in log if p == "pull back") <= 120.0 - 6.0 + 2.0  # pulled back 6 mm
+    assert abs(log[first_push][2] - (stall_rotation_deg + 90.0)) <= 10.0  # turned to the first offset
+    assert robot.inserted_mm >= 123.0 and log[-1][1] >= 123.0  # pushed 3 mm past the stall point, then handed back
+    # the next stall tries the next offset, -90 degrees from where that one stood still
+    for _ in range(5):
+        stood_still_at_deg = robot.rotation_deg
+        robot.execute(rule.filter(robot.inserted_mm, np.zeros(2), robot.rotation_deg))
+        if rule.phase == "pull back":
+            break
+    assert rule.recoveries == 2
+    assert rule._turn_to_deg == pytest.approx(stood_still_at_deg - 90.0)
+
+
+def test_a_blocked_recovery_hands_back_and_without_the_rotation_encoder_only_pulls_back():
+    rule = StallRecovery(stall_steps=3, pull_back_mm=4.0, reapproach=True, phase_max_steps=5)
+    phases = []
+    for _ in range(30):  # the wire never moves, whatever is commanded (at the insertion limit, jammed)
+        rule.filter(10.0, TURN, 0.0)
+        phases.append(rule.phase)
+    assert max(len(run) for run in "".join("p" if p else "." for p in phases).split(".")) <= 3 * 6
+    assert rule.recoveries >= 2  # every phase ended on its step limit and the policy drove again in between
+    no_encoder = StallRecovery(stall_steps=3, pull_back_mm=4.0, reapproach=True)
+    robot, seen = _Robot(100.0, 0.0), []
+    for _ in range(12):
+        action = no_encoder.filter(robot.inserted_mm, np.zeros(2))
+        seen.append(no_encoder.phase)
+        robot.execute(action)
+    assert "pull back" in seen and "turn" not in seen and "push" not in seen
+
+
 def test_console_policy_runner_and_navigate_agent_run_the_checkpoints_rule():
     from policy_standins import StandInPrediction
 
