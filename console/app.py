@@ -173,7 +173,7 @@ class ConsoleApp:
         self.stop_acks: deque = deque(maxlen=100)  # StopAck from the control process
         self.warnings: deque = deque(maxlen=8)
         self.bad_predictions = 0
-        self.last_policy: tuple | None = None  # the policy's last answer: (action, note, latency_ms, step, frame)
+        self.last_policy: tuple | None = None  # the policy's last answer: (action, note, latency_ms, step, frame, rule)
         self.last_command: tuple[tuple[float, float], str] | None = None
         self._last_command_lock = threading.Lock()
         self.recorder = None
@@ -470,7 +470,7 @@ class ConsoleApp:
         self.last_result_s = now
         if result.policy_ran:
             self.last_policy = (result.policy_action, result.policy_note, result.policy_latency_ms,
-                                result.frame.step_index, result.frame.frame_id)
+                                result.frame.step_index, result.frame.frame_id, result.policy_rule)
         self.frames_dropped += result.dropped_frames
         self.model_latency_ms.append(result.model_latency_ms)
         self.frame_wall_s[result.frame.frame_id] = time.time() - (now - result.frame.acquired_s)
@@ -779,6 +779,7 @@ class ConsoleApp:
             "policy_latency_ms": self.last_policy[2] if self.last_policy else None,
             "policy_action": self.last_policy[0] if self.last_policy else None,
             "policy_note": self.last_policy[1] if self.last_policy else None,
+            "policy_rule": self.last_policy[5] if self.last_policy else None,
             "distance_to_target_mm": status.distance_to_target_mm if status else None,
             "tip_force_n": status.tip_force_n if status else None,
             "recording": str(self.run_path) if self.run_path else None,

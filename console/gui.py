@@ -313,6 +313,7 @@ def refresh_status(app, session) -> None:
         f"| Frame → web server | {_fmt(disp_ms, '.0f', ' ms')} (median, acquired → handed to viser) |",
         "| Policy action | "
         + ("–" if action is None else f"advance {action[0]:+.2f} · rotate {action[1]:+.2f}")
+        + (f" · **stall recovery: {s['policy_rule']}**" if s["policy_rule"] else "")
         + f" · {_fmt(s['policy_latency_ms'], '.1f', ' ms')} |",
         f"| Last STOP → robot | {_fmt(stop_ms, '.1f', ' ms')} |",
         f"| Recording | {'off' if not s['recording'] else Path(s['recording']).name + ' · ' + str(s['frames_recorded']) + ' frames'} |",

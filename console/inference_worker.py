@@ -168,6 +168,11 @@ class PolicyRunner:
             self.recovery.reset()
         self.target = target
 
+    @property
+    def rule_phase(self) -> str | None:
+        """The stall recovery's phase while it drives instead of the network ("pull back", "turn", "push")."""
+        return self.recovery.phase if self.recovery is not None and self.driving else None
+
     def set_driving(self, active: bool) -> None:
         if active != self.driving and self.recovery is not None:
             self.recovery.reset()
@@ -377,6 +382,7 @@ class InferenceLoop:
         model_ms = (time.perf_counter() - t0) * 1e3
         action = None
         policy_note = None
+        policy_rule = None
         policy_ms = 0.0
         # The policy answers once per simulator step (the first frame showing it), as in `navigate`;
         # for live sources (no step index) it answers every frame.
@@ -400,10 +406,11 @@ class InferenceLoop:
                 policy_note = answer
             else:
                 action = (float(answer[0]), float(answer[1]))
+                policy_rule = getattr(self.policy, "rule_phase", None)
         return InferenceResult(
             frame=frame, predictions=predictions, policy_action=action, model_latency_ms=model_ms,
             policy_latency_ms=policy_ms, done_s=time.monotonic(), dropped_frames=dropped, error=error,
-            policy_note=policy_note, policy_ran=policy_ran,
+            policy_note=policy_note, policy_ran=policy_ran, policy_rule=policy_rule,
         )
 
 

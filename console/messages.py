@@ -140,3 +140,4 @@ class InferenceResult:
     error: str | None = None  # the prediction failed for this frame (the message says why)
     policy_note: str | None = None  # why the policy gave no action for this frame (None when it acted)
     policy_ran: bool = False  # the policy was asked on this frame (once per simulator step; every frame otherwise)
+    policy_rule: str | None = None  # the stall recovery's phase when it, not the network, gave the action

@@ -127,8 +127,8 @@ def test_console_policy_runner_and_navigate_agent_run_the_checkpoints_rule():
     runner.set_driving(True)  # AUTONOMOUS
     actions = still_frames(3)
     np.testing.assert_array_equal(actions[-1], [-1.0, 0.5])  # third frame at the same insertion: pull back
-    assert runner.recovery.recoveries == 1
+    assert runner.recovery.recoveries == 1 and runner.rule_phase == "pull back"  # the status line says so
     runner.set_driving(False)  # an override ends the pull-back at once
-    assert not runner.recovery.pulling_back
+    assert not runner.recovery.pulling_back and runner.rule_phase is None
     runner.reset("bca")
     assert not runner.recovery.pulling_back and runner.recovery.recoveries == 0
