@@ -59,6 +59,7 @@ class PolicyConfig:
     ensemble: int = 1  # networks trained apart whose action probabilities are averaged (combine_policies)
     stall_recovery_steps: int = 0  # run with model/stall_recovery.py: this long standing still -> pull back (0: off)
     stall_reapproach: bool = False  # after the pull-back the rule also turns the bend and pushes past the stall
+    stall_no_progress_steps: int = 0  # the rule also fires after this long without getting 1 mm deeper (0: off)
 
     def __post_init__(self) -> None:
         from model.action_head import HEADS
@@ -602,6 +603,7 @@ class SplinePolicy:
         from model.stall_recovery import StallRecovery
 
         return StallRecovery(stall_steps=int(self.config.stall_recovery_steps),
+                             no_progress_steps=int(self.config.stall_no_progress_steps),
                              reapproach=bool(self.config.stall_reapproach))
 
     def act(self, compact: np.ndarray, pooled: np.ndarray) -> np.ndarray:
@@ -630,7 +632,8 @@ def combine_policies(members: list[SplinePolicy], note: str = "") -> SplinePolic
     first = replace(members[0].config, ensemble=1)
     for i, policy in enumerate(members[1:], start=1):
         other = replace(policy.config, ensemble=1, dropout=first.dropout, stall_recovery_steps=first.stall_recovery_steps,
-                        stall_reapproach=first.stall_reapproach)
+                        stall_reapproach=first.stall_reapproach,
+                        stall_no_progress_steps=first.stall_no_progress_steps)
         if other != first:
             differ = [f.name for f in fields(PolicyConfig) if getattr(other, f.name) != getattr(first, f.name)]
             raise ValueError(f"member {i} reads a different state than member 0 (config fields {differ})")

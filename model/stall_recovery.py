@@ -12,7 +12,10 @@ same class runs in `splineformer navigate` and in the console.
 Handed back right after the pull-back, the policy steers the bend to the orientation it had before and
 slips into the same ostium again. With `reapproach` on, the rule also makes the second attempt itself, as the
 expert does: it turns the wire to the stall rotation plus the next of `turn_offsets_deg` and pushes straight
-on until the tip is `pass_mm` past where it stood still, then hands back.
+on until the tip is `pass_mm` past where it stood still, then hands back. The policy also learned to back
+out of a side branch a few mm and come again, which never stands still but can go back and forth over the
+same rim for the whole episode; `no_progress_steps` counts that as a stall too (the expert's 60-step
+engagement limit, `ExpertConfig.engage_max_steps`, and its 1 mm of progress).
 """
 
 from __future__ import annotations
@@ -27,11 +30,14 @@ from hardware.robot import MAX_ROTATE_DEG_PER_STEP
 
 @dataclass
 class StallRecovery:
-    """`stall_steps` control steps with the insertion inside `still_mm` -> pull back `pull_back_mm` at full
-    speed while turning at `rotate` (action units), then (with `reapproach`) turn and push past the stall
-    point, then hand back to the policy. 0 stall steps: never."""
+    """`stall_steps` control steps with the insertion inside `still_mm`, or `no_progress_steps` without the
+    wire getting `progress_mm` deeper than it has been (going back and forth over the same rim) -> pull back
+    `pull_back_mm` at full speed while turning at `rotate` (action units), then (with `reapproach`) turn and
+    push past the stall point, then hand back to the policy. 0 stall steps: never."""
 
     stall_steps: int = 0
+    no_progress_steps: int = 0  # also a stall: this long without getting `progress_mm` deeper than before (0: off)
+    progress_mm: float = 1.0
     pull_back_mm: float = 15.0
     still_mm: float = 2.0
     rotate: float = 0.5
@@ -45,11 +51,15 @@ class StallRecovery:
     _phase_steps: int = field(init=False, default=0, repr=False)
     _stall_mm: float = field(init=False, default=0.0, repr=False)
     _turn_to_deg: float = field(init=False, default=0.0, repr=False)
+    _deepest_mm: float = field(init=False, default=-np.inf, repr=False)
+    _since_deeper: int = field(init=False, default=0, repr=False)
     recoveries: int = field(init=False, default=0)
 
     def __post_init__(self) -> None:
         if self.stall_steps < 0 or self.pull_back_mm <= 0 or self.still_mm <= 0:
             raise ValueError("StallRecovery needs stall_steps >= 0, pull_back_mm > 0 and still_mm > 0")
+        if self.no_progress_steps < 0 or self.progress_mm <= 0:
+            raise ValueError("StallRecovery needs no_progress_steps >= 0 and progress_mm > 0")
         if self.phase_max_steps < 1:
             raise ValueError("StallRecovery needs phase_max_steps >= 1")
         if self.reapproach and (not self.turn_offsets_deg or self.pass_mm < 0):
@@ -59,6 +69,7 @@ class StallRecovery:
     def reset(self) -> None:
         self._recent_mm = deque(maxlen=max(self.stall_steps, 1))
         self._phase = None
+        self._deepest_mm, self._since_deeper = -np.inf, 0
         self.recoveries = 0
 
     @property
@@ -81,10 +92,18 @@ class StallRecovery:
             if rule_action is not None:
                 return rule_action
             self._recent_mm.clear()
+            self._deepest_mm, self._since_deeper = -np.inf, 0
         self._recent_mm.append(float(inserted_mm))
-        if len(self._recent_mm) == self.stall_steps and max(self._recent_mm) - min(self._recent_mm) < self.still_mm:
+        if inserted_mm >= self._deepest_mm + self.progress_mm:
+            self._deepest_mm, self._since_deeper = float(inserted_mm), 0
+        else:
+            self._since_deeper += 1
+        still = len(self._recent_mm) == self.stall_steps and max(self._recent_mm) - min(self._recent_mm) < self.still_mm
+        cycling = bool(self.no_progress_steps) and self._since_deeper >= self.no_progress_steps
+        if still or cycling:
             self.recoveries += 1
             self._recent_mm.clear()
+            self._deepest_mm, self._since_deeper = -np.inf, 0
             self._stall_mm = float(inserted_mm)
             if rotation_deg is not None:
                 offset = self.turn_offsets_deg[(self.recoveries - 1) % len(self.turn_offsets_deg)]

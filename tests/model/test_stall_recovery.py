@@ -100,6 +100,26 @@ def test_a_blocked_recovery_hands_back_and_without_the_rotation_encoder_only_pul
     assert "pull back" in seen and "turn" not in seen and "push" not in seen
 
 
+def test_going_back_and_forth_over_the_same_rim_counts_as_a_stall_when_asked():
+    cycle = [130.0 + 2.0 * k for k in range(8)] + [144.0 - 2.0 * k for k in range(8)]  # 130 -> 144 -> 130 mm
+    plain = StallRecovery(stall_steps=10)
+    watching = StallRecovery(stall_steps=10, no_progress_steps=20)
+    fired_at = None
+    for step in range(100):
+        inserted = cycle[step % len(cycle)]
+        plain.filter(inserted, TURN)  # never within 2 mm for 10 steps: the still rule alone never fires
+        if watching.filter(inserted, TURN)[0] == -1.0 and fired_at is None:
+            fired_at = step
+    assert plain.recoveries == 0
+    assert fired_at == 7 + 20  # the deepest point (144 mm) came at step 7; 20 steps later without getting deeper
+    pushing = StallRecovery(stall_steps=10, no_progress_steps=20)
+    for step in range(100):  # a wire that keeps getting deeper, even slowly, is left alone
+        np.testing.assert_array_equal(pushing.filter(100.0 + 0.6 * step, TURN), TURN)
+    assert pushing.recoveries == 0
+    with pytest.raises(ValueError, match="no_progress_steps"):
+        StallRecovery(stall_steps=10, no_progress_steps=-1)
+
+
 def test_console_policy_runner_and_navigate_agent_run_the_checkpoints_rule():
     from policy_standins import StandInPrediction
 
