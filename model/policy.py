@@ -61,6 +61,9 @@ class PolicyConfig:
     stall_reapproach: bool = False  # after the pull-back the rule also turns the bend and pushes past the stall
     stall_no_progress_steps: int = 0  # the rule also fires after this long without getting 1 mm deeper (0: off)
 
+    # Fields that change how the policy is trained or run, not the state its network reads.
+    RUN_FIELDS = ("dropout", "stall_recovery_steps", "stall_reapproach", "stall_no_progress_steps")
+
     def __post_init__(self) -> None:
         from model.action_head import HEADS
 
@@ -86,8 +89,9 @@ class PolicyConfig:
             raise ValueError(f"PolicyConfig.tip_spacing must be in (0, 0.5), got {self.tip_spacing}")
         if not 0.0 <= self.dropout < 1.0:
             raise ValueError(f"PolicyConfig.dropout must be in [0, 1), got {self.dropout}")
-        if int(self.stall_recovery_steps) < 0:
-            raise ValueError(f"PolicyConfig.stall_recovery_steps must be >= 0, got {self.stall_recovery_steps}")
+        for name in ("stall_recovery_steps", "stall_no_progress_steps"):
+            if int(getattr(self, name)) < 0:
+                raise ValueError(f"PolicyConfig.{name} must be >= 0, got {getattr(self, name)}")
         if int(self.ensemble) < 1:
             raise ValueError(f"PolicyConfig.ensemble must be >= 1, got {self.ensemble}")
 
@@ -617,8 +621,8 @@ class SplinePolicy:
 
 def combine_policies(members: list[SplinePolicy], note: str = "") -> SplinePolicy:
     """One ensemble policy from policies trained apart on the same state (every config field equal but
-    dropout, which only acts in training); the stall recovery is the first member's. Members that are
-    ensembles themselves are flattened."""
+    `PolicyConfig.RUN_FIELDS`: dropout only acts in training, and the stall recovery is the first member's).
+    Members that are ensembles themselves are flattened."""
     nets, metas = [], []
     for policy in members:
         if policy.config.ensemble > 1:
@@ -631,9 +635,7 @@ def combine_policies(members: list[SplinePolicy], note: str = "") -> SplinePolic
         raise ValueError("an ensemble needs at least two member policies")
     first = replace(members[0].config, ensemble=1)
     for i, policy in enumerate(members[1:], start=1):
-        other = replace(policy.config, ensemble=1, dropout=first.dropout, stall_recovery_steps=first.stall_recovery_steps,
-                        stall_reapproach=first.stall_reapproach,
-                        stall_no_progress_steps=first.stall_no_progress_steps)
+        other = replace(policy.config, ensemble=1, **{name: getattr(first, name) for name in PolicyConfig.RUN_FIELDS})
         if other != first:
             differ = [f.name for f in fields(PolicyConfig) if getattr(other, f.name) != getattr(first, f.name)]
             raise ValueError(f"member {i} reads a different state than member 0 (config fields {differ})")

@@ -73,11 +73,6 @@ class StallRecovery:
         self.recoveries = 0
 
     @property
-    def pulling_back(self) -> bool:
-        """The rule drives now (pull-back, or the turn and push of the re-approach)."""
-        return self._phase is not None
-
-    @property
     def phase(self) -> str | None:
         """"pull back", "turn", "push", or None while the policy drives."""
         return self._phase

@@ -16,7 +16,7 @@ def test_a_wire_standing_still_is_pulled_back_then_handed_back():
     for _ in range(4):
         np.testing.assert_array_equal(rule.filter(inserted, TURN), TURN)
     np.testing.assert_array_equal(rule.filter(inserted + 0.5, TURN), [-1.0, 0.5])  # 5th still step: pull back
-    assert rule.recoveries == 1 and rule.pulling_back
+    assert rule.recoveries == 1 and rule.phase == "pull back"
     taken = []
     inserted += 0.5
     while True:
@@ -25,7 +25,7 @@ def test_a_wire_standing_still_is_pulled_back_then_handed_back():
         taken.append(action[0])
         if action[0] != -1.0:
             break
-    assert taken[:-1] == [-1.0, -1.0] and not rule.pulling_back  # 6 mm back, then the policy again
+    assert taken[:-1] == [-1.0, -1.0] and rule.phase is None  # 6 mm back, then the policy again
     # the stall count starts afresh: it takes another 5 still steps
     for _ in range(3):
         np.testing.assert_array_equal(rule.filter(inserted, TURN), TURN)
@@ -149,6 +149,6 @@ def test_console_policy_runner_and_navigate_agent_run_the_checkpoints_rule():
     np.testing.assert_array_equal(actions[-1], [-1.0, 0.5])  # third frame at the same insertion: pull back
     assert runner.recovery.recoveries == 1 and runner.rule_phase == "pull back"  # the status line says so
     runner.set_driving(False)  # an override ends the pull-back at once
-    assert not runner.recovery.pulling_back and runner.rule_phase is None
+    assert runner.recovery.phase is None and runner.rule_phase is None
     runner.reset("bca")
-    assert not runner.recovery.pulling_back and runner.recovery.recoveries == 0
+    assert runner.recovery.phase is None and runner.recovery.recoveries == 0
