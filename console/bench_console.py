@@ -21,13 +21,14 @@ import argparse
 import json
 import os
 import shutil
-import socket
 import sys
 import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
+
+from console.ports import free_local_port
 
 CHROMIUM = "/usr/bin/chromium"
 CHROMIUM_ARGS = ["--headless=new", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
@@ -53,11 +54,6 @@ WATCH_JS = """
 PATH_PARTS = ("wait_for_model", "model", "policy", "to_gui", "gui")
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
 
 def _stats(values) -> dict:
     a = np.asarray(list(values), float)
@@ -72,7 +68,7 @@ def run(seconds: float = 20.0, stops: int = 10, checkpoint: str | None = None, p
     from console.modes import Mode
 
     runs = Path(tempfile.mkdtemp(prefix="bench-console-"))
-    app = ConsoleApp(ConsoleConfig(http_port=_free_port(), runs_dir=runs, checkpoint=checkpoint,
+    app = ConsoleApp(ConsoleConfig(http_port=free_local_port(), runs_dir=runs, checkpoint=checkpoint,
                                    policy_checkpoint=policy_checkpoint, control_factories=factories or {},
                                    **(display or {})))
     app.start()

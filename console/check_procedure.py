@@ -23,7 +23,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from console.bench_console import _free_port
+from console.ports import free_local_port
 
 
 def run(*, teleop_mm: float = 60.0, autonomy_s: float = 240.0, seed: int | None = None, target: str = "bca",
@@ -36,7 +36,7 @@ def run(*, teleop_mm: float = 60.0, autonomy_s: float = 240.0, seed: int | None 
     keep_runs = runs_dir is not None
     runs = Path(runs_dir) if keep_runs else Path(tempfile.mkdtemp(prefix="check-procedure-"))
     extra = {} if seed is None else {"seed": seed}
-    app = ConsoleApp(ConsoleConfig(http_port=_free_port(), runs_dir=runs, checkpoint=checkpoint,
+    app = ConsoleApp(ConsoleConfig(http_port=free_local_port(), runs_dir=runs, checkpoint=checkpoint,
                                    policy_checkpoint=policy_checkpoint, target=target,
                                    control_factories=factories or {}, **extra))
     with contextlib.redirect_stdout(sys.stderr):  # the web server's banner: keep stdout for the result

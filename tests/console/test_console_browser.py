@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import os
 import shutil
-import socket
 import tempfile
 import time
 from pathlib import Path
@@ -23,6 +22,7 @@ from console_standins import TOY_FACTORIES, wait_for  # noqa: E402
 from console.app import ConsoleApp, ConsoleConfig  # noqa: E402
 from console.modes import Mode  # noqa: E402
 from console.paths import STATIC_DIR  # noqa: E402
+from console.ports import free_local_port  # noqa: E402
 
 pytestmark = pytest.mark.filterwarnings("ignore:Queued a GuiUpdateMessage on a closed connection")
 
@@ -49,16 +49,11 @@ def _factories() -> dict:
     return factories
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
 
 @pytest.fixture(scope="module")
 def console(tmp_path_factory):
     runs = tmp_path_factory.mktemp("runs")
-    config = ConsoleConfig(http_port=_free_port(), passcode=PASSCODE, runs_dir=runs, checkpoint=CHECKPOINT,
+    config = ConsoleConfig(http_port=free_local_port(), passcode=PASSCODE, runs_dir=runs, checkpoint=CHECKPOINT,
                            control_factories=_factories())
     app = ConsoleApp(config)
     app.transitions_seen = []  # every mode change and refusal, for the tests below

@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import os
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -16,15 +15,11 @@ import numpy as np
 import pytest
 
 from console.cli import main as cli_main
+from console.ports import free_local_port
 from console.recorder import read_columns
 
 SPLINEFORMER = Path(sys.executable).with_name("splineformer")
 
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def _wait_for_line(path: Path, text: str, proc: subprocess.Popen, timeout_s: float) -> None:
@@ -47,7 +42,7 @@ def test_signal_stops_the_console_cleanly_and_saves_the_run(tmp_path, how):
     out, err = tmp_path / "stdout.txt", tmp_path / "stderr.txt"
     runs = tmp_path / "runs"
     with out.open("w") as stdout, err.open("w") as stderr:
-        proc = subprocess.Popen([str(SPLINEFORMER), "console", "--http-port", str(_free_port()), "--runs-dir", str(runs)],
+        proc = subprocess.Popen([str(SPLINEFORMER), "console", "--http-port", str(free_local_port()), "--runs-dir", str(runs)],
                                 stdout=stdout, stderr=stderr, start_new_session=True,
                                 env={**os.environ, "PYTHONUNBUFFERED": "1"})
     try:
