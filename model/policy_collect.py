@@ -39,6 +39,7 @@ class CollectConfig:
     noise_free_fraction: float = 0.25  # DART: share of episodes run without noise
     beta: float = 0.0  # DAgger: probability of executing the expert's action instead of the policy's
     handover_mm: float | None = None  # DAgger: the expert drives until the tip is this close to the target
+    forget_unfollowed: int | None = None  # DAgger: after this many unfollowed pull-back labels the expert forgets its plan
     max_steps: int = 300
     episode_offset: int = 0  # first episode number written
     rng_seed: int = 0
@@ -56,6 +57,8 @@ class CollectConfig:
             raise ValueError(f"CollectConfig.beta must be in [0, 1], got {self.beta}")
         if self.handover_mm is not None and self.handover_mm <= 0:
             raise ValueError(f"CollectConfig.handover_mm must be > 0 (or None), got {self.handover_mm}")
+        if self.forget_unfollowed is not None and self.forget_unfollowed < 1:
+            raise ValueError(f"CollectConfig.forget_unfollowed must be >= 1 (or None), got {self.forget_unfollowed}")
 
 
 @dataclass
@@ -70,29 +73,38 @@ class _StateLog:
     pooled: list
 
 
-def collect(out_dir: Path, config: CollectConfig, *, env=None, agent=None, shape_checkpoint_id: str | None = None,
-            progress: bool = True, log=print) -> dict:
-    """Runs len(seeds) * len(targets) episodes; returns counts. `agent` is needed for mode "dagger"."""
+def collect(out_dir: Path, config: CollectConfig, *, env=None, agent=None, expert=None,
+            shape_checkpoint_id: str | None = None, progress: bool = True, log=print) -> dict:
+    """Runs len(seeds) * len(targets) episodes; returns counts. `agent` is needed for mode "dagger"; `expert`
+    labels (a hardware.sim.expert.ScriptedExpert on `env` by default)."""
     import cv2
     from tqdm import tqdm
 
+    from hardware.robot import MAX_ADVANCE_MM_PER_STEP
     from hardware.sim.env import EnvConfig, NavigationEnv
     from hardware.sim.expert import ScriptedExpert
     from model.cvat import Annotation, read_cvat, write_cvat
-    from model.policy_train import CURVE_CACHE_POINTS, FrameStates, merge_states, resample_curve
+    from model.policy_train import (
+        CURVE_CACHE_POINTS,
+        FOLLOWED_MOVE,
+        RETREAT_LABEL,
+        FrameStates,
+        merge_states,
+        resample_curve,
+    )
 
     if config.mode == "dagger" and agent is None:
         raise ValueError("DAgger collection needs a learned agent")
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     env = env or NavigationEnv(EnvConfig(max_steps=config.max_steps))
-    expert = ScriptedExpert(env)
+    expert = expert or ScriptedExpert(env)
     rng = np.random.default_rng(config.rng_seed)
     ann_path = out_dir / "annotations.xml"
     annotations = read_cvat(ann_path) if ann_path.exists() else []
     state_log = _StateLog([], [], [], [], [], [])
     jobs = [(s, t) for s in config.seeds for t in config.targets]
-    stats = {"episodes": 0, "steps": 0, "expert_success": 0, "success": 0, "reasons": {}}
+    stats = {"episodes": 0, "steps": 0, "expert_success": 0, "success": 0, "reasons": {}, "forgotten_plans": 0}
     start = time.monotonic()
     bar = tqdm(jobs, desc=f"collect {config.mode}", unit="episode", disable=not progress)
     for k, (seed, target) in enumerate(bar):
@@ -106,6 +118,7 @@ def collect(out_dir: Path, config: CollectConfig, *, env=None, agent=None, shape
         steps, executed = [], []
         done, info = False, None
         handed_over = config.handover_mm is None
+        unfollowed, forgotten = 0, 0  # pull-back labels in a row the driver did not follow; plans dropped
         while not done:
             n = len(steps)
             frames = {}
@@ -119,6 +132,10 @@ def collect(out_dir: Path, config: CollectConfig, *, env=None, agent=None, shape
                     h, w = image.shape[:2]
                     annotations.append(Annotation(name, w, h, gt, f"{int(obs.contrast)}-{target}-{config.wire}-"
                                                                  f"{episode}-{view}"))
+            if config.forget_unfollowed is not None and unfollowed >= config.forget_unfollowed:
+                # Label the state as it is, not the pull-back the policy never followed (see forget_plan).
+                expert.forget_plan()
+                unfollowed, forgotten = 0, forgotten + 1
             label = np.clip(np.asarray(expert.act(obs), float).reshape(2), -1.0, 1.0)
             if config.mode == "dagger":
                 policy_action = np.asarray(agent.act(obs), float).reshape(2)
@@ -147,7 +164,10 @@ def collect(out_dir: Path, config: CollectConfig, *, env=None, agent=None, shape
                                   float(obs.inserted_mm), float(obs.rotation_deg), float(obs.tip_force_n),
                                   source=config.mode))
             executed.append([round(float(act[0]), 4), round(float(act[1]), 4)])
+            inserted_before_mm = float(obs.inserted_mm)
             obs, done, info = env.step(act)
+            move = (float(obs.inserted_mm) - inserted_before_mm) / MAX_ADVANCE_MM_PER_STEP  # action units
+            unfollowed = unfollowed + 1 if label[0] <= RETREAT_LABEL and move > FOLLOWED_MOVE else 0
         success = bool(info.success)
         meta = {
             "target_px": {v: np.asarray(p, float).tolist() for v, p in obs.target_px.items()},
@@ -159,12 +179,15 @@ def collect(out_dir: Path, config: CollectConfig, *, env=None, agent=None, shape
             "noise_std": float(config.noise_std if noisy else 0.0),
             "beta": float(config.beta),
             "handover_mm": config.handover_mm,
+            "forget_unfollowed": config.forget_unfollowed,
+            "forgotten_plans": forgotten,
             "time_s": float(info.time_s),
         }
         write_episode(out_dir, DemoEpisode(episode, target, config.wire, success, steps, seed=int(seed), meta=meta))
         stats["episodes"] += 1
         stats["steps"] += len(steps)
         stats["success"] += int(success)
+        stats["forgotten_plans"] += forgotten
         stats["reasons"][str(info.reason)] = stats["reasons"].get(str(info.reason), 0) + 1
         bar.set_postfix(success=f"{stats['success']}/{stats['episodes']}")
         log(f"episode {episode} seed {seed} {target}: {info.reason} after {len(steps)} steps "
@@ -200,6 +223,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--beta", type=float, default=0.0)
     p.add_argument("--handover-mm", type=float, default=None,
                    help="dagger: the expert drives until the tip is this close (mm) to the target")
+    p.add_argument("--forget-unfollowed", type=int, default=None, metavar="N",
+                   help="dagger: after N pull-back labels in a row the policy did not follow, the expert forgets "
+                        "its plan and labels the state afresh")
     p.add_argument("--episode-offset", type=int, default=0)
     p.add_argument("--policy", type=Path, default=None, help="dagger: spline policy checkpoint")
     p.add_argument("--shape-checkpoint", type=Path, default=None, help="dagger: shape model checkpoint")
@@ -211,7 +237,7 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(1)
     config = CollectConfig(seeds=tuple(range(*args.seeds)), targets=tuple(args.targets), mode=args.mode,
                            noise_std=args.noise_std, beta=args.beta, handover_mm=args.handover_mm,
-                           episode_offset=args.episode_offset,
+                           forget_unfollowed=args.forget_unfollowed, episode_offset=args.episode_offset,
                            rng_seed=args.rng_seed)
     agent, checkpoint_id = None, None
     if args.mode == "dagger":

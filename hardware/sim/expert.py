@@ -141,6 +141,21 @@ class ScriptedExpert:
         depth = min(self.config.engage_depth_mm, cum_b[-1])
         self._engage_point = np.array([np.interp(depth, cum_b, branch[:, k]) for k in range(3)])
 
+    def forget_plan(self) -> None:
+        """Drop the decisions it keeps between steps (a pull-back to finish, a slip to back out of, counters
+        toward the next pull-back); keeps the count of attempts, so the next approach still uses another bend.
+
+        For DAgger labelling (model/policy_collect.py): when the driver has not followed its pull-back, the
+        expert's next labels come from the state as it is, not from a plan the driver cannot see."""
+        self._retreat_until = None
+        self._micro = False
+        self._backoff = 0
+        self._best_progress = -np.inf
+        self._no_progress = 0
+        self._idle = 0
+        self._engage_steps = 0
+        self._avoid_stall, self._avoid_best_s = 0, -np.inf
+
     def act(self, observation) -> np.ndarray:
         cfg = self.config
         wire = np.asarray(observation.wire_mm)

@@ -96,6 +96,46 @@ def test_dagger_handover_lets_the_expert_drive_until_close(env, tmp_path):
         CollectConfig(seeds=(1,), mode="dagger", handover_mm=0.0)
 
 
+class _PushingAgent:
+    """Always pushes straight on: a policy that never follows a pull-back."""
+
+    last = None
+
+    def reset(self, target, wire):
+        pass
+
+    def act(self, obs):
+        return np.array([1.0, 0.0])
+
+
+@pytest.mark.parametrize("forget_after", [None, 2])
+def test_dagger_expert_forgets_a_pull_back_the_policy_does_not_follow(env, tmp_path, forget_after):
+    from hardware.sim.expert import ScriptedExpert
+
+    class PlansToPullBack(ScriptedExpert):
+        """Decides at once to pull back to an arc length the tip never reaches (a plan the policy cannot see)."""
+
+        def reset(self, target, wire):
+            super().reset(target, wire)
+            self._retreat_until = -1e9
+
+    config = CollectConfig(seeds=(SEED,), targets=("bca",), mode="dagger", max_steps=5,
+                           forget_unfollowed=forget_after)
+    stats = collect(tmp_path, config, env=env, agent=_PushingAgent(), expert=PlansToPullBack(env), progress=False,
+                    log=lambda m: None)
+    (demo,) = read_episodes(tmp_path)
+    labels = np.array([s.action for s in demo.steps])  # (5, 2)
+    assert (np.array(demo.meta["executed_actions"])[:, 0] == 1.0).all()
+    if forget_after is None:
+        assert (labels[:, 0] == -1.0).all() and stats["forgotten_plans"] == 0
+    else:
+        # Two pull-backs not followed, then the state is labelled afresh: at the access the expert pushes.
+        assert (labels[:2, 0] == -1.0).all() and (labels[2:, 0] > 0).all()
+        assert demo.meta["forgotten_plans"] == stats["forgotten_plans"] == 1
+    with pytest.raises(ValueError, match="forget_unfollowed"):
+        CollectConfig(seeds=(1,), mode="dagger", forget_unfollowed=0)
+
+
 def test_trial_metrics_and_recording(env, tmp_path):
     from model.policy_eval import run_trial, summarise
     from model.policy_recording import TrialRecorder
