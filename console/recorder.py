@@ -291,14 +291,48 @@ def _read_chunks(path: Path, limit: int | None = None) -> list:
             warnings.simplefilter("ignore")  # a run still being written (or cut off by a crash) has no footer
             return list(itertools.islice(RrdReader(path).stream(), limit))
     except RuntimeError as error:
-        raise ValueError(f"{path}: unreadable Rerun recording ({str(error).splitlines()[0]})") from None
+        reason = str(error).splitlines()[0]
+    chunks = _read_complete_prefix(path, limit)
+    if not chunks:
+        raise ValueError(f"{path}: unreadable Rerun recording ({reason})")
+    return chunks
+
+
+def _read_complete_prefix(path: Path, limit: int | None) -> list:
+    """The chunks before the point where a file was cut off mid-message (console/rrd_prefix.py), with a warning
+    naming the file and how much was kept; [] when nothing before the cut can be read either."""
+    import itertools
+    import sys
+    import tempfile
+    import warnings
+
+    from rerun.chunk import RrdReader
+
+    from console.rrd_prefix import complete_prefix_bytes
+
+    data = Path(path).read_bytes()
+    keep = complete_prefix_bytes(data)
+    if not 0 < keep < len(data):
+        return []
+    with tempfile.TemporaryDirectory() as tmp:
+        prefix = Path(tmp) / "complete_prefix.rrd"
+        prefix.write_bytes(data[:keep])
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                chunks = list(itertools.islice(RrdReader(prefix).stream(), limit))
+        except RuntimeError:
+            return []
+    print(f"warning: {path}: cut off mid-write; read the first {keep:,} of {len(data):,} bytes "
+          f"({len(chunks)} chunks), the rest is lost", file=sys.stderr)
+    return chunks
 
 
 def check_recording(path: Path) -> None:
     """Raise FileNotFoundError / ValueError (one clear line) unless `path` starts like a .rrd file.
 
-    Only the header is checked: the viewer also shows a run cut off mid-write by a crash, which Rerun's
-    Python reader (and so the export) refuses as a whole.
+    Only the header is checked: the viewer also shows a run cut off mid-write, which Rerun's Python reader
+    refuses as a whole (the export reads what came before the cut: `_read_complete_prefix`).
     """
     path = Path(path)
     if not path.is_file():

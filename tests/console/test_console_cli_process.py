@@ -115,6 +115,24 @@ def test_review_opens_the_rerun_viewer_on_the_run(tmp_path, monkeypatch, capsys)
     assert verified.returncode == 0 and "1 file verified without error" in verified.stdout + verified.stderr, verified
 
 
+def test_a_recording_cut_off_mid_write_keeps_every_message_before_the_cut(tmp_path, capsys):
+    from console.recorder import _read_chunks, read_columns
+
+    full = _small_recording(tmp_path / "full.rrd")
+    data = full.read_bytes()
+    whole = read_columns(full)
+    cut = tmp_path / "cut.rrd"
+    counts = []
+    for end in range(4000, len(data), 1500):
+        cut.write_bytes(data[:end])
+        counts.append(len(_read_chunks(cut)))
+        if "/ap/image" in read_columns(cut):
+            assert read_columns(cut)["/ap/image"]["frame"] == whole["/ap/image"]["frame"] == [0, 1, 2]
+    assert counts[0] >= 1 and counts == sorted(counts) and counts[-1] == len(_read_chunks(full))
+    assert counts[0] < counts[-1]  # the early cuts lost what came after them, and only that
+    assert f"{cut}: cut off mid-write" in capsys.readouterr().err
+
+
 def test_review_refuses_what_is_not_a_recording_in_one_line(tmp_path):
     good = _small_recording(tmp_path / "good.rrd")
     garbage = tmp_path / "garbage.rrd"
@@ -122,7 +140,7 @@ def test_review_refuses_what_is_not_a_recording_in_one_line(tmp_path):
     empty = tmp_path / "empty.rrd"
     empty.write_bytes(b"")
     truncated = tmp_path / "truncated.rrd"
-    truncated.write_bytes(good.read_bytes()[: good.stat().st_size // 2])
+    truncated.write_bytes(good.read_bytes()[:100])  # cut inside the first message: nothing complete to keep
     text = tmp_path / "notes.txt"
     text.write_text("hello")
     cases = [
