@@ -54,7 +54,6 @@ WATCH_JS = """
 PATH_PARTS = ("wait_for_model", "model", "policy", "to_gui", "gui")
 
 
-
 def _stats(values) -> dict:
     a = np.asarray(list(values), float)
     if a.size == 0:

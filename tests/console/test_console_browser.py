@@ -49,7 +49,6 @@ def _factories() -> dict:
     return factories
 
 
-
 @pytest.fixture(scope="module")
 def console(tmp_path_factory):
     runs = tmp_path_factory.mktemp("runs")

@@ -21,7 +21,6 @@ from console.recorder import read_columns
 SPLINEFORMER = Path(sys.executable).with_name("splineformer")
 
 
-
 def _wait_for_line(path: Path, text: str, proc: subprocess.Popen, timeout_s: float) -> None:
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
