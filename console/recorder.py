@@ -273,12 +273,8 @@ RRD_MAGIC = b"RRF2"  # the first four bytes of every .rrd file Rerun writes
 
 
 def _read_chunks(path: Path, limit: int | None = None) -> list:
-    """The chunks of a .rrd (the first `limit` of them); a file that is not one raises ValueError saying so."""
-    import itertools
-    import warnings
-
-    from rerun.chunk import RrdReader
-
+    """The chunks of a .rrd (the first `limit` of them); a file that is not one raises ValueError saying so.
+    A file cut off mid-write gives the chunks before the cut, with a warning (`_read_complete_prefix`)."""
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"{path}: recording not found")
@@ -287,9 +283,7 @@ def _read_chunks(path: Path, limit: int | None = None) -> list:
     if head != RRD_MAGIC:
         raise ValueError(f"{path}: not a Rerun recording (the file does not start with {RRD_MAGIC.decode()})")
     try:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")  # a run still being written (or cut off by a crash) has no footer
-            return list(itertools.islice(RrdReader(path).stream(), limit))
+        return _stream_chunks(path, limit)
     except RuntimeError as error:
         reason = str(error).splitlines()[0]
     chunks = _read_complete_prefix(path, limit)
@@ -298,32 +292,42 @@ def _read_chunks(path: Path, limit: int | None = None) -> list:
     return chunks
 
 
-def _read_complete_prefix(path: Path, limit: int | None) -> list:
-    """The chunks before the point where a file was cut off mid-message (console/rrd_prefix.py), with a warning
-    naming the file and how much was kept; [] when nothing before the cut can be read either."""
+def _stream_chunks(path: Path, limit: int | None) -> list:
+    """Rerun's own reader; RuntimeError for a file it refuses."""
     import itertools
-    import sys
-    import tempfile
     import warnings
 
     from rerun.chunk import RrdReader
 
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # a run still being written (or cut off by a crash) has no footer
+        return list(itertools.islice(RrdReader(path).stream(), limit))
+
+
+def _read_complete_prefix(path: Path, limit: int | None) -> list:
+    """The chunks before the point where a file was cut off mid-message (console/rrd_prefix.py), with a warning
+    naming the file and how much was kept; [] when nothing before the cut can be read either."""
+    import os
+    import shutil
+    import sys
+    import tempfile
+
     from console.rrd_prefix import complete_prefix_bytes
 
-    data = Path(path).read_bytes()
-    keep = complete_prefix_bytes(data)
-    if not 0 < keep < len(data):
+    size = path.stat().st_size
+    with path.open("rb") as file:
+        keep = complete_prefix_bytes(file)
+    if not 0 < keep < size:
         return []
     with tempfile.TemporaryDirectory() as tmp:
         prefix = Path(tmp) / "complete_prefix.rrd"
-        prefix.write_bytes(data[:keep])
+        shutil.copyfile(path, prefix)
+        os.truncate(prefix, keep)
         try:
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore")
-                chunks = list(itertools.islice(RrdReader(prefix).stream(), limit))
+            chunks = _stream_chunks(prefix, limit)
         except RuntimeError:
             return []
-    print(f"warning: {path}: cut off mid-write; read the first {keep:,} of {len(data):,} bytes "
+    print(f"warning: {path}: cut off mid-write; read the first {keep:,} of {size:,} bytes "
           f"({len(chunks)} chunks), the rest is lost", file=sys.stderr)
     return chunks
 

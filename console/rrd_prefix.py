@@ -9,18 +9,22 @@ complete message ends; what is read from that prefix is still checked by Rerun's
 from __future__ import annotations
 
 import struct
+from typing import BinaryIO
 
 FILE_HEADER_BYTES = 12
 MESSAGE_HEADER_BYTES = 16
 
 
-def complete_prefix_bytes(data: bytes) -> int:
-    """Length of the longest prefix of `data` that ends after a whole message (0: not even one)."""
+def complete_prefix_bytes(file: BinaryIO) -> int:
+    """Length of the longest prefix of the open .rrd `file` that ends after a whole message (0: not even one).
+    Reads only the message headers (seeking over the payloads), so a long run is not loaded."""
+    size = file.seek(0, 2)
     end = offset = FILE_HEADER_BYTES
-    while offset + MESSAGE_HEADER_BYTES <= len(data):
-        _kind, length = struct.unpack_from("<QQ", data, offset)
+    while offset + MESSAGE_HEADER_BYTES <= size:
+        file.seek(offset)
+        _kind, length = struct.unpack("<QQ", file.read(MESSAGE_HEADER_BYTES))
         offset += MESSAGE_HEADER_BYTES + length
-        if offset > len(data):
+        if offset > size:
             break
         end = offset
     return end if end > FILE_HEADER_BYTES else 0

@@ -80,15 +80,13 @@ def collect(out_dir: Path, config: CollectConfig, *, env=None, agent=None, exper
     import cv2
     from tqdm import tqdm
 
-    from hardware.robot import MAX_ADVANCE_MM_PER_STEP
     from hardware.sim.env import EnvConfig, NavigationEnv
     from hardware.sim.expert import ScriptedExpert
     from model.cvat import Annotation, read_cvat, write_cvat
     from model.policy_train import (
         CURVE_CACHE_POINTS,
-        FOLLOWED_MOVE,
-        RETREAT_LABEL,
         FrameStates,
+        ignored_pull_back,
         merge_states,
         resample_curve,
     )
@@ -166,8 +164,8 @@ def collect(out_dir: Path, config: CollectConfig, *, env=None, agent=None, exper
             executed.append([round(float(act[0]), 4), round(float(act[1]), 4)])
             inserted_before_mm = float(obs.inserted_mm)
             obs, done, info = env.step(act)
-            move = (float(obs.inserted_mm) - inserted_before_mm) / MAX_ADVANCE_MM_PER_STEP  # action units
-            unfollowed = unfollowed + 1 if label[0] <= RETREAT_LABEL and move > FOLLOWED_MOVE else 0
+            moved_mm = float(obs.inserted_mm) - inserted_before_mm
+            unfollowed = unfollowed + 1 if ignored_pull_back(label[0], moved_mm) else 0
         success = bool(info.success)
         meta = {
             "target_px": {v: np.asarray(p, float).tolist() for v, p in obs.target_px.items()},

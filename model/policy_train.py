@@ -320,6 +320,14 @@ RETREAT_LABEL = -0.5  # a label translating back at least this fast (action unit
 FOLLOWED_MOVE = -0.25  # an executed move translating back at least this fast followed one
 
 
+def ignored_pull_back(label_advance, moved_mm):
+    """Whether a label said pull back (advance <= RETREAT_LABEL) and the move executed after it (mm on the
+    insertion encoder) did not follow it; scalars or arrays."""
+    from hardware.robot import MAX_ADVANCE_MM_PER_STEP
+
+    return (np.asarray(label_advance) <= RETREAT_LABEL) & (np.asarray(moved_mm) / MAX_ADVANCE_MM_PER_STEP > FOLLOWED_MOVE)
+
+
 def unfollowed_retreat_steps(record: EpisodeRecord, after_steps: int) -> set[int]:
     """Steps whose label is a pull-back that the driver has not followed for `after_steps` steps in a row.
 
@@ -330,12 +338,10 @@ def unfollowed_retreat_steps(record: EpisodeRecord, after_steps: int) -> set[int
     steering, and the pull-back after a long stall to model/stall_recovery.py. Moves are read off the encoders."""
     if after_steps < 1 or len(record.steps) <= after_steps:
         return set()
-    from hardware.robot import MAX_ADVANCE_MM_PER_STEP
-
     inserted = np.array([s.inserted_mm for s in record.steps])
-    executed = np.diff(inserted) / MAX_ADVANCE_MM_PER_STEP  # (N-1,) move after step t, action units
-    retreat = np.array([s.action[0] <= RETREAT_LABEL for s in record.steps])
-    ignored = retreat[:-1] & (executed > FOLLOWED_MOVE)  # (N-1,) step t said pull back, the driver did not
+    advance = np.array([s.action[0] for s in record.steps])
+    retreat = advance <= RETREAT_LABEL
+    ignored = ignored_pull_back(advance[:-1], np.diff(inserted))  # (N-1,) step t said pull back, the driver did not
     run, out = 0, set()
     for t in range(1, len(record.steps)):
         run = run + 1 if ignored[t - 1] else 0

@@ -69,8 +69,13 @@ class StallRecovery:
     def reset(self) -> None:
         self._recent_mm = deque(maxlen=max(self.stall_steps, 1))
         self._phase = None
-        self._deepest_mm, self._since_deeper = -np.inf, 0
+        self._forget_insertions()
         self.recoveries = 0
+
+    def _forget_insertions(self) -> None:
+        """Start the still and no-progress counts afresh (at reset, and after each recovery)."""
+        self._recent_mm.clear()
+        self._deepest_mm, self._since_deeper = -np.inf, 0
 
     @property
     def phase(self) -> str | None:
@@ -86,8 +91,7 @@ class StallRecovery:
             rule_action = self._recovery_action(float(inserted_mm), rotation_deg)
             if rule_action is not None:
                 return rule_action
-            self._recent_mm.clear()
-            self._deepest_mm, self._since_deeper = -np.inf, 0
+            self._forget_insertions()
         self._recent_mm.append(float(inserted_mm))
         if inserted_mm >= self._deepest_mm + self.progress_mm:
             self._deepest_mm, self._since_deeper = float(inserted_mm), 0
@@ -97,8 +101,7 @@ class StallRecovery:
         cycling = bool(self.no_progress_steps) and self._since_deeper >= self.no_progress_steps
         if still or cycling:
             self.recoveries += 1
-            self._recent_mm.clear()
-            self._deepest_mm, self._since_deeper = -np.inf, 0
+            self._forget_insertions()
             self._stall_mm = float(inserted_mm)
             if rotation_deg is not None:
                 offset = self.turn_offsets_deg[(self.recoveries - 1) % len(self.turn_offsets_deg)]

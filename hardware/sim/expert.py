@@ -113,20 +113,12 @@ class ScriptedExpert:
         self._path_r = np.concatenate([aorta.radius_mm[keep], tree[target].radius_mm])
         self._path_cum = cumulative_length(self._path)
         self._target_path_s = float(cumulative_length(aorta.centerline_mm[keep])[-1]) if keep.any() else 0.0
-        self._retreat_until: float | None = None
-        self._best_progress = -np.inf
-        self._no_progress = 0
-        self._backoff = 0
+        self.forget_plan()
         self._last_rotate_sign = 0.0
         self._avoid_flag = False
         self._attempts = 0
-        self._micro = False
         self._slips = 0
-        self._idle = 0
         self._sweep_sign = 0.0
-        self._engage_steps = 0
-        self._avoid_stall = 0
-        self._avoid_best_s = -np.inf
         # Engage the target only once past the last non-target ostium before it (their rims are avoided first).
         s_j = self._junction_s[target]
         start = s_j - self.config.engage_before_mm
@@ -147,7 +139,7 @@ class ScriptedExpert:
 
         For DAgger labelling (model/policy_collect.py): when the driver has not followed its pull-back, the
         expert's next labels come from the state as it is, not from a plan the driver cannot see."""
-        self._retreat_until = None
+        self._retreat_until: float | None = None
         self._micro = False
         self._backoff = 0
         self._best_progress = -np.inf
