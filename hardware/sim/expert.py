@@ -6,7 +6,9 @@ Rules (after DESIGN.md section 6):
   point ~14 mm ahead; push only while the angle error is under 35 degrees (otherwise rotate in place).
 - While passing the ostium of a vessel that is not the target, push at full speed (a slow tip catches on
   its rim), point the tip bend away from that ostium
-  and aim further along the arch (otherwise the wire falls into the LSA almost every time). If the tip
+  and aim further along the arch (otherwise the wire falls into the LSA almost every time). A bend that is
+  still turning away from it is pushed on too (`avoid_blind_push`): turned in place at the rim, the tip
+  stays caught there (before this, the LCCA cases it failed on the LSA's rim). If the tip
   still starts to slip into it (> 2.5 mm), back out a little and retry with another bend orientation;
   after three slips pull back 15 mm and re-approach. A tip caught on the rim for 4 s (no progress along the
   arch) also pulls back and re-approaches with another bend orientation.
@@ -57,6 +59,7 @@ class ExpertConfig:
     avoid_lookahead_mm: float = 30.0  # while avoiding, aim this far ahead along the path ...
     avoid_weight: float = 1.0  # ... plus this much of the unit vector pointing away from the ostium
     avoid_max_steps: int = 40  # passing an ostium this long without getting 1 mm further: pull back, new bend
+    avoid_blind_push: float = 1.0  # passing an ostium with the bend off by more than push_angle_deg: push this
     slip_depth_mm: float = 2.5  # this deep into a non-target branch: back out a little, new orientation
     slips_before_retreat: int = 3  # after this many slips, pull back retreat_mm and re-approach
     wrong_depth_mm: float = 8.0  # this deep into a non-target branch = wrong vessel
@@ -193,8 +196,7 @@ class ScriptedExpert:
         tip_dir, shaft_dir, bend_base = self._directions(wire)
         path_s = self._path_progress(tip)
         s_j = self._junction_s[self.target]
-        shallow = where == "aorta" or (where != self.target and depth < cfg.wrong_depth_mm)
-        engaging = shallow and self._engage_from_s < aorta_s < s_j + cfg.overshoot_mm
+        engaging = self.engaging(where, depth, aorta_s)
         if engaging:
             # Point the tip at a spot inside the target branch; push while before the ostium, pull back
             # slowly when past it so the bent tip drops into the ostium.
@@ -244,7 +246,29 @@ class ScriptedExpert:
                     self._no_progress = 0
                     self._best_progress = -np.inf
                     self._backoff = 3
+        if push == 0.0 and self._avoiding:
+            # A bend that will not turn away from the ostium in place: push past the rim anyway (counted above
+            # as turning in place, so the idle back-off still runs).
+            push = cfg.avoid_blind_push
         return np.array([push, rotate])
+
+    # --- where the tip is, in the expert's terms (also used to relabel recorded demonstrations) ----------
+    def engaging(self, where: str, depth: float, aorta_s: float) -> bool:
+        """The tip is in the aorta (or shallow in a side branch) near enough to the target ostium to engage it."""
+        shallow = where == "aorta" or (where != self.target and depth < self.config.wrong_depth_mm)
+        return shallow and self._engage_from_s < aorta_s < self._junction_s[self.target] + self.config.overshoot_mm
+
+    def passing_ostium(self, where: str, depth: float, aorta_s: float) -> str | None:
+        """The non-target branch whose ostium the tip is passing on the way to the target, or None."""
+        cfg = self.config
+        if not (where == "aorta" or (where != self.target and depth < cfg.wrong_depth_mm)):
+            return None
+        for name, s_j in self._junction_s.items():
+            if name == self.target or s_j > self._junction_s[self.target]:
+                continue
+            if s_j - cfg.avoid_before_mm < aorta_s < max(s_j + cfg.avoid_after_mm, self._engage_from_s):
+                return name
+        return None
 
     # --- helpers -----------------------------------------------------------------------------------------
     def _engage_action(self, offset_mm: float, error_deg: float, rotate: float) -> np.ndarray:
@@ -353,18 +377,13 @@ class ScriptedExpert:
         self._avoid_flag = False
         lookahead = cfg.lookahead_mm
         away = None
-        if where == "aorta" or (where != self.target and depth < cfg.wrong_depth_mm):
-            for name, s_j in self._junction_s.items():
-                if name == self.target or s_j > self._junction_s[self.target]:
-                    continue
-                if s_j - cfg.avoid_before_mm < aorta_s < max(s_j + cfg.avoid_after_mm, self._engage_from_s):
-                    # Passing a non-target ostium: aim further along the arch and away from the ostium
-                    # (perpendicular to the wire, in the lumen's cross-section).
-                    self._avoid_flag = True
-                    lookahead = cfg.avoid_lookahead_mm
-                    ostium = self._tree[name].centerline_mm[0]
-                    away = bend_base - ostium
-                    break
+        passing = self.passing_ostium(where, depth, aorta_s)
+        if passing is not None:
+            # Passing a non-target ostium: aim further along the arch and away from the ostium
+            # (perpendicular to the wire, in the lumen's cross-section).
+            self._avoid_flag = True
+            lookahead = cfg.avoid_lookahead_mm
+            away = bend_base - self._tree[passing].centerline_mm[0]
         s_look = min(path_s + lookahead, self._path_cum[-1])
         point = np.array([np.interp(s_look, self._path_cum, self._path[:, k]) for k in range(3)])
         d = point - bend_base

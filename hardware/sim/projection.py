@@ -153,6 +153,17 @@ def make_view(
     )
 
 
+def triangulate_mm(view_a: ViewGeometry, xy_a_px, view_b: ViewGeometry, xy_b_px) -> np.ndarray:
+    """The point (3,) seen at pixel `xy_a_px` in one view and `xy_b_px` in the other: the midpoint of the two
+    rays' closest approach (exact for a point both views see, e.g. the ground-truth wire tip)."""
+    sources = [view_a.source_mm, view_b.source_mm]
+    rays = [view_a.pixel_rays(np.asarray(xy_a_px, float))[0], view_b.pixel_rays(np.asarray(xy_b_px, float))[0]]
+    if np.linalg.norm(np.cross(rays[0], rays[1])) < 1e-9:
+        raise ValueError(f"views {view_a.name!r} and {view_b.name!r} look along the same ray: cannot triangulate")
+    along, *_ = np.linalg.lstsq(np.stack([rays[0], -rays[1]], axis=1), sources[1] - sources[0], rcond=None)
+    return 0.5 * (sources[0] + along[0] * rays[0] + sources[1] + along[1] * rays[1])
+
+
 def arch_isocentre_mm(tree: VesselTree, *, below_arch_top_mm: float = 20.0) -> np.ndarray:
     """Isocentre on the arch: x, y at the centre of the arch's bounding box (aorta points within 60 mm of
     the arch top), z `below_arch_top_mm` below the arch top. With the 150 mm field at the isocentre this

@@ -5,7 +5,7 @@ import pytest
 
 from console.cli import main
 from hardware.sim.env import EnvConfig, NavigationEnv
-from hardware.sim.expert import ScriptedExpert
+from hardware.sim.expert import ExpertConfig, ScriptedExpert
 from hardware.sim.trials import POLICIES, format_table, run_trial, summarize
 
 
@@ -118,3 +118,29 @@ def test_expert_pulls_back_from_a_rim_it_cannot_pass():
     np.testing.assert_allclose(action, [-1.0, expert.config.retreat_rotate])
     assert expert._attempts == attempts + 1  # the next approach uses another bend orientation
     assert expert._retreat_until == pytest.approx(aorta_s - expert.config.retreat_mm)
+
+
+def _lcca_steps(env, expert, seed: int, max_steps: int) -> tuple[int | None, int]:
+    """Steps until the expert reaches the LCCA (None: not within max_steps), and how many of its pushes were
+    made while passing an ostium with the bend not yet turned away from it."""
+    obs = env.reset(seed=seed, target="lcca")
+    expert.reset("lcca", "angled")
+    blind = 0
+    for k in range(max_steps):
+        action = expert.act(obs)
+        blind += int(expert._avoiding and 0.0 < action[0] == expert.config.avoid_blind_push)
+        obs, done, info = env.step(action)
+        if done:
+            return (k + 1 if info.reason == "success" else None), blind
+    return None, blind
+
+
+def test_expert_pushes_past_a_rim_its_bend_cannot_turn_away_from():
+    # Anatomy 12244: the LSA's junction 9 mm before the LCCA's. Turning the bend in place at the LSA's rim, the
+    # expert stays caught there (the default before avoid_blind_push); pushing on while it turns, it glides past.
+    env = NavigationEnv(EnvConfig(render=False, max_steps=400))
+    assert ScriptedExpert(env).config.avoid_blind_push == 1.0
+    reached, blind_pushes = _lcca_steps(env, ScriptedExpert(env), 12244, 150)
+    assert reached is not None and blind_pushes > 0
+    reached_turning_in_place, _ = _lcca_steps(env, ScriptedExpert(env, ExpertConfig(avoid_blind_push=0.0)), 12244, 150)
+    assert reached_turning_in_place is None

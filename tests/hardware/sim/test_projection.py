@@ -7,6 +7,7 @@ from hardware.sim.projection import (
     arch_isocentre_mm,
     cut_polyline_to_image,
     make_view,
+    triangulate_mm,
 )
 
 
@@ -85,3 +86,15 @@ def test_cut_keeps_tip_first_and_interpolates_the_exit_point():
     assert len(cut_polyline_to_image(pts[:2], (100, 100))) == 2
     assert cut_polyline_to_image(np.array([[-5.0, 10.0], [10.0, 10.0]]), (100, 100)).shape == (0, 2)
     assert cut_polyline_to_image(np.zeros((0, 2)), (100, 100)).shape == (0, 2)
+
+
+def test_a_point_seen_in_both_views_is_triangulated_back():
+    tree = simple_arch_tree()
+    iso = arch_isocentre_mm(tree)
+    ap, lat = make_view("ap", iso), make_view("lat", iso)
+    points = np.array([iso, iso + [12.0, -30.0, 25.0], tree["aorta"].centerline_mm[40]])  # (3, 3)
+    for point in points:
+        found = triangulate_mm(ap, ap.project(point[None])[0], lat, lat.project(point[None])[0])
+        np.testing.assert_allclose(found, point, atol=1e-6)
+    with pytest.raises(ValueError, match="same ray"):
+        triangulate_mm(ap, (128.0, 128.0), ap, (128.0, 128.0))
