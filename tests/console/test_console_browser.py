@@ -230,7 +230,7 @@ def test_second_browser_is_view_only(console, browser, pages):
 def test_autonomous_moves_the_simulated_wire(console, pages):
     page = pages["a"]
     start = console.latest_status
-    button(page, "AUTONOMOUS").click()
+    engage_autonomy(console, page)  # clicks again if a loaded machine's frame made the console refuse
     wait_for(lambda: mode_shown(page) == "AUTONOMOUS", 10, "AUTONOMOUS shown")
 
     def moved():
