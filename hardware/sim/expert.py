@@ -253,15 +253,19 @@ class ScriptedExpert:
         return np.array([push, rotate])
 
     # --- where the tip is, in the expert's terms (also used to relabel recorded demonstrations) ----------
+    def _in_the_arch(self, where: str, depth: float) -> bool:
+        """In the aorta, or shallow in a side branch that is not the target (still at its ostium)."""
+        return where == "aorta" or (where != self.target and depth < self.config.wrong_depth_mm)
+
     def engaging(self, where: str, depth: float, aorta_s: float) -> bool:
         """The tip is in the aorta (or shallow in a side branch) near enough to the target ostium to engage it."""
-        shallow = where == "aorta" or (where != self.target and depth < self.config.wrong_depth_mm)
-        return shallow and self._engage_from_s < aorta_s < self._junction_s[self.target] + self.config.overshoot_mm
+        return (self._in_the_arch(where, depth)
+                and self._engage_from_s < aorta_s < self._junction_s[self.target] + self.config.overshoot_mm)
 
     def passing_ostium(self, where: str, depth: float, aorta_s: float) -> str | None:
         """The non-target branch whose ostium the tip is passing on the way to the target, or None."""
         cfg = self.config
-        if not (where == "aorta" or (where != self.target and depth < cfg.wrong_depth_mm)):
+        if not self._in_the_arch(where, depth):
             return None
         for name, s_j in self._junction_s.items():
             if name == self.target or s_j > self._junction_s[self.target]:

@@ -242,6 +242,7 @@ def test_autonomous_moves_the_simulated_wire(console, pages):
         return abs(now.advance_mm - start.advance_mm) + abs(now.rotate_deg - start.rotate_deg) / 15.0 > 1.0
 
     wait_for(moved, 20, "the policy to move the wire")
+    assert console.modes.mode is Mode.AUTONOMOUS or "stale frame" in console.modes.reason, console.modes.reason
     assert any(s.applied_source == "policy" for s in list(console.status_history))
     page.screenshot(path=str(SHOTS / "04_autonomous.png"))
 
