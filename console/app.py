@@ -24,7 +24,7 @@ import queue
 import socket
 import threading
 import time
-from collections import deque
+from collections import Counter, deque
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
@@ -39,6 +39,7 @@ from console.inference_worker import (
     make_inference_channels,
 )
 from console.messages import (
+    CancelMoves,
     ControlStatus,
     InferenceResult,
     MoveRequest,
@@ -157,6 +158,7 @@ class ConsoleApp:
         self.latest_result: InferenceResult | None = None
         self.latest_status: ControlStatus | None = None
         self.status_history: deque = deque(maxlen=600)  # recent ControlStatus (tests, STOP latency checks)
+        self.moves_applied: Counter = Counter()  # control ticks that moved the robot, by source
         self.last_result_s: float | None = None
         self.frames_processed = 0
         self.frames_dropped = 0
@@ -357,7 +359,9 @@ class ConsoleApp:
             step = self.latest_result.frame.step_index if self.latest_result else None
             if last is not None and last[0] is not None and step is not None and last[3] == step:
                 # The policy already answered the wire as it is now (as `navigate` would): use that answer.
-                self._send_move(last[0], "policy", last[4], step)
+                with self.modes.holding(Mode.AUTONOMOUS) as driving:
+                    if driving:
+                        self._send_move(last[0], "policy", last[4], step)
             else:
                 self._put(self.inference_channels.commands, PolicyPoke())  # answer the wire as it is now
         return transition
@@ -367,10 +371,10 @@ class ConsoleApp:
         if self.modes.mode is Mode.STOPPED:
             return False
         self.modes.operator_input(source)
-        if not self.modes.operator_may_move():
-            return False
-        self._send_move(action, "operator", None)
-        return True
+        with self.modes.holding(Mode.TELEOP) as may_move:
+            if may_move:
+                self._send_move(action, "operator", None)
+        return may_move
 
     def _send_move(self, action: tuple[float, float], source: str, frame_id: int | None,
                    step_index: int | None = None) -> None:
@@ -417,8 +421,17 @@ class ConsoleApp:
 
     # ---------------------------------------------------------------------------------- mode events
     def _on_mode_change(self, transition: Transition) -> None:
-        """Called inside the mode machine's lock: only enqueue (the mode-events thread does the work)."""
+        """Called inside the mode machine's lock: only enqueue (the mode-events thread does the work).
+
+        A source the new mode no longer lets move has its pending move cancelled here, in the lock, so the
+        cancel reaches the control loop after any move sent while the old mode held."""
         self._mode_events.put(transition)
+        ended = {Mode.TELEOP: "operator", Mode.AUTONOMOUS: "policy"}.get(transition.previous)
+        if transition.accepted and transition.mode is not transition.previous and ended is not None:
+            channels = getattr(self, "channels", None)  # None before start()
+            if channels is not None:  # a full queue: the watchdog still drops the move within its age
+                with contextlib.suppress(queue.Full):
+                    channels.commands.put_nowait(CancelMoves((ended,)))
 
     def _mode_event_loop(self) -> None:
         while not self._stopping.is_set() or not self._mode_events.empty():
@@ -558,7 +571,9 @@ class ConsoleApp:
         if result.policy_note or result.policy_action is None:
             self.modes.autonomy_fault(f"autonomy stopped: {result.policy_note or 'no policy action'}")
             return
-        self._send_move(result.policy_action, "policy", result.frame.frame_id, result.frame.step_index)
+        with self.modes.holding(Mode.AUTONOMOUS) as driving:
+            if driving:  # autonomy may have ended while this frame was checked
+                self._send_move(result.policy_action, "policy", result.frame.frame_id, result.frame.step_index)
 
     def _status_loop(self) -> None:
         status_q = self.channels.status
@@ -591,8 +606,10 @@ class ConsoleApp:
         previous = self.latest_status
         self.latest_status = status
         self.status_history.append(status)
-        if self.recorder is not None and status.applied_source != "none":
-            self.recorder.record_tick(self.frames_processed, status)
+        if status.applied_source != "none":
+            self.moves_applied[status.applied_source] += 1
+            if self.recorder is not None:
+                self.recorder.record_tick(self.frames_processed, status)
         if not status.connected and (previous is None or previous.connected):
             self.modes.fault(f"robot lost: {status.state}{' ' + status.alarm if status.alarm else ''}")
             self._warn(f"robot not connected ({status.state})")

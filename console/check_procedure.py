@@ -94,6 +94,7 @@ def run(*, teleop_mm: float = 60.0, autonomy_s: float = 240.0, seed: int | None 
     out["frames_processed"] = frames
     out["recorded_frames"] = {e.strip("/").split("/")[0]: len(columns[e]["frame"]) for e in images}
     out["recorded_moves"] = {name: applied.count(name) for name in ("operator", "policy")}
+    out["applied_moves"] = {name: app.moves_applied[name] for name in ("operator", "policy")}  # as the robot reported
     if not keep_runs:
         shutil.rmtree(runs, ignore_errors=True)
     return out

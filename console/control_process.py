@@ -3,13 +3,14 @@
 This process owns the robot (simulated or GRBL) behind the safety layer, and for the simulator it owns the
 environment too: it steps the physics and publishes the rendered frames. Nothing else touches the robot.
 
-    GUI --MoveRequest/NewEpisode/ResetStop/Shutdown--> command queue (bounded) --> control loop
+    GUI --MoveRequest/CancelMoves/NewEpisode/ResetStop/Shutdown--> command queue (bounded) --> control loop
     GUI --STOP--> multiprocessing.Event (+ the time it was set) --> stop watcher thread + every tick
     control loop --ControlStatus/StopAck/WorkerEvent--> status queue --> GUI
     control loop --FrameMsg--> frame queue (bounded, stale frames dropped) --> inference worker
 
 Each tick applies at most one move: the newest request not older than `max_command_age_s` (a watchdog:
-when requests stop coming, the robot stops). A move request is used once. While the STOP latch is set,
+when requests stop coming, the robot stops). A move request is used once, and dropped unapplied when a
+CancelMoves for its source comes after it (the mode that allowed it has ended). While the STOP latch is set,
 moves are dropped until the GUI clears the Event and sends ResetStop.
 """
 
@@ -27,6 +28,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from console.messages import (
+    CancelMoves,
     ControlStatus,
     FrameMsg,
     MoveRequest,
@@ -453,7 +455,7 @@ def _put_nowait(q: mp.Queue, item) -> None:
 class ControlChannels:
     """Everything the control process shares with the others (all picklable for spawn)."""
 
-    commands: object  # mp.Queue of MoveRequest / NewEpisode / ResetStop / Shutdown (bounded)
+    commands: object  # mp.Queue of MoveRequest / CancelMoves / NewEpisode / ResetStop / Shutdown (bounded)
     status: object  # mp.Queue of ControlStatus (bounded, oldest dropped)
     events: object  # mp.Queue of StopAck / WorkerEvent (bounded, never dropped while there is room)
     frames: object  # mp.Queue of FrameMsg to the inference worker (bounded, oldest dropped)
@@ -543,6 +545,11 @@ class ControlLoop:
                 return
             if isinstance(command, MoveRequest):
                 self._pending = command
+            elif isinstance(command, CancelMoves):
+                if self._pending is not None and self._pending.source in command.sources:
+                    self._pending = None
+                if "policy" in command.sources:
+                    self._last_policy_s = -1e9  # no policy answer to wait for any more
             elif isinstance(command, NewEpisode):
                 try:
                     self.plant.new_episode(command.seed, command.target, command.wire)

@@ -40,6 +40,16 @@ class ResetStop:
 
 
 @dataclass(frozen=True)
+class CancelMoves:
+    """The mode no longer lets these sources move: drop a pending request of theirs, unapplied.
+
+    Sent inside the mode machine's lock, after every move sent while the old mode held, so a move the
+    policy sent just before autonomy ended (up to the watchdog's age) cannot still move the robot."""
+
+    sources: tuple[str, ...]  # "operator", "policy"
+
+
+@dataclass(frozen=True)
 class Shutdown:
     """Leave the control loop: stop the robot, disconnect, exit."""
 

@@ -9,14 +9,16 @@ Who may move the robot follows from the mode alone:
 Faults during autonomy (stale frame, invalid or low-confidence prediction, lost robot, the controlling
 browser leaving) drop to IDLE with the reason shown; a dead worker or STOP latches STOPPED.
 Thread-safe: GUI callbacks, the joystick thread and the supervisor all call into one machine.
+Listeners are called inside its lock, in order of the changes: they must only enqueue, never block.
 """
 
 from __future__ import annotations
 
+import contextlib
 import enum
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 
 
@@ -72,6 +74,15 @@ class ModeMachine:
 
     def policy_may_move(self) -> bool:
         return self.mode is Mode.AUTONOMOUS
+
+    @contextlib.contextmanager
+    def holding(self, mode: Mode) -> Iterator[bool]:
+        """Keep the mode from changing for the block; yields whether it is `mode`.
+
+        Send a move inside the block: listeners run inside the same lock, so whatever they send when
+        the mode ends goes after the move."""
+        with self._lock:
+            yield self._mode is mode
 
     def add_listener(self, listener: Callable[[Transition], None]) -> None:
         with self._lock:

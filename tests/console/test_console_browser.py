@@ -52,8 +52,11 @@ def _factories() -> dict:
 @pytest.fixture(scope="module")
 def console(tmp_path_factory):
     runs = tmp_path_factory.mktemp("runs")
+    # Chromium's software rendering shares the two CI cores with the simulator, the model and the policy:
+    # frames there can come 0.5-0.8 s apart. The stale-frame limit (0.5 s by default) is tested where the
+    # frames are made to stop (test_console_workers); here it is relaxed so the browser's controls are tested.
     config = ConsoleConfig(http_port=free_local_port(), passcode=PASSCODE, runs_dir=runs, checkpoint=CHECKPOINT,
-                           control_factories=_factories())
+                           control_factories=_factories(), stale_frame_s=2.0)
     app = ConsoleApp(config)
     app.transitions_seen = []  # every mode change and refusal, for the tests below
     app.modes.add_listener(app.transitions_seen.append)
@@ -132,6 +135,11 @@ def engage_autonomy(console, page, what="autonomy", tries=4):
             continue
     refusals = sorted({t.reason for t in console.transitions_seen[first:] if not t.accepted})
     raise AssertionError(f"timed out waiting for {what}; refusals: {refusals}")
+
+
+def stopped_on_a_stale_frame(reason: str) -> bool:
+    """The safety layer's stop when frames come too slowly (the result was old, or none came)."""
+    return "stale frame" in reason or "no fresh frame" in reason
 
 
 def last_change_to(console, mode, since: int):
@@ -236,13 +244,13 @@ def test_autonomous_moves_the_simulated_wire(console, pages):
     def moved():
         if console.modes.mode is not Mode.AUTONOMOUS:
             # The safety layer stopped it (on a loaded machine: a frame too old); only a stale frame may.
-            assert "stale frame" in console.modes.reason, console.modes.reason
+            assert stopped_on_a_stale_frame(console.modes.reason), console.modes.reason
             engage_autonomy(console, page)
         now = console.latest_status
         return abs(now.advance_mm - start.advance_mm) + abs(now.rotate_deg - start.rotate_deg) / 15.0 > 1.0
 
     wait_for(moved, 20, "the policy to move the wire")
-    assert console.modes.mode is Mode.AUTONOMOUS or "stale frame" in console.modes.reason, console.modes.reason
+    assert console.modes.mode is Mode.AUTONOMOUS or stopped_on_a_stale_frame(console.modes.reason), console.modes.reason
     assert any(s.applied_source == "policy" for s in list(console.status_history))
     page.screenshot(path=str(SHOTS / "04_autonomous.png"))
 

@@ -18,7 +18,7 @@ def test_procedure_records_the_operator_then_the_policy(tmp_path):
     assert out["teleop_mm"] >= 5.0
     assert not out["target_reached"] and out["autonomy_refusals"] == 0 and out["autonomy_stops"] == 0
     assert out["recorded_moves"]["operator"] >= 1 and out["recorded_moves"]["policy"] >= 1
-    assert out["recorded_moves"]["policy"] <= out["autonomy_ticks"]
+    assert out["recorded_moves"] == out["applied_moves"]  # every move the robot made is in the recording, once
     assert set(out["recorded_frames"]) == {"ap", "lat"}
     assert 0 < min(out["recorded_frames"].values()) <= out["frames_processed"] + 1
     assert Path(out["recording"]).parent == tmp_path and Path(out["recording"]).exists()

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import os
+import signal
 import threading
 import time
 
@@ -17,14 +18,14 @@ from console_standins import TOY_FACTORIES, ToyPlant, wait_for
 from console.app import ConsoleApp, ConsoleConfig
 from console.cli import main as cli_main
 from console.control_process import ControlConfig, ControlLoop, make_channels
-from console.messages import ControlStatus, MoveRequest, ResetStop, StopAck
+from console.messages import CancelMoves, ControlStatus, MoveRequest, ResetStop, StopAck
 from console.modes import Mode
 
 
 class LoopHarness:
-    def __init__(self):
+    def __init__(self, rate_hz=50.0, max_command_age_s=0.3):
         self.channels = make_channels()
-        config = ControlConfig(rate_hz=50.0, plant_factory=ToyPlant)
+        config = ControlConfig(rate_hz=rate_hz, max_command_age_s=max_command_age_s, plant_factory=ToyPlant)
         self.loop = ControlLoop(config, self.channels)
         self.thread = threading.Thread(target=self.loop.run, daemon=True)
         self.statuses: list[ControlStatus] = []
@@ -51,8 +52,14 @@ class LoopHarness:
             while not self.channels.events.empty():
                 self.events.append(self.channels.events.get())
 
-    def move(self, action, age_s=0.0):
-        self.channels.commands.put(MoveRequest(action, "operator", time.monotonic() - age_s))
+    def move(self, action, age_s=0.0, source="operator"):
+        self.channels.commands.put(MoveRequest(action, source, time.monotonic() - age_s))
+
+    def right_after_a_tick(self):
+        """Return just after a status arrives: the loop reads its commands again only at the next tick."""
+        count = len(self.statuses)
+        while len(self.statuses) == count:
+            self.statuses.append(self.channels.status.get(timeout=5))
 
 
 def test_a_move_is_used_once_and_stale_moves_are_dropped():
@@ -65,6 +72,24 @@ def test_a_move_is_used_once_and_stale_moves_are_dropped():
         h.pump(0.3)
         assert h.loop.plant.inserted_mm == pytest.approx(1.0)
         assert sum(s.applied_source == "operator" for s in h.statuses) == 1
+
+
+def test_a_move_cancelled_for_its_source_is_never_applied():
+    """Autonomy ends with the policy's last move still waiting: the cancel that follows it drops it."""
+    # Ticks 0.5 s apart (moves live 2 s): both items arrive before the next tick reads its commands.
+    with LoopHarness(rate_hz=2.0, max_command_age_s=2.0) as h:
+        h.right_after_a_tick()
+        h.move((1.0, 0.0), source="policy")
+        h.channels.commands.put(CancelMoves(("policy",)))
+        h.pump(1.2)
+        assert h.loop.plant.inserted_mm == 0.0
+        assert all(s.applied_source == "none" for s in h.statuses)
+        h.right_after_a_tick()
+        h.move((0.5, 0.0))  # the operator's move is not the policy's: it stays
+        h.channels.commands.put(CancelMoves(("policy",)))
+        h.pump(1.2)
+        assert h.loop.plant.inserted_mm == pytest.approx(1.0)
+        assert [s.applied_source for s in h.statuses if s.applied_source != "none"] == ["operator"]
 
 
 def test_stop_latches_until_event_cleared_and_reset_sent():
@@ -130,6 +155,30 @@ def test_autonomy_refused_without_fresh_frames_and_overridden_by_jog(toy_console
     wait_for(lambda: app.latest_status.advance_mm > 2.0, 10, "the policy to advance the toy wire")
     assert app.operator_move((0.0, 0.5), "jog button")
     assert app.modes.mode is Mode.TELEOP and "override" in app.modes.reason
+
+
+def test_autonomy_stops_when_frames_stop_and_the_policy_moves_no_more(toy_console):
+    """The inference worker hangs (SIGSTOP): within the stale-frame limit autonomy drops to IDLE, no policy
+    move is applied after it, and once frames flow again autonomy can be engaged again."""
+    app = toy_console
+    stops = []
+    app.modes.add_listener(lambda t: stops.append((time.monotonic(), t.reason))
+                           if t.accepted and t.previous is Mode.AUTONOMOUS else None)
+    assert app.request_autonomy().accepted
+    wait_for(lambda: any(s.applied_source == "policy" for s in list(app.status_history)), 10, "the policy driving")
+    hung_s = time.monotonic()
+    os.kill(app.inference_proc.pid, signal.SIGSTOP)
+    try:
+        wait_for(lambda: app.modes.mode is Mode.IDLE, 5, "autonomy to stop")
+        stopped_s, reason = stops[-1]
+        assert "no fresh frame" in reason or "stale frame" in reason, reason
+        assert stopped_s - hung_s < app.config.stale_frame_s + 0.5
+        wait_for(lambda: sum(s.tick_started_s > stopped_s for s in list(app.status_history)) >= 10, 5, "ticks")
+        assert all(s.applied_source == "none" for s in list(app.status_history) if s.tick_started_s > stopped_s)
+        assert not app.request_autonomy().accepted  # still no fresh frame: refused
+    finally:
+        os.kill(app.inference_proc.pid, signal.SIGCONT)
+    wait_for(lambda: app.request_autonomy().accepted and app.modes.mode is Mode.AUTONOMOUS, 10, "autonomy again")
 
 
 def test_recording_and_export_as_demonstrations(tmp_path):
