@@ -74,7 +74,7 @@ def relabel_folder(src: Path, out: Path, blind_push: float = 1.0) -> dict:
                 counts["no_tip"] += 1  # the tip out of one view: the expert's state cannot be placed
                 continue
             tip_mm = triangulate_mm(geometries["ap"], tips[0], geometries["lat"], tips[1])
-            where, depth, aorta_s = expert._locate(tip_mm)
+            where, depth, aorta_s = expert.locate(tip_mm)
             if expert.passing_ostium(where, depth, aorta_s) and not expert.engaging(where, depth, aorta_s):
                 step["action"] = [float(blind_push), step["action"][1]]
                 counts["relabelled"] += 1

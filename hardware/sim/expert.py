@@ -155,7 +155,7 @@ class ScriptedExpert:
         cfg = self.config
         wire = np.asarray(observation.wire_mm)
         tip = wire[0]
-        where, depth, aorta_s = self._locate(tip)
+        where, depth, aorta_s = self.locate(tip)
         # Wrong vessel: pull back until well before its ostium.
         if self._retreat_until is None:
             if where not in ("aorta", self.target) and depth > cfg.wrong_depth_mm:
@@ -354,8 +354,10 @@ class ScriptedExpert:
         shaft = shaft / norm if norm > 1e-9 else tip_dir
         return tip_dir, shaft, wire[a]
 
-    def _locate(self, tip: np.ndarray) -> tuple[str, float, float]:
-        """(vessel the tip is in, depth past that branch's ostium (mm), aorta arc length of the tip)."""
+    def locate(self, tip: np.ndarray) -> tuple[str, float, float]:
+        """(vessel the tip is in, depth past that branch's ostium (mm), aorta arc length of the tip).
+
+        Public for the relabeller (model/policy_relabel.py), which places recorded tips the same way."""
         tree = self._tree
         aorta = tree["aorta"]
         a_proj = project_points(tip[None], aorta.centerline_mm, aorta.radius_mm)

@@ -88,7 +88,7 @@ def test_expert_passes_a_close_ostium_before_engaging_and_gives_up_a_stalled_eng
     assert expert._engage_from_s == pytest.approx(min(lsa_s + float(env.tree["lsa"].radius_mm[0]) + 1.0,
                                                       lcca_s - 2.0))
     obs = _drive_until(env, expert, obs, lambda: expert._engage_steps == 1, "the expert to engage the LCCA")
-    _, _, aorta_s = expert._locate(obs.tip_mm)
+    _, _, aorta_s = expert.locate(obs.tip_mm)
     assert aorta_s > expert._engage_from_s > lsa_s
     # The tip stays where it is (a stalled engagement): after engage_max_steps the expert pulls back.
     actions = [expert.act(obs) for _ in range(expert.config.engage_max_steps)]
@@ -105,7 +105,7 @@ def test_expert_pulls_back_from_a_rim_it_cannot_pass():
     obs = env.reset(seed=12150, target="lcca")
     expert.reset("lcca", "angled")
     obs = _drive_until(env, expert, obs, lambda: expert._avoiding, "the expert to pass a non-target ostium")
-    _, _, aorta_s = expert._locate(obs.tip_mm)
+    _, _, aorta_s = expert.locate(obs.tip_mm)
     attempts = expert._attempts
     pulled_back_at = None
     for k in range(3 * expert.config.avoid_max_steps):
