@@ -171,6 +171,7 @@ class ConsoleApp:
         # thread, GUI (autonomy step, overlay, JPEG, hand-over to viser).
         self.frame_path_ms: deque = deque(maxlen=400)
         self.model_latency_ms: deque = deque(maxlen=200)
+        self.result_gap_ms: deque = deque(maxlen=2000)  # time between processed frames (benchmark)
         self.stop_latency_ms: deque = deque(maxlen=50)
         self.stop_acks: deque = deque(maxlen=100)  # StopAck from the control process
         self.warnings: deque = deque(maxlen=8)
@@ -480,6 +481,8 @@ class ConsoleApp:
     def _handle_result(self, result: InferenceResult) -> None:
         now = time.monotonic()
         self.latest_result = result
+        if self.last_result_s is not None:
+            self.result_gap_ms.append((now - self.last_result_s) * 1e3)  # what the stale-frame check sees
         self.last_result_s = now
         if result.policy_ran:
             self.last_policy = (result.policy_action, result.policy_note, result.policy_latency_ms,

@@ -6,7 +6,8 @@
 Measures, with the real simulator, the shipped (or given) shape model and policy, and a real headless
 Chromium watching:
 - frames/s end to end: frames that went simulator -> shape model (both planes) -> policy -> GUI, while
-  the policy drives (AUTONOMOUS);
+  the policy drives (AUTONOMOUS); the gap between processed frames, against the stale-frame limit that
+  stops autonomy, and how often it did;
 - frame-to-browser latency: frame acquisition -> the browser showing it (the frame counter shown next to
   the image, read in the page on every animation frame; same machine clock), and the server-side part
   (acquisition -> image handed to the web server);
@@ -101,6 +102,10 @@ def run(seconds: float = 20.0, stops: int = 10, checkpoint: str | None = None, p
         app.display_latency_ms.clear()
         app.model_latency_ms.clear()
         app.frame_path_ms.clear()
+        app.result_gap_ms.clear()
+        stale_stops: list[str] = []
+        app.modes.add_listener(lambda t: stale_stops.append(t.reason) if t.accepted and t.previous is Mode.AUTONOMOUS
+                               and ("stale frame" in t.reason or "no fresh frame" in t.reason) else None)
         moved_mm = app.latest_status.advance_mm
         while time.monotonic() - t0 < seconds:
             if app.modes.mode is not Mode.AUTONOMOUS:
@@ -123,6 +128,9 @@ def run(seconds: float = 20.0, stops: int = 10, checkpoint: str | None = None, p
         out["control_ticks"] = (app.latest_status.tick if app.latest_status else 0) - steps0
         out["policy_moved_mm"] = (app.latest_status.advance_mm - moved_mm) if app.latest_status else None
         out["model_latency_ms"] = _stats(app.model_latency_ms)
+        out["frame_gap_ms"] = _stats(app.result_gap_ms)  # between processed frames: autonomy stops above the limit
+        out["stale_frame_limit_ms"] = app.config.stale_frame_s * 1e3
+        out["stale_frame_stops"] = len(stale_stops)
         out["frame_to_server_ms"] = _stats(app.display_latency_ms)
         path = np.asarray(list(app.frame_path_ms), float).reshape(-1, 5)  # (frames, 5) ms
         for i, name in enumerate(PATH_PARTS):
