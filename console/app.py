@@ -53,6 +53,7 @@ from console.modes import Mode, ModeMachine, Transition
 from console.overlay import EncodedFrame, OverlayOptions, encode_frame, render_plane
 
 TARGETS = ("bca", "lcca")
+STALE_FRAME_STOP = "autonomy stopped: stale frame"  # both ways frames can come too slowly start with it
 JOG_HZ = 20.0  # hold-to-jog callback rate; one move request per callback
 
 
@@ -147,6 +148,7 @@ class ConsoleApp:
         warnings.filterwarnings("ignore", message="Queued a GuiUpdateMessage on a closed connection")
         self.config = config
         self.ctx = mp.get_context("spawn")
+        self.channels = None  # ControlChannels, made by start()
         self.modes = ModeMachine()
         self._mode_events: queue.Queue = queue.Queue()
         self.modes.add_listener(self._on_mode_change)
@@ -429,10 +431,9 @@ class ConsoleApp:
         self._mode_events.put(transition)
         ended = {Mode.TELEOP: "operator", Mode.AUTONOMOUS: "policy"}.get(transition.previous)
         if transition.accepted and transition.mode is not transition.previous and ended is not None:
-            channels = getattr(self, "channels", None)  # None before start()
-            if channels is not None:  # a full queue: the watchdog still drops the move within its age
+            if self.channels is not None:  # a full queue: the watchdog still drops the move within its age
                 with contextlib.suppress(queue.Full):
-                    channels.commands.put_nowait(CancelMoves((ended,)))
+                    self.channels.commands.put_nowait(CancelMoves((ended,)))
 
     def _mode_event_loop(self) -> None:
         while not self._stopping.is_set() or not self._mode_events.empty():
@@ -549,7 +550,7 @@ class ConsoleApp:
             return
         age_s = now - result.frame.acquired_s
         if age_s > self.config.stale_frame_s:
-            self.modes.autonomy_fault(f"autonomy stopped: stale frame ({age_s * 1e3:.0f} ms old)")
+            self.modes.autonomy_fault(f"{STALE_FRAME_STOP} ({age_s * 1e3:.0f} ms old)")
             return
         # Every frame is checked (not only those the policy answers): the model must keep seeing the wire.
         bad = [p for p, pred in result.predictions.items()
@@ -663,8 +664,8 @@ class ConsoleApp:
             if self.modes.mode is Mode.AUTONOMOUS:
                 age = None if self.last_result_s is None else time.monotonic() - self.last_result_s
                 if age is None or age > self.config.stale_frame_s:
-                    self.modes.autonomy_fault("autonomy stopped: no fresh frame "
-                                              f"({'never' if age is None else f'{age * 1e3:.0f} ms'})")
+                    self.modes.autonomy_fault(f"{STALE_FRAME_STOP} (no frame processed "
+                                              f"{'yet' if age is None else f'for {age * 1e3:.0f} ms'})")
                 if not self._robot_connected():
                     self.modes.autonomy_fault("autonomy stopped: robot lost")
             now = time.monotonic()

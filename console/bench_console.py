@@ -64,7 +64,7 @@ def _stats(values) -> dict:
 
 def run(seconds: float = 20.0, stops: int = 10, checkpoint: str | None = None, policy_checkpoint: str | None = None,
         browser: bool = True, factories: dict | None = None, display: dict | None = None) -> dict:
-    from console.app import ConsoleApp, ConsoleConfig
+    from console.app import STALE_FRAME_STOP, ConsoleApp, ConsoleConfig
     from console.modes import Mode
 
     runs = Path(tempfile.mkdtemp(prefix="bench-console-"))
@@ -105,7 +105,7 @@ def run(seconds: float = 20.0, stops: int = 10, checkpoint: str | None = None, p
         app.result_gap_ms.clear()
         stale_stops: list[str] = []
         app.modes.add_listener(lambda t: stale_stops.append(t.reason) if t.accepted and t.previous is Mode.AUTONOMOUS
-                               and ("stale frame" in t.reason or "no fresh frame" in t.reason) else None)
+                               and t.reason.startswith(STALE_FRAME_STOP) else None)
         moved_mm = app.latest_status.advance_mm
         while time.monotonic() - t0 < seconds:
             if app.modes.mode is not Mode.AUTONOMOUS:

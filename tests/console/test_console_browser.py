@@ -19,7 +19,7 @@ pytest.importorskip("playwright.sync_api")
 
 from console_standins import TOY_FACTORIES, wait_for  # noqa: E402
 
-from console.app import ConsoleApp, ConsoleConfig  # noqa: E402
+from console.app import STALE_FRAME_STOP, ConsoleApp, ConsoleConfig  # noqa: E402
 from console.modes import Mode  # noqa: E402
 from console.paths import STATIC_DIR  # noqa: E402
 from console.ports import free_local_port  # noqa: E402
@@ -137,11 +137,6 @@ def engage_autonomy(console, page, what="autonomy", tries=4):
     raise AssertionError(f"timed out waiting for {what}; refusals: {refusals}")
 
 
-def stopped_on_a_stale_frame(reason: str) -> bool:
-    """The safety layer's stop when frames come too slowly (the result was old, or none came)."""
-    return "stale frame" in reason or "no fresh frame" in reason
-
-
 def last_change_to(console, mode, since: int):
     """The newest accepted transition into `mode` after transitions_seen[since], or None."""
     return next((t for t in reversed(console.transitions_seen[since:]) if t.accepted and t.mode is mode), None)
@@ -244,13 +239,13 @@ def test_autonomous_moves_the_simulated_wire(console, pages):
     def moved():
         if console.modes.mode is not Mode.AUTONOMOUS:
             # The safety layer stopped it (on a loaded machine: a frame too old); only a stale frame may.
-            assert stopped_on_a_stale_frame(console.modes.reason), console.modes.reason
+            assert console.modes.reason.startswith(STALE_FRAME_STOP), console.modes.reason
             engage_autonomy(console, page)
         now = console.latest_status
         return abs(now.advance_mm - start.advance_mm) + abs(now.rotate_deg - start.rotate_deg) / 15.0 > 1.0
 
     wait_for(moved, 20, "the policy to move the wire")
-    assert console.modes.mode is Mode.AUTONOMOUS or stopped_on_a_stale_frame(console.modes.reason), console.modes.reason
+    assert console.modes.mode is Mode.AUTONOMOUS or console.modes.reason.startswith(STALE_FRAME_STOP), console.modes.reason
     assert any(s.applied_source == "policy" for s in list(console.status_history))
     page.screenshot(path=str(SHOTS / "04_autonomous.png"))
 

@@ -15,7 +15,7 @@ import time
 import pytest
 from console_standins import TOY_FACTORIES, ToyPlant, wait_for
 
-from console.app import ConsoleApp, ConsoleConfig
+from console.app import STALE_FRAME_STOP, ConsoleApp, ConsoleConfig
 from console.cli import main as cli_main
 from console.control_process import ControlConfig, ControlLoop, make_channels
 from console.messages import CancelMoves, ControlStatus, MoveRequest, ResetStop, StopAck
@@ -171,7 +171,7 @@ def test_autonomy_stops_when_frames_stop_and_the_policy_moves_no_more(toy_consol
     try:
         wait_for(lambda: app.modes.mode is Mode.IDLE, 5, "autonomy to stop")
         stopped_s, reason = stops[-1]
-        assert "no fresh frame" in reason or "stale frame" in reason, reason
+        assert reason.startswith(STALE_FRAME_STOP), reason
         assert stopped_s - hung_s < app.config.stale_frame_s + 0.5
         wait_for(lambda: sum(s.tick_started_s > stopped_s for s in list(app.status_history)) >= 10, 5, "ticks")
         assert all(s.applied_source == "none" for s in list(app.status_history) if s.tick_started_s > stopped_s)
@@ -304,7 +304,7 @@ CRASH_SCRIPT = """
 import sys, time
 sys.path.insert(0, {standins!r})
 from console_standins import TOY_FACTORIES
-from console.app import ConsoleApp, ConsoleConfig
+from console.app import STALE_FRAME_STOP, ConsoleApp, ConsoleConfig
 
 if __name__ == "__main__":
     app = ConsoleApp(ConsoleConfig(http_port=0, runs_dir={runs!r}, control_factories=TOY_FACTORIES))
