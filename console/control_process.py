@@ -100,7 +100,7 @@ class TickResult:
 class _SimSnapshot:
     """The simulator state after a physics step, read by the fluoroscope thread."""
 
-    renderer: object  # hardware.sim.fluoro.FluoroRenderer of this anatomy (frames between steps)
+    renderer: object  # hardware.sim.fluoro.renderer.FluoroRenderer of this anatomy (frames between steps)
     rng: object  # np.random.Generator for those frames (noise, dose: drawn per frame as the env does)
     step_images: dict  # view -> (H, W) uint8: the env's own frame after this step (what `navigate` sees)
     step_target_px: dict  # view -> (2,)
@@ -153,7 +153,7 @@ class SimPlant(_SafetyPlant):
     def __init__(self, config: ControlConfig) -> None:
         from hardware.safety import SafetyLayer
         from hardware.sim.env import EnvConfig, NavigationEnv
-        from hardware.sim_robot import SimRobot
+        from hardware.sim.robot import SimRobot
 
         self.config = config
         options = {"max_steps": 10**7, **config.env_options, "render": True}
@@ -184,7 +184,7 @@ class SimPlant(_SafetyPlant):
 
     # --- physics (the control loop's thread) ---------------------------------------------------------
     def new_episode(self, seed: int, target: str, wire: str) -> None:
-        from hardware.sim.fluoro import FluoroRenderer
+        from hardware.sim.fluoro.renderer import FluoroRenderer
 
         observation = self.sim_robot.reset(seed=int(seed), target=target, wire=wire)
         if self._renderer_key != int(seed):
@@ -362,7 +362,7 @@ class RobotPlant(_SafetyPlant):
     steps = 0
 
     def __init__(self, config: ControlConfig) -> None:
-        from hardware.grbl import GrblRobot
+        from hardware.grbl.driver import GrblRobot
 
         self.config = config
         robot = GrblRobot(config.serial_port)

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import contextlib
 import gc
+import multiprocessing
 import os
 import queue
 import threading
@@ -20,6 +21,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from common.agent import AgentRefusal, Observation
 from console.messages import FrameMsg, InferenceResult, PlanePrediction, WorkerEvent
 from console.signals import SharedFlag, leave_on_signals
 
@@ -114,7 +116,7 @@ def _coarse_map(attention, size_px: int) -> np.ndarray | None:
 
 
 def to_plane_prediction(prediction, size_px: int) -> PlanePrediction:
-    """A model.predictor.ShapePrediction -> the compact message the GUI and the recorder use."""
+    """A model.shape.predictor.ShapePrediction -> the compact message the GUI and the recorder use."""
     cross = getattr(prediction, "cross_attention", None)
     cross_maps = None
     if cross is not None:
@@ -137,90 +139,51 @@ def to_plane_prediction(prediction, size_px: int) -> PlanePrediction:
 def load_predictor(config: InferenceConfig):
     if config.predictor_factory is not None:
         return config.predictor_factory(config)
-    from model.predictor import ShapePredictor
+    from model.shape.predictor import ShapePredictor
 
     return ShapePredictor.load(config.checkpoint)
 
 
-class PolicyRunner:
-    """Feeds the real policy (model.policy) from the console's frames and predictions.
+def observation_of(frame: FrameMsg, raw: dict, position: tuple[float, float] | None) -> Observation:
+    """The agent's observation of a console frame: the source's marks, the robot's position (the frame's own
+    when the simulator gives one, else the robot's encoders), and the predictions already made for it."""
+    inserted = frame.inserted_mm if frame.inserted_mm is not None else (position[0] if position else None)
+    rotation = frame.rotation_deg if frame.rotation_deg is not None else (position[1] if position else None)
+    return Observation(images=dict(frame.images), target_px=dict(frame.target_px),
+                       route_px=dict(frame.route_px), inserted_mm=inserted, rotation_deg=rotation, predictions=raw)
 
-    The policy's own state builder is used, so the inputs are built exactly as in training and in
-    `splineformer navigate`: predicted spline per view, target in pixels, robot encoders, short history.
-    """
 
-    def __init__(self, policy) -> None:
-        from model.policy import PolicyStateBuilder
+def policy_answer(agent, frame: FrameMsg, raw: dict, position: tuple[float, float] | None):
+    """(2,) action, or a string saying why the agent cannot act on this frame."""
+    if agent.target is None and frame.target is not None:
+        agent.reset(frame.target)
+    try:
+        return np.asarray(agent.act(observation_of(frame, raw, position)), np.float64).reshape(2)
+    except AgentRefusal as refusal:
+        return str(refusal)
 
-        self.policy = policy
-        self.builder = PolicyStateBuilder(policy.config)
-        self.recovery = policy.stall_recovery() if hasattr(policy, "stall_recovery") else None
-        self.driving = False  # the policy's moves are executed (AUTONOMOUS): only then the stall rule runs
-        self.target: str | None = None
 
-    @property
-    def views(self) -> tuple[str, ...]:
-        return tuple(self.policy.config.views)
+def console_agent(policy):
+    """The console's agent for a spline policy: it acts on the worker's own predictions (no second shape
+    model) and drives only when the console says its moves are executed (AUTONOMOUS)."""
+    from model.policy.agents import SplineAgent
 
-    def reset(self, target: str) -> None:
-        self.builder.reset()
-        if self.recovery is not None:
-            self.recovery.reset()
-        self.target = target
-
-    @property
-    def rule_phase(self) -> str | None:
-        """The stall recovery's phase while it drives instead of the network ("pull back", "turn", "push")."""
-        return self.recovery.phase if self.recovery is not None and self.driving else None
-
-    def set_driving(self, active: bool) -> None:
-        if active != self.driving and self.recovery is not None:
-            self.recovery.reset()
-        self.driving = bool(active)
-
-    def act(self, frame: FrameMsg, predictions: dict, raw: dict, position: tuple[float, float] | None):
-        """(2,) action, or a string saying why the policy cannot act on this frame."""
-        from model.policy import ViewState
-
-        target = self.target or frame.target
-        if target is None:
-            return "no target chosen"
-        missing = [v for v in self.views if v not in raw]
-        if missing:
-            return f"policy needs planes {list(self.views)}, the source has {sorted(raw)}"
-        no_target = [v for v in self.views if v not in frame.target_px]
-        if no_target:
-            return f"target site not marked in plane(s) {no_target}"
-        no_route = [v for v in self.views if v not in frame.route_px] if self.policy.config.route_features else []
-        if no_route:
-            return f"planned route not drawn in plane(s) {no_route}"
-        inserted = frame.inserted_mm if frame.inserted_mm is not None else (position[0] if position else None)
-        rotation = frame.rotation_deg if frame.rotation_deg is not None else (position[1] if position else None)
-        if inserted is None or rotation is None:
-            return "robot position unknown"
-        views = []
-        for v in self.views:
-            h, w = frame.images[v].shape[:2]
-            views.append(ViewState.from_prediction(raw[v], (w, h), frame.target_px[v], frame.route_px.get(v)))
-        compact, pooled = self.builder.build(views, target, float(inserted), float(rotation))
-        action = np.clip(np.asarray(self.policy.act(compact, pooled), np.float64).reshape(2), -1.0, 1.0)
-        if self.recovery is None or not self.driving:
-            return action
-        return self.recovery.filter(float(inserted), action, float(rotation))
+    agent = SplineAgent(policy)
+    agent.set_driving(False)
+    return agent
 
 
 def load_policy(config: InferenceConfig):
     if config.policy_factory is not None:
         return config.policy_factory(config)
-    from model.policy import SplinePolicy
+    from model.policy.spline import SplinePolicy
 
-    path = config.policy_checkpoint or default_policy_checkpoint()
-    return PolicyRunner(SplinePolicy.load(path))
+    return console_agent(SplinePolicy.load(config.policy_checkpoint or default_policy_checkpoint()))
 
 
 def default_policy_checkpoint() -> str:
     """The spline policy shipped in static/ (the same default as `splineformer navigate`)."""
-    from model.policy_agents import DEFAULT_SPLINE_POLICY
+    from model.policy.agents import DEFAULT_SPLINE_POLICY
 
     if not DEFAULT_SPLINE_POLICY.with_suffix(".json").exists():
         raise FileNotFoundError(f"{DEFAULT_SPLINE_POLICY}.json: no shipped navigation policy; pass --policy-checkpoint")
@@ -322,7 +285,7 @@ class InferenceLoop:
                     self.policy.reset(command.target)
                 self.policy_step = None
             elif isinstance(command, PolicyDriving):
-                if hasattr(self.policy, "set_driving"):
+                if self.policy is not None:
                     self.policy.set_driving(command.active)
             elif isinstance(command, PolicyPoke):
                 self.policy_step = None
@@ -346,7 +309,7 @@ class InferenceLoop:
         if self.config.source != "sim":
             reader = _SourceReader(self.config.source, self.channels)
             reader.start()
-        parent = __import__("multiprocessing").parent_process()
+        parent = multiprocessing.parent_process()
         while not self.channels.shutdown.is_set():
             if parent is not None and not parent.is_alive():
                 return
@@ -395,10 +358,10 @@ class InferenceLoop:
             position = None
             if self.channels.position is not None and self.channels.position[2] > 0.5:
                 position = (float(self.channels.position[0]), float(self.channels.position[1]))
-            if self.policy.target is None and (self.target or frame.target):
-                self.policy.reset(self.target or frame.target)
+            if self.policy.target is None and self.target:
+                self.policy.reset(self.target)
             try:
-                answer = self.policy.act(frame, predictions, raw, position)
+                answer = policy_answer(self.policy, frame, raw, position)
             except Exception as failure:  # noqa: BLE001 - reported; autonomy stops on it
                 answer = f"policy failed: {type(failure).__name__}: {failure}"
             policy_ms = (time.perf_counter() - t1) * 1e3

@@ -401,7 +401,7 @@ def any_values(columns: dict, entity: str, field: str) -> list:
 
 def export_demonstrations(rrd_path: Path, out_dir: Path, *, episode: int | None = None, target: str | None = None,
                           include_sources: tuple[str, ...] = ("operator", "policy")) -> Path:
-    """Write one recorded run as a demonstration episode (model.demos format) plus its frames as PNG.
+    """Write one recorded run as a demonstration episode (common.formats.demos format) plus its frames as PNG.
 
     Simulator runs: one step per physics step that an operator or policy command moved (the applied action
     recorded by the control loop, the first frame showing the state before it, the position then).
@@ -411,7 +411,7 @@ def export_demonstrations(rrd_path: Path, out_dir: Path, *, episode: int | None 
     """
     import cv2
 
-    from model.demos import DemoEpisode, DemoStep, write_episode
+    from common.formats.demos import DemoEpisode, DemoStep, write_episode
 
     columns = read_columns(rrd_path)
     planes = sorted({e.strip("/").split("/")[0] for e in columns if e.strip("/").endswith("/image")},

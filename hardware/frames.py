@@ -19,7 +19,7 @@ class Frame:
     ground_truth_px: dict[str, np.ndarray] = field(default_factory=dict)
     # Optional target marker per plane in pixels (simulator only): plane name -> (2,)
     target_px: dict[str, np.ndarray] = field(default_factory=dict)
-    # Optional planned route per plane in pixels (simulator only; hardware/sim/route.py): plane -> (R, 2)
+    # Optional planned route per plane in pixels (simulator only; hardware/sim/anatomy/route.py): plane -> (R, 2)
     route_px: dict[str, np.ndarray] = field(default_factory=dict)
     # Optional distance from the wire tip to the target in mm (simulator only).
     distance_to_target_mm: float | None = None

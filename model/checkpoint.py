@@ -21,11 +21,11 @@ def config_path(weights_path: Path) -> Path:
 
 def _build(kind: str, config: dict) -> nn.Module:
     if kind == "splineformer":
-        from model.splineformer import SplineFormer, SplineFormerConfig
+        from model.shape.network import SplineFormer, SplineFormerConfig
 
         return SplineFormer(SplineFormerConfig.from_dict(config))
     if kind == "unet":
-        from model.unet import UNet, UNetConfig
+        from model.shape.unet import UNet, UNetConfig
 
         return UNet(UNetConfig.from_dict(config))
     raise ValueError(f"unknown model kind {kind!r} (expected 'splineformer' or 'unet')")

@@ -9,7 +9,7 @@ centreline past its ostium. Episodes also end when the tip contact force exceeds
 (reason "force"), at `max_steps` (reason "time_limit"), or if the simulation leaves the lumen
 (reason "left_lumen"; should never happen in normal use).
 
-Every observation carries the target site and the planned route (hardware/sim/route.py) projected into each
+Every observation carries the target site and the planned route (hardware/sim/anatomy/route.py) projected into each
 view, as marked on a roadmap; with `render=False` the frames are skipped but the projections (including the
 ground-truth wire) are still given.
 """
@@ -22,11 +22,11 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from hardware.robot import MAX_ADVANCE_MM_PER_STEP, MAX_ROTATE_DEG_PER_STEP
-from hardware.sim.lumen import cumulative_length, lumen_clearance, project_points
-from hardware.sim.phantom import generate_phantom
-from hardware.sim.route import planned_route_mm
+from hardware.sim.anatomy.lumen import cumulative_length, lumen_clearance, project_points
+from hardware.sim.anatomy.phantom import generate_phantom
+from hardware.sim.anatomy.route import planned_route_mm
+from hardware.sim.anatomy.vessels import BRANCH_NAMES, VesselTree
 from hardware.sim.scene import WIRE_TYPES, SceneConfig, SceneInfo, WireConfig, build_scene
-from hardware.sim.vessels import BRANCH_NAMES, VesselTree
 
 MM = 1e-3
 
@@ -155,7 +155,7 @@ class NavigationEnv:
         key = (int(seed) if cfg.vessel_tree_json is None else cfg.vessel_tree_json, wire)
         if key != self._cache_key:
             if cfg.vessel_tree_json is not None:
-                from hardware.sim.phantom import load_vessel_tree_json
+                from hardware.sim.anatomy.phantom import load_vessel_tree_json
 
                 tree = load_vessel_tree_json(cfg.vessel_tree_json)
             else:
@@ -193,14 +193,14 @@ class NavigationEnv:
         if cfg.render:
             rkey = (key[0], tuple(cfg.views), cfg.image_size_px)
             if rkey != self._renderer_key:
-                from hardware.sim.fluoro import FluoroRenderer
+                from hardware.sim.fluoro.renderer import FluoroRenderer
 
                 self.renderer = FluoroRenderer(self.tree, views=cfg.views, size_px=cfg.image_size_px, seed=int(seed))
                 self._renderer_key = rkey
         self._target_point = self.target_point_mm(target)
         gkey = (key[0], tuple(cfg.views), cfg.image_size_px)
         if gkey != self._geometry_key:
-            from hardware.sim.fluoro import view_geometries
+            from hardware.sim.fluoro.renderer import view_geometries
 
             self._geometries = view_geometries(self.tree, cfg.views, cfg.image_size_px)
             self._geometry_key = gkey
@@ -405,7 +405,7 @@ class NavigationEnv:
                 truth[name] = view.wire_px
                 target_px[name] = self._target_px[name]
         else:  # physics only: the projections are cheap, so the ground truth is still there
-            from hardware.sim.fluoro import cut_polyline_to_image
+            from hardware.sim.fluoro.renderer import cut_polyline_to_image
 
             size = (self.config.image_size_px, self.config.image_size_px)
             for name, geometry in self._geometries.items():

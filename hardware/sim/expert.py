@@ -1,6 +1,6 @@
 """Scripted expert: the stand-in for a clinician teleoperating the robot (it may use simulator ground truth).
 
-Rules (after DESIGN.md section 6):
+Rules (after docs/design.md):
 - Plan a path: aorta centreline from the access point to the target's junction, then the target branch.
 - Steer: rotate the tip bend (tip direction relative to the wire ~18 mm behind the tip) toward the path
   point ~14 mm ahead; push only while the angle error is under 35 degrees (otherwise rotate in place).
@@ -32,8 +32,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from hardware.sim.lumen import cumulative_length, project_points
-from hardware.sim.vessels import VesselTree
+from hardware.sim.anatomy.lumen import cumulative_length, project_points
+from hardware.sim.anatomy.vessels import VesselTree
 
 
 @dataclass(frozen=True)
@@ -140,7 +140,7 @@ class ScriptedExpert:
         """Drop the decisions it keeps between steps (a pull-back to finish, a slip to back out of, counters
         toward the next pull-back); keeps the count of attempts, so the next approach still uses another bend.
 
-        For DAgger labelling (model/policy_collect.py): when the driver has not followed its pull-back, the
+        For DAgger labelling (model/policy/collect.py): when the driver has not followed its pull-back, the
         expert's next labels come from the state as it is, not from a plan the driver cannot see."""
         self._retreat_until: float | None = None
         self._micro = False
@@ -357,7 +357,7 @@ class ScriptedExpert:
     def locate(self, tip: np.ndarray) -> tuple[str, float, float]:
         """(vessel the tip is in, depth past that branch's ostium (mm), aorta arc length of the tip).
 
-        Public for the relabeller (model/policy_relabel.py), which places recorded tips the same way."""
+        Public for the relabeller (tools/relabel_demos.py), which places recorded tips the same way."""
         tree = self._tree
         aorta = tree["aorta"]
         a_proj = project_points(tip[None], aorta.centerline_mm, aorta.radius_mm)

@@ -9,7 +9,7 @@ split into pieces; pieces inside another lumen are dropped, so junctions are ope
 the aortic root are capped. The wire enters through a straight square sheath (4 long boxes) that reaches
 `SHEATH_INSIDE_MM` into the aorta from the access point.
 
-Wire (DESIGN.md section 6): 0.89 mm capsules, 8 mm shaft segments and 2 mm in the distal 40 mm, ball joints
+Wire (docs/design.md): 0.89 mm capsules, 8 mm shaft segments and 2 mm in the distal 40 mm, ball joints
 with stiffness EI/l (EI tapering from 2e-4 to 5e-6 N m^2 over the distal 100 mm), damping 0.02 s * stiffness,
 density x100 (quasi-static), base = slide joint + hinge about the wire axis, driven by position actuators
 (push force limited to 1 N). The "angled" wire has a 45 degree tip bend spread over 8-18 mm from the tip,
@@ -23,13 +23,13 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from hardware.sim.lumen import (
+from hardware.sim.anatomy.lumen import (
     extended_centerline,
     parallel_transport_frames,
     project_points,
     resample_polyline,
 )
-from hardware.sim.vessels import VesselTree
+from hardware.sim.anatomy.vessels import VesselTree
 
 MM = 1e-3
 WIRE_TYPES = ("angled", "straight")

@@ -1,46 +1,20 @@
 """Closed-loop navigation trials in the simulator and their summary table (CathSim-style metrics).
 
-Policies implement the `Policy` protocol; `POLICIES` maps a `--policy` name to a factory taking the parsed
-command-line arguments and the environment. Other areas register theirs with `register_policy`.
+The one trial runner: `splineformer navigate`, the tests and development runs use it for every agent
+(common.agent.Agent: the scripted expert and the learned policies alike). Per trial: success, simulated
+time to target, tip path length (mm), maximum tip force (N), share of steps with tip force <= 2 N.
 """
 
 from __future__ import annotations
 
-import argparse
-from collections.abc import Callable
+import time
 from dataclasses import asdict, dataclass
-from typing import Protocol
 
 import numpy as np
 
 from hardware.sim.env import EnvConfig, NavigationEnv
 
-
-class Policy(Protocol):
-    def reset(self, target: str, wire: str) -> None: ...
-
-    def act(self, observation) -> np.ndarray:  # -> (2,) in [-1, 1]
-        ...
-
-
-@dataclass(frozen=True)
-class PolicySpec:
-    factory: Callable[[argparse.Namespace, NavigationEnv], Policy]
-    needs_images: bool  # False: the environment runs with rendering off (much faster)
-
-
-def _expert_factory(args: argparse.Namespace, env: NavigationEnv) -> Policy:
-    from hardware.sim.expert import ScriptedExpert
-
-    return ScriptedExpert(env)
-
-
-POLICIES: dict[str, PolicySpec] = {"expert": PolicySpec(_expert_factory, needs_images=False)}
-
-
-def register_policy(name: str, factory: Callable[[argparse.Namespace, NavigationEnv], Policy], *, needs_images: bool = True) -> None:
-    """Add a policy to `splineformer navigate --policy NAME`."""
-    POLICIES[name] = PolicySpec(factory, needs_images)
+SAFE_FORCE_N = 2.0
 
 
 @dataclass(frozen=True)
@@ -55,18 +29,32 @@ class TrialResult:
     path_length_mm: float  # length of the tip's path
     max_force_n: float  # max tip contact force over the episode
     safe_steps: float  # share of steps with tip force <= 2 N
+    wall_s: float = 0.0  # wall-clock seconds the trial took
 
 
-def run_trial(env: NavigationEnv, policy: Policy, seed: int, target: str, wire: str, safe_force_n: float = 2.0) -> TrialResult:
+def run_trial(env: NavigationEnv, agent, seed: int, target: str, wire: str, *, recorder=None, trial: int = 0,
+              policy_name: str = "policy", safe_force_n: float = SAFE_FORCE_N) -> TrialResult:
+    """One episode of `agent` on anatomy `seed`. `recorder` (model.policy.recording.TrialRecorder or any
+    object with begin/log_step/end) writes it as a Rerun recording."""
+    start = time.monotonic()
     obs = env.reset(seed=seed, target=target, wire=wire)
-    policy.reset(target, wire)
+    agent.reset(target, wire)
+    if recorder is not None:
+        recorder.begin(trial, policy=policy_name, target=target, seed=seed, wire=wire)
     forces = []
     info = None
+    step = 0
     while True:
-        obs, done, info = env.step(policy.act(obs))
+        action = agent.act(obs)
+        if recorder is not None:
+            recorder.log_step(step, float(obs.time_s), obs, action, getattr(agent, "last", None))
+        obs, done, info = env.step(action)
         forces.append(info.tip_force_n)
+        step += 1
         if done:
             break
+    if recorder is not None:
+        recorder.end(success=bool(info.success), steps=int(info.step), time_s=float(info.time_s))
     path = env.tip_path_mm
     length = float(np.linalg.norm(np.diff(path, axis=0), axis=1).sum()) if len(path) > 1 else 0.0
     forces_arr = np.asarray(forces)
@@ -81,6 +69,7 @@ def run_trial(env: NavigationEnv, policy: Policy, seed: int, target: str, wire: 
         path_length_mm=length,
         max_force_n=float(forces_arr.max()) if len(forces_arr) else 0.0,
         safe_steps=float(np.mean(forces_arr <= safe_force_n)) if len(forces_arr) else 1.0,
+        wall_s=round(time.monotonic() - start, 1),
     )
 
 
@@ -137,8 +126,8 @@ def format_table(summary: dict) -> str:
     return "\n".join(f"{k:<{width}}  {v}" for k, v in rows)
 
 
-def env_config_for(spec: PolicySpec, max_steps: int | None) -> EnvConfig:
-    kwargs = {"render": spec.needs_images}
+def env_config_for(needs_images: bool, max_steps: int | None) -> EnvConfig:
+    kwargs = {"render": needs_images}
     if max_steps is not None:
         kwargs["max_steps"] = int(max_steps)
     return EnvConfig(**kwargs)

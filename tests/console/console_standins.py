@@ -113,10 +113,13 @@ class ToyPolicy:
     def __init__(self) -> None:
         self.target = None
 
-    def reset(self, target: str) -> None:
+    def reset(self, target: str, wire: str = "angled") -> None:
         self.target = target
 
-    def act(self, frame, predictions, raw, position):
+    def set_driving(self, active: bool) -> None:
+        pass
+
+    def act(self, observation):
         return np.array([0.5, 0.0])
 
 

@@ -7,7 +7,7 @@ from __future__ import annotations
 
 from console_standins import TOY_FACTORIES
 
-from console.bench_console import PATH_PARTS, run
+from benchmarks.console import PATH_PARTS, run
 
 
 def test_benchmark_reports_every_part_of_the_frame_path_and_every_stop():

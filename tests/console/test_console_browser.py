@@ -19,9 +19,9 @@ pytest.importorskip("playwright.sync_api")
 
 from console_standins import TOY_FACTORIES, wait_for  # noqa: E402
 
+from common.paths import STATIC_DIR  # noqa: E402
 from console.app import STALE_FRAME_STOP, ConsoleApp, ConsoleConfig  # noqa: E402
 from console.modes import Mode  # noqa: E402
-from console.paths import STATIC_DIR  # noqa: E402
 from console.ports import free_local_port  # noqa: E402
 
 pytestmark = pytest.mark.filterwarnings("ignore:Queued a GuiUpdateMessage on a closed connection")

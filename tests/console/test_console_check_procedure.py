@@ -1,4 +1,4 @@
-"""The scripted procedure (console.check_procedure) drives teleop then autonomy and reads its own run back.
+"""The scripted procedure (tools.check_procedure) drives teleop then autonomy and reads its own run back.
 
 With the stand-in plant no episode ends, so only the procedure's bookkeeping is checked: the operator's
 push, the policy's moves and the frames, as Rerun's reader finds them in the recording.
@@ -10,7 +10,7 @@ from pathlib import Path
 
 from console_standins import TOY_FACTORIES
 
-from console.check_procedure import run
+from tools.check_procedure import run
 
 
 def test_procedure_records_the_operator_then_the_policy(tmp_path):

@@ -101,7 +101,7 @@ def _small_recording(path: Path) -> Path:
 
 def test_review_opens_the_rerun_viewer_on_the_run(tmp_path, monkeypatch, capsys):
     """The command review runs is the venv's Rerun viewer on the file; that very binary verifies the file."""
-    from console import cli_console
+    from console.cli import console as cli_console
 
     path = _small_recording(tmp_path / "run.rrd")
     launched = []

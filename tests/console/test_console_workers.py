@@ -182,8 +182,8 @@ def test_autonomy_stops_when_frames_stop_and_the_policy_moves_no_more(toy_consol
 
 
 def test_recording_and_export_as_demonstrations(tmp_path):
+    from common.formats.demos import read_episodes
     from console.recorder import read_columns
-    from model.demos import read_episodes
 
     app = ConsoleApp(ConsoleConfig(http_port=0, runs_dir=tmp_path / "runs", control_factories=TOY_FACTORIES))
     app.start()
@@ -241,8 +241,8 @@ def test_cli_errors_are_one_clear_line(tmp_path, capsys):
 
 def test_grbl_robot_behind_the_control_loop_jogs_and_stops():
     """The real GRBL driver + safety layer on a fake GRBL 1.1 board (pseudo-terminal)."""
-    from hardware.grbl_fake import FakeGrbl
-    from hardware.grbl_protocol import JOG_CANCEL
+    from hardware.grbl.fake import FakeGrbl
+    from hardware.grbl.protocol import JOG_CANCEL
 
     with FakeGrbl() as board:
         channels = make_channels()

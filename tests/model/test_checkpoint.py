@@ -6,8 +6,8 @@ import pytest
 import torch
 
 from model.checkpoint import config_path, load_checkpoint, save_checkpoint
-from model.splineformer import SplineFormer, SplineFormerConfig
-from model.unet import UNet, UNetConfig
+from model.shape.network import SplineFormer, SplineFormerConfig
+from model.shape.unet import UNet, UNetConfig
 
 torch.set_num_threads(1)
 

@@ -6,11 +6,11 @@ import cv2
 import numpy as np
 import pytest
 
+from common.formats.cvat import read_cvat
+from common.formats.demos import read_episodes
 from console.cli import main
-from hardware.sim.dataset_gen import SimulateConfig, episode_plan, simulate, task_name
-from model.cvat import read_cvat
-from model.dataset_stats import compute_stats
-from model.demos import read_episodes
+from hardware.sim.dataset import SimulateConfig, episode_plan, simulate, task_name
+from model.shape.dataset_stats import compute_stats
 
 cv2.setNumThreads(1)
 

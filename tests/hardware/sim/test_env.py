@@ -1,8 +1,8 @@
 import numpy as np
 import pytest
 
+from hardware.sim.anatomy.lumen import lumen_clearance
 from hardware.sim.env import EnvConfig, NavigationEnv
-from hardware.sim.lumen import lumen_clearance
 
 
 @pytest.fixture(scope="module")
@@ -119,8 +119,8 @@ def test_rendered_observation_matches_ground_truth():
 
 
 def test_route_projections_are_index_aligned_and_end_in_the_target_branch():
-    from hardware.sim.lumen import project_points
-    from hardware.sim.route import ROUTE_SPACING_MM, planned_route_mm
+    from hardware.sim.anatomy.lumen import project_points
+    from hardware.sim.anatomy.route import ROUTE_SPACING_MM, planned_route_mm
 
     env = NavigationEnv(EnvConfig(render=False, max_steps=5))
     obs = env.reset(seed=11, target="lcca")

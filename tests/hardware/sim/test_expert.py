@@ -6,7 +6,7 @@ import pytest
 from console.cli import main
 from hardware.sim.env import EnvConfig, NavigationEnv
 from hardware.sim.expert import ExpertConfig, ScriptedExpert
-from hardware.sim.trials import POLICIES, format_table, run_trial, summarize
+from hardware.sim.trials import format_table, run_trial, summarize
 
 
 def test_expert_reaches_the_bca():
@@ -26,9 +26,9 @@ def test_expert_reaches_the_bca():
     assert info.time_s < 25.0
 
 
-def test_trial_summary_and_registry():
+def test_trial_summary_of_an_expert_trial():
     env = NavigationEnv(EnvConfig(render=False, max_steps=30))
-    policy = POLICIES["expert"].factory(None, env)
+    policy = ScriptedExpert(env)
     result = run_trial(env, policy, seed=5, target="lcca", wire="straight")
     assert result.steps <= 30 and result.path_length_mm > 10.0
     assert 0.0 <= result.safe_steps <= 1.0

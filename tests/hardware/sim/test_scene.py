@@ -3,8 +3,8 @@ import mujoco
 import numpy as np
 import pytest
 
-from hardware.sim.lumen import lumen_clearance, project_points
-from hardware.sim.phantom import generate_phantom
+from hardware.sim.anatomy.lumen import lumen_clearance, project_points
+from hardware.sim.anatomy.phantom import generate_phantom
 from hardware.sim.scene import SceneConfig, WireConfig, _ei_at, build_scene, wall_boxes
 
 

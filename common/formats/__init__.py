@@ -1,0 +1,1 @@
+"""File formats shared by the simulator, the console and training: CVAT annotations, demonstrations."""

@@ -1,0 +1,1 @@
+"""Vessel trees: data types, the procedural aortic-arch phantom, lumen geometry, planned routes."""

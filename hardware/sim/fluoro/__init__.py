@@ -1,0 +1,1 @@
+"""The simulated bi-planar fluoroscope: cone-beam projection, contrast, background anatomy, renderer."""

@@ -1,0 +1,1 @@
+"""The navigation policy: state features, networks, agents, stall recovery, training and collection."""

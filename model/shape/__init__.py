@@ -1,0 +1,1 @@
+"""The shape model: B-splines, the SplineFormer network, loss, data, training, evaluation, inference."""

@@ -1,0 +1,91 @@
+"""Single-frame CPU benchmark of the shape model: encoder + tip predictor + full greedy decoding, and the
+decoding alone with and without the key/value cache, measured in the same run on the same frames
+(interleaved, so load from other processes hits both alike)."""
+
+from __future__ import annotations
+
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+
+def _frames(data: Path | None, count: int, size: int) -> list[np.ndarray]:
+    if data is not None:
+        from model.shape.frame_cache import load_frame_cache
+
+        cache = load_frame_cache([data], size, 23)
+        index = np.linspace(0, len(cache) - 1, min(count, len(cache))).astype(int)
+        return [cache.images[i].numpy() for i in index]
+    from model.shape.synthetic_curves import random_polyline, render_frame
+
+    rng = np.random.default_rng(0)
+    return [render_frame(rng, random_polyline(rng, size), size) for _ in range(count)]
+
+
+def _stats(times_s: list[float]) -> dict:
+    ms = np.asarray(times_s) * 1000.0
+    return {"median": float(np.median(ms)), "p95": float(np.percentile(ms, 95)), "mean": float(ms.mean())}
+
+
+def run_benchmark(checkpoint: Path, *, data: Path | None = None, frames: int = 50, threads: int = 2) -> dict:
+    from model.checkpoint import load_checkpoint
+    from model.shape.predictor import ShapePredictor
+
+    torch.set_num_threads(threads)
+    model, document = load_checkpoint(checkpoint)
+    if document["model"] != "splineformer":
+        raise ValueError(f"{checkpoint} holds a {document['model']!r} model, not a SplineFormer")
+    size = model.config.image_size_px
+    images = _frames(data, frames, size)
+    predictor = ShapePredictor(model, document)
+    tensors = [predictor.preprocess(image)[None] for image in images]  # (1, 1, S, S) each
+    full, cached, uncached, api, tokens, cached_max, uncached_max = [], [], [], [], [], [], []
+    with torch.inference_mode():
+        for x in tensors[:3]:  # warm-up
+            model.generate(x)
+            model.generate_uncached(x)
+        for x, image in zip(tensors, images, strict=True):
+            start = time.perf_counter()
+            generation = model.generate(x)
+            full.append(time.perf_counter() - start)
+            tokens.append(int(generation.lengths[0]))
+            memory, _ = model.encode(x)
+            first, _ = model.tip(x)
+            start = time.perf_counter()
+            model.decode_greedy(first, memory, use_cache=True)
+            cached.append(time.perf_counter() - start)
+            start = time.perf_counter()
+            model.decode_greedy(first, memory, use_cache=False)
+            uncached.append(time.perf_counter() - start)
+            start = time.perf_counter()
+            model.decode_greedy(first, memory, use_cache=True, ignore_eos=True)
+            cached_max.append(time.perf_counter() - start)
+            start = time.perf_counter()
+            model.decode_greedy(first, memory, use_cache=False, ignore_eos=True)
+            uncached_max.append(time.perf_counter() - start)
+            start = time.perf_counter()
+            predictor.predict(image)
+            api.append(time.perf_counter() - start)
+    latency = _stats(full)
+    return {
+        "checkpoint": str(checkpoint),
+        "device": "cpu",
+        "threads": threads,
+        "frames": len(images),
+        "image_size_px": size,
+        "tokens_mean": float(np.mean(tokens)),
+        "fps": 1000.0 / latency["mean"],
+        "latency_ms": latency,
+        "decode_cached_ms": _stats(cached),
+        "decode_uncached_ms": _stats(uncached),
+        "cache_speedup": float(np.median(uncached) / np.median(cached)),
+        "max_tokens": model.config.max_tokens,
+        "decode_cached_max_tokens_ms": _stats(cached_max),
+        "decode_uncached_max_tokens_ms": _stats(uncached_max),
+        "cache_speedup_max_tokens": float(np.median(uncached_max) / np.median(cached_max)),
+        "load_average_1min": float(os.getloadavg()[0]),
+        "predictor_ms": _stats(api),
+    }

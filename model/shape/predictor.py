@@ -1,0 +1,206 @@
+"""Inference API for the console and the policy: a frame of any size/dtype/channels in, the guidewire spline,
+tip, EOS confidence, attention maps and pooled features out (in the INPUT frame's pixel coordinates).
+
+    predictor = ShapePredictor.load()            # the shipped static/splineformer_small.* on the CPU
+    prediction = predictor.predict(frame)        # (H, W) or (H, W, 1|3|4), uint8 / uint16 / float
+    prediction.curve_px, prediction.tip_px, prediction.cross_attention, prediction.pooled_features
+
+Frames are converted to one channel (the mean of the colour channels, so RGB and BGR give the same result;
+an alpha channel is dropped), scaled to [0, 1] (uint8 / 255, uint16 / 65535, floats as they are when within
+[0, 1], else / 255), resized to the model's square input and normalised to [-1, 1]. Non-square frames are
+resized anisotropically and the outputs are mapped back with separate x and y scales.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+
+from model.shape.attention import (
+    DEFAULT_DISCARD_RATIO,
+    cross_attention_maps,
+    encoder_attention_map,
+    grid_to_frame,
+)
+from model.shape.bspline import tokens_to_curve
+from model.shape.refine import RefineConfig, refine_tokens
+
+DEFAULT_REFINE = RefineConfig()  # frozen: safe to share
+
+DEFAULT_CHECKPOINT_NAME = "splineformer_small.safetensors"
+CURVE_SAMPLES = 200
+
+
+@dataclass(frozen=True)
+class ShapePrediction:
+    """One frame's spline and what the console shows next to it. Pixel arrays are in the input frame."""
+
+    tokens: np.ndarray  # (n, 3) float32 (t, x, y) in [0, 1] of the model frame
+    control_points_px: np.ndarray  # (n, 2) float64 (x, y) input pixels
+    knots: np.ndarray  # (n + 4,) float64 clamped knot vector in [0, 1]
+    curve_px: np.ndarray  # (M, 2) float64 dense polyline, tip first, input pixels
+    tip_px: np.ndarray  # (2,) float64 (x, y) input pixels
+    eos_confidence: float  # sigmoid(EOS) after the last token
+    valid: bool  # False when the spline should not be trusted (see reason)
+    reason: str  # "" when valid, else why not
+    encoder_attention: np.ndarray | None  # (H, W) float32 in [0, 1]; None when attention=False
+    cross_attention: np.ndarray | None  # (n, H, W) float32 in [0, 1], row 0 = tip heatmap; None when attention=False
+    pooled_features: np.ndarray  # (d,) float32 mean-pooled encoder output (policy input)
+    latency_ms: float  # wall time of this prediction (share of the batch for predict_batch)
+
+
+def to_gray_unit(image: np.ndarray) -> np.ndarray:
+    """Any supported frame -> (H, W) float32 in [0, 1]; a frame that cannot be used raises ValueError."""
+    if not isinstance(image, np.ndarray):
+        raise ValueError(f"frame must be a numpy array, got {type(image).__name__}")
+    if image.size == 0:
+        raise ValueError(f"frame is empty (shape {image.shape})")
+    if image.ndim == 3 and image.shape[2] in (1, 3, 4):
+        channels = image[..., :3] if image.shape[2] == 4 else image
+    elif image.ndim == 2:
+        channels = image[..., None]
+    else:
+        raise ValueError(f"frame must be (H, W) or (H, W, 1|3|4), got shape {image.shape}")
+    if image.shape[0] < 16 or image.shape[1] < 16:
+        raise ValueError(f"frame is too small ({image.shape[1]}x{image.shape[0]}), need at least 16x16")
+    if image.dtype == np.bool_ or not (np.issubdtype(image.dtype, np.integer) or np.issubdtype(image.dtype, np.floating)):
+        raise ValueError(f"frame dtype {image.dtype} is not supported (use uint8, uint16 or float)")
+    gray = channels.astype(np.float32).mean(axis=2)
+    if not np.all(np.isfinite(gray)):
+        raise ValueError("frame contains NaN or infinity")
+    if image.dtype == np.uint8:
+        gray /= 255.0
+    elif image.dtype == np.uint16:
+        gray /= 65535.0
+    elif np.issubdtype(image.dtype, np.integer) or gray.max() > 1.0:
+        gray /= 255.0
+    if float(gray.max() - gray.min()) < 1e-6:
+        raise ValueError(f"frame is constant (every pixel {float(gray.flat[0]):.4g}): nothing to see")
+    return np.clip(gray, 0.0, 1.0)
+
+
+class ShapePredictor:
+    """Wraps a SplineFormer in eval mode; thread-unsafe (one inference thread owns it)."""
+
+    def __init__(
+        self,
+        model,
+        document: dict | None = None,
+        device: str = "cpu",
+        discard_ratio: float = DEFAULT_DISCARD_RATIO,
+        checkpoint_path: Path | None = None,
+        refine: RefineConfig | None = DEFAULT_REFINE,
+    ):
+        self.model = model.to(device).eval()
+        self.refine = refine  # None: the network's spline as it is (model/shape/refine.py)
+        self.checkpoint_path = checkpoint_path
+        self.document = document or {}
+        self.device = torch.device(device)
+        self.discard_ratio = discard_ratio
+        self.config = model.config
+
+    @classmethod
+    def load(
+        cls, path: str | Path | None = None, device: str = "cpu", refine: RefineConfig | None = DEFAULT_REFINE
+    ) -> ShapePredictor:
+        """From a checkpoint (default: the shipped static/splineformer_small.safetensors)."""
+        from model.checkpoint import load_checkpoint
+
+        if path is None:
+            from common.paths import STATIC_DIR
+
+            path = STATIC_DIR / DEFAULT_CHECKPOINT_NAME
+        model, document = load_checkpoint(path, device=device)
+        if document["model"] != "splineformer":
+            raise ValueError(f"checkpoint {path} holds a {document['model']!r} model, not a SplineFormer")
+        return cls(model, document, device, checkpoint_path=Path(path), refine=refine)
+
+    @property
+    def image_size_px(self) -> int:
+        return self.config.image_size_px
+
+    def preprocess(self, image: np.ndarray) -> torch.Tensor:
+        """(H, W[, C]) frame -> (1, S, S) float32 in [-1, 1]."""
+        gray = to_gray_unit(image)
+        size = self.image_size_px
+        if gray.shape != (size, size):
+            shrink = gray.shape[0] > size or gray.shape[1] > size
+            gray = cv2.resize(gray, (size, size), interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR)
+        return torch.from_numpy((gray - 0.5) / 0.5)[None]
+
+    def predict(self, image: np.ndarray, attention: bool = True) -> ShapePrediction:
+        return self.predict_batch([image], attention=attention)[0]
+
+    @torch.inference_mode()
+    def predict_batch(self, images: list[np.ndarray], attention: bool = True) -> list[ShapePrediction]:
+        """Batched prediction; each frame may have its own size."""
+        if len(images) == 0:
+            return []
+        start = time.perf_counter()
+        batch = torch.stack([self.preprocess(image) for image in images]).to(self.device)
+        generation = self.model.generate(batch, need_weights=attention)
+        pooled = self.model.pooled_features(generation.memory).float().cpu().numpy()
+        tokens = generation.tokens.float().cpu().numpy()
+        lengths = generation.lengths.cpu().numpy()
+        eos = generation.eos_prob.float().cpu().numpy()
+        results = []
+        for i, image in enumerate(images):
+            height, width = image.shape[:2]
+            n = int(lengths[i])
+            own = tokens[i, :n]
+            if self.refine is not None:  # snapped onto the wire in the model's frame (model/shape/refine.py)
+                own = refine_tokens(batch[i, 0].cpu().numpy(), own, self.refine)
+            results.append(self._one(own, float(eos[i, n - 1]), (height, width), pooled[i], generation, i, attention))
+        elapsed_ms = (time.perf_counter() - start) * 1000.0 / len(images)
+        return [_with_latency(r, elapsed_ms) for r in results]
+
+    def _one(self, tokens, eos_confidence, frame_hw, pooled, generation, i, attention) -> ShapePrediction:
+        height, width = frame_hw
+        curve = tokens_to_curve(tokens, (width, height))  # tokens are in [0, 1]: scale straight to the input
+        knots = curve.knots / curve.knots[-1] if curve.knots[-1] > 0 else curve.knots
+        points = curve.sample(CURVE_SAMPLES)
+        valid, reason = True, ""
+        if not np.all(np.isfinite(points)):
+            valid, reason = False, "spline has non-finite points"
+        elif len(tokens) >= self.config.max_tokens and eos_confidence <= self.config.eos_threshold:
+            valid, reason = False, f"no end of sequence within {self.config.max_tokens} tokens"
+        elif np.linalg.norm(np.diff(points, axis=0), axis=1).sum() < 0.02 * max(width, height):
+            valid, reason = False, "curve is shorter than 2% of the frame"
+        else:
+            tip = points[0]
+            if not (-1.0 <= tip[0] <= width + 1.0 and -1.0 <= tip[1] <= height + 1.0):
+                valid, reason = False, "tip lies outside the frame"
+        encoder_map = cross_maps = None
+        if attention:
+            grid = self.config.grid_size
+            encoder_map = encoder_attention_map(generation.encoder_attention[i], grid, frame_hw, self.discard_ratio)
+            n = len(tokens)
+            cross = cross_attention_maps(generation.cross_attention[i, :n], grid, frame_hw, self.discard_ratio)
+            heat = generation.tip_heatmap[i].float().cpu().numpy()[None]  # token 0 comes from the tip CNN
+            cross[0] = grid_to_frame(heat, frame_hw)[0]
+            cross_maps = cross
+        return ShapePrediction(
+            tokens=tokens.astype(np.float32),
+            control_points_px=curve.control_points,
+            knots=knots,
+            curve_px=points,
+            tip_px=points[0].copy(),
+            eos_confidence=eos_confidence,
+            valid=valid,
+            reason=reason,
+            encoder_attention=encoder_map,
+            cross_attention=cross_maps,
+            pooled_features=pooled.astype(np.float32),
+            latency_ms=0.0,
+        )
+
+
+def _with_latency(prediction: ShapePrediction, latency_ms: float) -> ShapePrediction:
+    from dataclasses import replace
+
+    return replace(prediction, latency_ms=latency_ms)

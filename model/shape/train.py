@@ -1,0 +1,308 @@
+"""Training loop for SplineFormer (and the U-Net baseline): in-memory frames, AdamW, warmup + cosine,
+validation metrics each epoch, best/last checkpoints, resume, periodic saves, CUDA autocast, DDP.
+
+RUN_DIR holds `last.safetensors` + `last.json` (weights + config), `best.safetensors` + `best.json`,
+`last_state.pt` (optimizer, schedule position, RNG: what resume needs) and `log.jsonl` (one line per
+validation). A save happens at the end of every epoch and every `save_every_min` minutes inside one, so an
+interrupted run loses at most that much; `--resume` continues from the exact batch.
+
+DDP: launched by `torchrun` (WORLD_SIZE > 1), each rank takes every WORLD_SIZE-th frame of the epoch's
+permutation; only rank 0 validates, logs and saves.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import time
+from contextlib import nullcontext
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.distributed as dist
+from torch import nn
+
+from model.checkpoint import load_checkpoint, save_checkpoint
+from model.shape.frame_cache import FrameCache, load_frame_cache, split_videos
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    data_dirs: tuple[str, ...]  # dataset folders (annotations.xml + images)
+    out_dir: str  # run folder
+    model: str = "splineformer"  # "splineformer" or "unet"
+    preset: str = "small"  # SplineFormer size: "small" or "paper"
+    epochs: int = 8  # passes over the training frames
+    batch_size: int = 32  # frames per step (per rank under DDP)
+    lr: float = 5e-4  # AdamW peak learning rate
+    weight_decay: float = 0.01  # AdamW weight decay
+    warmup_steps: int = 300  # linear warmup, then cosine to 5% of lr
+    grad_clip: float = 1.0  # gradient norm clip
+    seed: int = 0  # permutation, init and split seed
+    val_fraction: float = 0.05  # share of videos held out for validation
+    val_frames: int = 256  # at most this many validation frames per epoch
+    save_every_min: float = 3.0  # checkpoint interval inside an epoch
+    num_threads: int = 2  # torch CPU threads
+    augment: bool = True  # random gain/offset/noise on the frames
+    token_noise_px: float = 0.0  # random-walk noise on the teacher-forced input tokens (px at the model's size)
+    control_spacing_px: float | None = None  # spline targets: one control point per this much arc length
+    overrides: dict = field(default_factory=dict)  # SplineFormerConfig / UNetConfig fields to change
+
+    def __post_init__(self) -> None:
+        if not self.data_dirs:
+            raise ValueError("need at least one --data folder")
+        if self.model not in ("splineformer", "unet"):
+            raise ValueError(f"model must be 'splineformer' or 'unet', got {self.model!r}")
+        if self.epochs < 1 or self.batch_size < 1 or self.lr <= 0:
+            raise ValueError("epochs and batch_size must be >= 1 and lr > 0")
+        if self.token_noise_px < 0:
+            raise ValueError(f"token_noise_px must be >= 0, got {self.token_noise_px}")
+        if not 0 < self.val_fraction < 1:
+            raise ValueError(f"val_fraction must be in (0, 1), got {self.val_fraction}")
+
+
+def build_model(config: TrainConfig) -> nn.Module:
+    if config.model == "unet":
+        from model.shape.unet import UNet, UNetConfig
+
+        return UNet(UNetConfig(**config.overrides))
+    from model.shape.network import CONFIGS, SplineFormer
+
+    if config.preset not in CONFIGS:
+        raise ValueError(f"unknown config {config.preset!r}; choose from {sorted(CONFIGS)}")
+    base = CONFIGS[config.preset]()
+    return SplineFormer(type(base).from_dict({**base.to_dict(), **config.overrides}))
+
+
+# ---------------------------------------------------------------- distributed
+
+
+@dataclass(frozen=True)
+class Dist:
+    rank: int
+    world: int
+    device: torch.device
+
+    @property
+    def main(self) -> bool:
+        return self.rank == 0
+
+
+def setup_distributed() -> Dist:
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    cuda = torch.cuda.is_available()
+    if world <= 1:
+        return Dist(0, 1, torch.device("cuda" if cuda else "cpu"))
+    local = int(os.environ.get("LOCAL_RANK", "0"))
+    if cuda:
+        torch.cuda.set_device(local)
+    dist.init_process_group("nccl" if cuda else "gloo")
+    return Dist(dist.get_rank(), world, torch.device(f"cuda:{local}" if cuda else "cpu"))
+
+
+# ---------------------------------------------------------------- batches
+
+
+def augment_images(images: torch.Tensor, generator: torch.Generator) -> torch.Tensor:
+    """Random contrast gain, offset and noise on (B, 1, S, S) images in [-1, 1]."""
+    batch = images.shape[0]
+    gain = torch.empty(batch, 1, 1, 1).uniform_(0.75, 1.25, generator=generator)
+    offset = torch.empty(batch, 1, 1, 1).uniform_(-0.15, 0.15, generator=generator)
+    noise = torch.randn(images.shape, generator=generator) * torch.empty(batch, 1, 1, 1).uniform_(0, 0.05, generator=generator)
+    return (images * gain + offset + noise).clamp_(-1.5, 1.5)
+
+
+def noisy_tokens(tokens: torch.Tensor, mask: torch.Tensor, noise_px: float, size_px: int, generator) -> torch.Tensor:
+    """Teacher-forcing inputs (B, L, 3) with a random walk of about `noise_px` added to the points.
+
+    Greedy decoding feeds the network its own, slightly wrong, tokens and every control point is an offset
+    from the previous one, so errors pile up along the wire; seeing drifted inputs against true targets
+    teaches the decoder to steer back onto the wire. A quarter of the samples stay clean.
+    """
+    batch, length, _ = tokens.shape
+    sigma = noise_px / size_px
+    steps = torch.randn(batch, length, 2, generator=generator) * (0.5 * sigma)
+    jitter = torch.randn(batch, length, 2, generator=generator) * sigma
+    keep = (torch.rand(batch, 1, 1, generator=generator) < 0.75).float()
+    offset = (steps.cumsum(dim=1) + jitter) * keep * mask[..., None].float().cpu()
+    return tokens + torch.cat([torch.zeros(batch, length, 1), offset], dim=-1).to(tokens.device, tokens.dtype)
+
+
+def batch_loss(
+    model: nn.Module, cache: FrameCache, index: np.ndarray, device, generator, augment: bool, kind: str,
+    token_noise_px: float = 0.0,
+):
+    tindex = torch.from_numpy(index)
+    images = cache.normalised_images(tindex)
+    if augment:
+        images = augment_images(images, generator)
+    images = images.to(device, non_blocking=True)
+    amp = torch.autocast("cuda", dtype=torch.bfloat16) if device.type == "cuda" else nullcontext()
+    if kind == "unet":
+        from model.shape.unet import segmentation_loss, target_masks
+
+        size = cache.image_size_px
+        target = target_masks([cache.model_points(i) for i in index], size, model_config(model).mask_thickness_px)
+        with amp:
+            logits = model(images)
+        loss = segmentation_loss(logits.float(), target.to(device))
+        return loss, {"loss": float(loss.detach())}
+    from model.shape.loss import spline_loss
+
+    tokens, eos, mask = (t[tindex].to(device, non_blocking=True) for t in (cache.tokens, cache.eos, cache.mask))
+    inputs = tokens
+    if token_noise_px > 0:
+        inputs = noisy_tokens(tokens, mask, token_noise_px, cache.image_size_px, generator)
+    with amp:
+        outputs = model(images, inputs)
+    return spline_loss(outputs, tokens, eos, mask)
+
+
+def model_config(model: nn.Module):
+    return getattr(model, "module", model).config
+
+
+def learning_rate(step: int, total: int, config: TrainConfig) -> float:
+    if step < config.warmup_steps:
+        return config.lr * (step + 1) / config.warmup_steps
+    progress = min(1.0, (step - config.warmup_steps) / max(1, total - config.warmup_steps))
+    return config.lr * (0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * progress)))
+
+
+# ---------------------------------------------------------------- validation
+
+
+def validate(model: nn.Module, cache: FrameCache, device) -> dict:
+    from model.shape.evaluate import evaluate_model
+
+    net = getattr(model, "module", model)
+    summary = evaluate_model(net, cache, device=device)
+    net.train()
+    return summary
+
+
+def score(summary: dict) -> float:
+    """Lower is better: median tip error + median curve distance (px)."""
+    return summary["tip_error_px"]["median"] + summary["curve_distance_px"]["median"]
+
+
+# ---------------------------------------------------------------- the loop
+
+
+def train(config: TrainConfig, resume: bool = False, progress: bool = True, init: str | None = None) -> dict:
+    """Run (or continue) training; returns the last validation summary."""
+    from tqdm import tqdm
+
+    env = setup_distributed()
+    torch.set_num_threads(config.num_threads)
+    torch.manual_seed(config.seed)
+    out = Path(config.out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    state_path = out / "last_state.pt"
+    if resume and not state_path.is_file():
+        raise FileNotFoundError(f"cannot resume: {state_path} not found")
+
+    if resume or init:  # the network is rebuilt from the checkpoint's own JSON config
+        model, _ = load_checkpoint(out / "last.safetensors" if resume else init)
+        if config.model != ("unet" if type(model).__name__ == "UNet" else "splineformer"):
+            raise ValueError(f"checkpoint {init or out / 'last.safetensors'} does not hold a {config.model} model")
+    else:
+        model = build_model(config)
+    mcfg = model.config
+    cache = load_frame_cache(
+        list(config.data_dirs), mcfg.image_size_px, getattr(mcfg, "max_tokens", 23),
+        control_spacing_px=config.control_spacing_px,
+    )
+    train_idx, val_idx = split_videos(cache, config.val_fraction, config.seed)
+    rng = np.random.default_rng(config.seed)
+    if len(val_idx) > config.val_frames:
+        val_idx = np.sort(rng.choice(val_idx, config.val_frames, replace=False))
+    val_cache = cache.subset(val_idx)
+    if env.main:
+        print(f"frames: {len(train_idx)} train, {len(val_idx)} validation, {cache.skipped} skipped (fit failed)", flush=True)
+
+    model.to(env.device).train()
+    if env.world > 1:
+        if env.device.type == "cuda":
+            model = nn.SyncBatchNorm.convert_sync_batchnorm(model)
+        model = nn.parallel.DistributedDataParallel(model, device_ids=[env.device.index] if env.device.type == "cuda" else None)
+    optimizer = torch.optim.AdamW(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
+    per_rank = len(train_idx) // env.world
+    steps_per_epoch = max(1, per_rank // config.batch_size)
+    total_steps = steps_per_epoch * config.epochs
+    state = {"epoch": 0, "batch": 0, "step": 0, "best": float("inf"), "elapsed_s": 0.0, "summary": None}
+    if resume:
+        saved = torch.load(state_path, weights_only=False, map_location="cpu")
+        optimizer.load_state_dict(saved["optimizer"])
+        state.update({k: saved[k] for k in state})
+        if env.main:
+            print(f"resumed at epoch {state['epoch'] + 1}, batch {state['batch']}, step {state['step']}", flush=True)
+    generator = torch.Generator().manual_seed(config.seed + 7919 * state["step"])
+    if resume:  # a resumed run still started from whatever its first launch was given
+        init = json.loads((out / "last.json").read_text()).get("meta", {}).get("init")
+    meta = {"train_config": {**asdict(config), "data_dirs": list(config.data_dirs)}, "frames_train": int(len(train_idx)),
+            "init": init}
+
+    def save(tag: str, summary: dict | None) -> None:
+        info = {**meta, "epoch": state["epoch"], "step": state["step"], "training_time_s": round(state["elapsed_s"], 1),
+                "validation": summary}
+        save_checkpoint(out / f"{tag}.safetensors", model, info)
+        if tag == "last":
+            tmp = state_path.with_name(state_path.name + ".tmp")
+            torch.save({**state, "optimizer": optimizer.state_dict()}, tmp)
+            tmp.replace(state_path)
+
+    last_save = time.monotonic()
+    started = time.monotonic() - state["elapsed_s"]
+    while state["epoch"] < config.epochs:
+        epoch = state["epoch"]
+        perm = np.random.default_rng(config.seed * 1000 + epoch).permutation(train_idx)[env.rank :: env.world]
+        bar = tqdm(range(state["batch"], steps_per_epoch), desc=f"epoch {epoch + 1}/{config.epochs}",
+                   disable=not (progress and env.main), mininterval=1.0 if os.isatty(2) else 30.0)
+        for batch in bar:
+            index = perm[batch * config.batch_size : (batch + 1) * config.batch_size]
+            for group in optimizer.param_groups:
+                group["lr"] = learning_rate(state["step"], total_steps, config)
+            loss, parts = batch_loss(
+                model, cache, index, env.device, generator, config.augment, config.model, config.token_noise_px
+            )
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            nn.utils.clip_grad_norm_(model.parameters(), config.grad_clip)
+            optimizer.step()
+            state["step"] += 1
+            state["batch"] = batch + 1
+            state["elapsed_s"] = time.monotonic() - started
+            bar.set_postfix({k: f"{v:.4g}" for k, v in parts.items() if k in ("loss", "tip_l1", "curve_mse")})
+            if env.main and time.monotonic() - last_save > 60 * config.save_every_min:
+                save("last", state["summary"])
+                last_save = time.monotonic()
+        bar.close()
+        state["epoch"] = epoch + 1
+        state["batch"] = 0
+        if env.main:
+            summary = validate(model, val_cache, env.device)
+            state["summary"] = summary
+            line = {"epoch": epoch + 1, "step": state["step"], "elapsed_s": round(state["elapsed_s"], 1),
+                    "loss": parts["loss"], "validation": summary}
+            with open(out / "log.jsonl", "a") as log:
+                log.write(json.dumps(line) + "\n")
+            print(
+                f"epoch {epoch + 1}: tip median {summary['tip_error_px']['median']:.2f} px, "
+                f"curve median {summary['curve_distance_px']['median']:.2f} px, "
+                f"hausdorff median {summary['hausdorff_px']['median']:.2f} px",
+                flush=True,
+            )
+            if score(summary) < state["best"]:
+                state["best"] = score(summary)
+                save("best", summary)
+            save("last", summary)
+            last_save = time.monotonic()
+        if env.world > 1:
+            dist.barrier()
+    if env.world > 1:
+        dist.destroy_process_group()
+    return state["summary"] or {}

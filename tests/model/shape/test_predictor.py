@@ -1,0 +1,110 @@
+"""Inference API: any frame in, spline + tip + attention + pooled features out, in input pixels."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+import torch
+
+from model.checkpoint import save_checkpoint
+from model.shape.network import SplineFormer, SplineFormerConfig
+from model.shape.predictor import ShapePrediction, ShapePredictor, to_gray_unit
+from model.shape.synthetic_curves import random_polyline, render_frame
+
+torch.set_num_threads(1)
+
+TINY = SplineFormerConfig(
+    image_size_px=32, patch_size_px=8, d_model=32, num_heads=4, encoder_layers=1, decoder_layers=1, ffn_dim=64,
+    max_tokens=8, tip_channels=8,
+)
+
+
+@pytest.fixture(scope="module")
+def predictor(tmp_path_factory):
+    torch.manual_seed(0)
+    path = save_checkpoint(tmp_path_factory.mktemp("ckpt") / "tiny.safetensors", SplineFormer(TINY))
+    return ShapePredictor.load(path)
+
+
+def _frame(size=64, seed=0):
+    rng = np.random.default_rng(seed)
+    return render_frame(rng, random_polyline(rng, size), size)
+
+
+def test_prediction_fields_and_frame_coordinates(predictor):
+    frame = _frame(96)[:, :80]  # non-square (96 rows, 80 columns)
+    p = predictor.predict(frame)
+    assert isinstance(p, ShapePrediction)
+    n = len(p.tokens)
+    assert p.tokens.shape == (n, 3) and n >= 4
+    assert p.control_points_px.shape == (n, 2) and p.knots.shape == (n + 4,)
+    assert p.curve_px.shape[1] == 2 and p.curve_px.shape[0] > n
+    assert np.allclose(p.tip_px, p.curve_px[0])
+    # Tokens are normalised to the model frame; pixels are in the input frame (x by width, y by height).
+    assert np.allclose(p.control_points_px, p.tokens[:, 1:] * [80, 96], atol=1e-4)
+    assert 0.0 <= p.eos_confidence <= 1.0 and isinstance(p.valid, bool)
+    assert p.encoder_attention.shape == (96, 80) and p.encoder_attention.dtype == np.float32
+    assert 0 <= p.encoder_attention.min() and p.encoder_attention.max() <= 1
+    assert p.cross_attention.shape == (n, 96, 80) and p.cross_attention.max() <= 1
+    assert p.pooled_features.shape == (TINY.d_model,) and p.pooled_features.dtype == np.float32
+    assert p.latency_ms > 0
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        p.valid = True
+
+
+def test_channels_and_dtypes_give_the_same_result(predictor):
+    gray = _frame(64)
+    base = predictor.predict(gray, attention=False)
+    rgb = np.repeat(gray[..., None], 3, axis=2)
+    rgba = np.concatenate([rgb, np.full_like(gray[..., None], 255)], axis=2)
+    for variant in (rgb, rgba, rgb[..., ::-1].copy(), gray.astype(np.float32) / 255, gray.astype(np.float64),
+                    gray[..., None], gray.astype(np.uint16) * 257):
+        other = predictor.predict(variant, attention=False)
+        assert np.allclose(other.curve_px, base.curve_px, atol=1e-3)
+    assert base.encoder_attention is None and base.cross_attention is None
+
+
+def test_batch_matches_single(predictor):
+    frames = [_frame(64, seed) for seed in range(3)]
+    batch = predictor.predict_batch(frames, attention=False)
+    single = [predictor.predict(f, attention=False) for f in frames]
+    for a, b in zip(batch, single, strict=True):
+        assert np.allclose(a.curve_px, b.curve_px, atol=1e-4)
+    assert predictor.predict_batch([]) == []
+
+
+@pytest.mark.parametrize(
+    "bad, message",
+    [
+        (np.zeros((0, 10), np.uint8), "empty"),
+        (np.full((64, 64), 7, np.uint8), "constant"),
+        (np.full((64, 64), np.nan, np.float32), "NaN"),
+        (np.zeros((4, 64, 64), np.uint8), "shape"),
+        (np.zeros((64, 64, 2), np.uint8), "shape"),
+        (np.zeros((8, 8), np.uint8) + np.eye(8, dtype=np.uint8), "too small"),
+        ("not an array", "numpy array"),
+    ],
+)
+def test_unusable_frames_raise_clear_errors(bad, message):
+    with pytest.raises(ValueError, match=message):
+        to_gray_unit(bad)
+
+
+def test_missing_checkpoint_names_the_file(tmp_path):
+    with pytest.raises(FileNotFoundError, match="missing.safetensors"):
+        ShapePredictor.load(tmp_path / "missing.safetensors")
+
+
+def test_refinement_is_applied_to_the_network_spline(predictor):
+    from model.shape.refine import refine_tokens
+
+    frame = _frame(32, seed=5)
+    raw = ShapePredictor(predictor.model, predictor.document, refine=None).predict(frame, attention=False)
+    refined = predictor.predict(frame, attention=False)
+    with torch.inference_mode():
+        generation = predictor.model.generate(predictor.preprocess(frame)[None])
+    network = generation.tokens[0, : int(generation.lengths[0])].numpy()
+    np.testing.assert_allclose(raw.tokens, network, atol=1e-6)
+    expected = refine_tokens(predictor.preprocess(frame)[0].numpy(), network, predictor.refine)
+    np.testing.assert_allclose(refined.tokens, expected, atol=1e-6)
+    np.testing.assert_array_equal(refined.tokens[:, 0], raw.tokens[:, 0])  # same knots
