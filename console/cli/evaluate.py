@@ -6,8 +6,6 @@ import argparse
 import json
 from pathlib import Path
 
-UNET_CHECKPOINT_NAME = "unet_baseline.safetensors"
-
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     parser = subparsers.add_parser(
@@ -45,26 +43,22 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     bench.set_defaults(handler=run_bench)
 
 
-def _default(path: Path | None, name: str) -> Path:
-    if path is not None:
-        return path
-    from common.paths import STATIC_DIR
-
-    return STATIC_DIR / name
+def _default(path: Path | None, shipped: Path) -> Path:
+    return shipped if path is None else path
 
 
 def run_evaluate(args: argparse.Namespace) -> int:
     import torch
 
     from model.checkpoint import load_checkpoint
+    from model.defaults import SHAPE_CHECKPOINT, UNET_CHECKPOINT
     from model.shape.evaluate import evaluate_model
     from model.shape.frame_cache import load_frame_cache
     from model.shape.metrics import SIM_FIELD_OF_VIEW_MM
-    from model.shape.predictor import DEFAULT_CHECKPOINT_NAME
 
     torch.set_num_threads(2)
     fov = args.field_of_view_mm or SIM_FIELD_OF_VIEW_MM
-    checkpoint = _default(args.checkpoint, DEFAULT_CHECKPOINT_NAME)
+    checkpoint = _default(args.checkpoint, SHAPE_CHECKPOINT)
     model, document = load_checkpoint(checkpoint)
     if document["model"] != "splineformer":
         raise ValueError(f"{checkpoint} holds a {document['model']!r} model; pass it with --baseline-checkpoint")
@@ -82,7 +76,7 @@ def run_evaluate(args: argparse.Namespace) -> int:
     if cache.skipped:
         result["skipped_frames"] = cache.skipped
     if args.baseline:
-        baseline_path = _default(args.baseline_checkpoint, UNET_CHECKPOINT_NAME)
+        baseline_path = _default(args.baseline_checkpoint, UNET_CHECKPOINT)
         unet, doc = load_checkpoint(baseline_path)
         if doc["model"] != "unet":
             raise ValueError(f"{baseline_path} holds a {doc['model']!r} model, not a U-Net")
@@ -121,10 +115,10 @@ def _print_table(result: dict) -> None:
 
 
 def run_bench(args: argparse.Namespace) -> int:
+    from model.defaults import SHAPE_CHECKPOINT
     from model.shape.bench import run_benchmark
-    from model.shape.predictor import DEFAULT_CHECKPOINT_NAME
 
-    result = run_benchmark(_default(args.checkpoint, DEFAULT_CHECKPOINT_NAME), data=args.data, frames=args.frames,
+    result = run_benchmark(_default(args.checkpoint, SHAPE_CHECKPOINT), data=args.data, frames=args.frames,
                            threads=args.threads)
     if args.json:
         print(json.dumps(result))

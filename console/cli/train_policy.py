@@ -67,7 +67,7 @@ def register(subparsers) -> None:
 
 def run_combine(args: argparse.Namespace) -> int:
     from common.errors import CommandError
-    from model.policy.spline import SplinePolicy, combine_policies
+    from model.policy.spline_policy import SplinePolicy, combine_policies
 
     try:
         members = [SplinePolicy.load(path) for path in args.members]
@@ -115,15 +115,11 @@ def _fmt_loss(value) -> str:
 
 
 def _train_spline(args, train, log) -> dict:
-    from model.policy.spline import PolicyConfig
-    from model.policy.train import (
-        build_policy_arrays,
-        cached_states,
-        concat_arrays,
-        load_episode_records,
-        train_spline_policy,
-        unfollowed_retreat_steps,
-    )
+    from model.policy.config import PolicyConfig
+    from model.policy.episodes import load_episode_records
+    from model.policy.frame_states import cached_states
+    from model.policy.samples import build_policy_arrays, concat_arrays, unfollowed_retreat_steps
+    from model.policy.train import train_spline_policy
 
     base = PolicyConfig()
     records = load_episode_records(args.data, base.views)
@@ -154,8 +150,10 @@ def _train_spline(args, train, log) -> dict:
 
 
 def _train_image(args, train, log) -> dict:
+    from model.policy.episodes import load_episode_records
     from model.policy.image_bc import ImageBCConfig
-    from model.policy.train import build_image_arrays, load_episode_records, train_image_bc
+    from model.policy.samples import build_image_arrays
+    from model.policy.train import train_image_bc
 
     config = ImageBCConfig(image_px=args.image_px)
     records = load_episode_records(args.data, config.views)

@@ -17,10 +17,8 @@ from pathlib import Path
 import numpy as np
 
 from common.agent import AgentRefusal
-from common.paths import STATIC_DIR
+from model.defaults import IMAGE_BC_POLICY_CHECKPOINT, SPLINE_POLICY_CHECKPOINT
 
-DEFAULT_SPLINE_POLICY = STATIC_DIR / "policy_splineformer"
-DEFAULT_IMAGE_BC_POLICY = STATIC_DIR / "policy_image_bc"
 AGENT_NEEDS_IMAGES = {"expert": False, "splineformer": True, "image-bc": True}  # False: render off (faster)
 
 
@@ -82,7 +80,7 @@ class SplineAgent:
     name = "splineformer"
 
     def __init__(self, policy, predictor=None, *, state: str = "predicted") -> None:
-        from model.policy.spline import PolicyStateBuilder
+        from model.policy.state import PolicyStateBuilder
 
         if state not in ("predicted", "gt"):
             raise ValueError(f"state must be 'predicted' or 'gt', got {state!r}")
@@ -99,9 +97,9 @@ class SplineAgent:
     @staticmethod
     def load(policy_checkpoint: Path | None = None, shape_checkpoint: Path | None = None, *,
              state: str = "predicted") -> SplineAgent:
-        from model.policy.spline import SplinePolicy
+        from model.policy.spline_policy import SplinePolicy
 
-        policy = SplinePolicy.load(Path(policy_checkpoint) if policy_checkpoint else DEFAULT_SPLINE_POLICY)
+        policy = SplinePolicy.load(Path(policy_checkpoint) if policy_checkpoint else SPLINE_POLICY_CHECKPOINT)
         predictor = None
         if state == "predicted":
             from model.shape.predictor import ShapePredictor
@@ -141,7 +139,7 @@ class SplineAgent:
         return self.predictor.predict_batch([images[v] for v in self.views], attention=False)
 
     def view_states(self, obs) -> tuple[list, AgentStep]:
-        from model.policy.spline import ViewState
+        from model.policy.features import ViewState
 
         views = self.views
         images = {v: np.asarray(obs.images[v]) for v in views}
@@ -216,7 +214,7 @@ class ImageBCAgent:
     def load(policy_checkpoint: Path | None = None) -> ImageBCAgent:
         from model.policy.image_bc import ImageBCPolicy
 
-        return ImageBCAgent(ImageBCPolicy.load(Path(policy_checkpoint) if policy_checkpoint else DEFAULT_IMAGE_BC_POLICY))
+        return ImageBCAgent(ImageBCPolicy.load(Path(policy_checkpoint) if policy_checkpoint else IMAGE_BC_POLICY_CHECKPOINT))
 
     def reset(self, target: str, wire: str = "angled") -> None:
         self.target = target
@@ -238,7 +236,7 @@ class ImageBCAgent:
 def shape_checkpoint_id(predictor, checkpoint: Path | None) -> str:
     """Short digest of the shape model's weights file ("default" when none is found): keys prediction caches
     and tells which shape model a policy was trained on."""
-    from model.policy.train import file_digest
+    from model.checkpoint import file_digest
 
     for candidate in (checkpoint, getattr(predictor, "checkpoint_path", None), getattr(predictor, "path", None)):
         if candidate is None:

@@ -83,13 +83,8 @@ def collect(out_dir: Path, config: CollectConfig, *, env=None, agent=None, exper
     from common.formats.cvat import Annotation, read_cvat, write_cvat
     from hardware.sim.env import EnvConfig, NavigationEnv
     from hardware.sim.expert import ScriptedExpert
-    from model.policy.train import (
-        CURVE_CACHE_POINTS,
-        FrameStates,
-        ignored_pull_back,
-        merge_states,
-        resample_curve,
-    )
+    from model.policy.frame_states import CURVE_CACHE_POINTS, FrameStates, merge_states, resample_curve
+    from model.policy.samples import ignored_pull_back
 
     if config.mode == "dagger" and agent is None:
         raise ValueError("DAgger collection needs a learned agent")

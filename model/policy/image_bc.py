@@ -16,9 +16,8 @@ from pathlib import Path
 import numpy as np
 
 from hardware.robot import MAX_ADVANCE_MM_PER_STEP, MAX_ROTATE_DEG_PER_STEP
-from model.policy.spline import INSERTED_SCALE_MM, VIEWS, load_policy_parts, save_checkpoint
-
-IMAGE_BC_KIND = "image-bc-policy"
+from model.checkpoint import IMAGE_BC_POLICY, load_checkpoint, save_checkpoint
+from model.policy.config import INSERTED_SCALE_MM, VIEWS
 
 
 @dataclass(frozen=True)
@@ -188,11 +187,13 @@ class ImageBCPolicy:
     meta: dict
 
     def save(self, path: Path) -> Path:
-        return save_checkpoint(path, self.network, kind=IMAGE_BC_KIND, config_json=self.config.to_json(), meta=self.meta)
+        """Writes `path` (.safetensors) and its JSON (model/checkpoint.py); returns the weights path."""
+        return save_checkpoint(path, self.network, self.meta)
 
     @staticmethod
     def load(path: Path) -> ImageBCPolicy:
-        return ImageBCPolicy(*load_policy_parts(path, IMAGE_BC_KIND, ImageBCConfig.from_json, build_network))
+        network, document = load_checkpoint(path, kind=IMAGE_BC_POLICY)
+        return ImageBCPolicy(network.config, network, document["meta"])
 
     def act(self, frames: np.ndarray, side: np.ndarray) -> np.ndarray:
         import torch

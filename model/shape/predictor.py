@@ -32,7 +32,6 @@ from model.shape.refine import RefineConfig, refine_tokens
 
 DEFAULT_REFINE = RefineConfig()  # frozen: safe to share
 
-DEFAULT_CHECKPOINT_NAME = "splineformer_small.safetensors"
 CURVE_SAMPLES = 200
 
 
@@ -112,9 +111,9 @@ class ShapePredictor:
         from model.checkpoint import load_checkpoint
 
         if path is None:
-            from common.paths import STATIC_DIR
+            from model.defaults import SHAPE_CHECKPOINT
 
-            path = STATIC_DIR / DEFAULT_CHECKPOINT_NAME
+            path = SHAPE_CHECKPOINT
         model, document = load_checkpoint(path, device=device)
         if document["model"] != "splineformer":
             raise ValueError(f"checkpoint {path} holds a {document['model']!r} model, not a SplineFormer")

@@ -1,4 +1,5 @@
-"""Policy state encoding, network and checkpoints (model/policy/spline.py, model/policy/image_bc.py)."""
+"""Policy state encoding, network and checkpoints (model/policy/: config, features,
+state, network, spline_policy, image_bc)."""
 
 from __future__ import annotations
 
@@ -9,18 +10,13 @@ import numpy as np
 import pytest
 import torch
 
+from model.policy.config import PolicyConfig
+from model.policy.features import ViewState, encode_view, resample_from_tip
 from model.policy.image_bc import ImageBCConfig, ImageBCPolicy, ImageBCStateBuilder
 from model.policy.image_bc import build_network as build_cnn
-from model.policy.spline import (
-    PolicyConfig,
-    PolicyStateBuilder,
-    SplinePolicy,
-    ViewState,
-    build_network,
-    combine_policies,
-    encode_view,
-    resample_from_tip,
-)
+from model.policy.network import build_network
+from model.policy.spline_policy import SplinePolicy, combine_policies
+from model.policy.state import PolicyStateBuilder
 
 torch.set_num_threads(1)
 
@@ -201,7 +197,7 @@ def test_checkpoint_roundtrip_and_errors(tmp_path):
     (tmp_path / "p.json").write_text(json.dumps(payload))
     with pytest.raises(ValueError, match="shape"):
         SplinePolicy.load(tmp_path / "p")
-    payload["kind"] = "something-else"
+    payload["model"] = "something-else"  # the kind field of the versioned format
     (tmp_path / "p.json").write_text(json.dumps(payload))
     with pytest.raises(ValueError, match="kind"):
         SplinePolicy.load(tmp_path / "p")
@@ -244,7 +240,7 @@ def _route_views(tip_ap, tip_lat, route_ap, route_lat):
 
 
 def test_route_features_find_the_nearest_route_point_in_both_views_at_once():
-    from model.policy.spline import route_features
+    from model.policy.features import route_features
 
     cfg = PolicyConfig(route_features=True, route_lookahead_mm=(5.0, 10.0))
     s = np.arange(100, dtype=float)  # 100 route points, 1 mm apart

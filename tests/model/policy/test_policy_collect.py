@@ -10,8 +10,12 @@ from policy_standins import DarkestPixelPredictor
 from common.formats.demos import read_episodes
 from model.policy.agents import SplineAgent
 from model.policy.collect import CollectConfig, collect
-from model.policy.spline import PolicyConfig, SplinePolicy, build_network
-from model.policy.train import FrameStates, build_policy_arrays, cached_states, load_episode_records
+from model.policy.config import PolicyConfig
+from model.policy.episodes import load_episode_records
+from model.policy.frame_states import FrameStates, cached_states
+from model.policy.network import build_network
+from model.policy.samples import build_policy_arrays
+from model.policy.spline_policy import SplinePolicy
 
 torch.set_num_threads(1)
 SEED = 1234

@@ -10,9 +10,11 @@ import torch
 from policy_standins import DarkestPixelPredictor
 
 from console.cli import main
+from model.policy.config import PolicyConfig
 from model.policy.image_bc import ImageBCConfig, ImageBCPolicy
 from model.policy.image_bc import build_network as build_cnn
-from model.policy.spline import PolicyConfig, SplinePolicy, build_network
+from model.policy.network import build_network
+from model.policy.spline_policy import SplinePolicy
 
 torch.set_num_threads(1)
 

@@ -1,4 +1,5 @@
-"""Behaviour cloning end to end on a tiny synthetic demonstration folder (model/policy/train.py, train-policy)."""
+"""Behaviour cloning end to end on a tiny synthetic demonstration folder (model/policy/:
+episodes, frame_states, samples, train; train-policy)."""
 
 from __future__ import annotations
 
@@ -14,8 +15,9 @@ import torch
 from common.formats.cvat import Annotation, write_cvat
 from common.formats.demos import DemoEpisode, DemoStep, write_episode
 from console.cli import main
-from model.policy.spline import SplinePolicy
-from model.policy.train import cached_states, load_episode_records
+from model.policy.episodes import load_episode_records
+from model.policy.frame_states import cached_states
+from model.policy.spline_policy import SplinePolicy
 
 torch.set_num_threads(1)
 SIZE = 64
@@ -153,8 +155,8 @@ def test_train_policy_cli_reports_bad_input(tmp_path, capsys):
 
 
 def test_frame_stride_keeps_the_full_move_history(dataset):
-    from model.policy.spline import PolicyConfig
-    from model.policy.train import build_policy_arrays
+    from model.policy.config import PolicyConfig
+    from model.policy.samples import build_policy_arrays
 
     records = load_episode_records([dataset], ("ap", "lat"))
     states = cached_states(records, ("ap", "lat"), state="gt")
@@ -168,7 +170,7 @@ def test_frame_stride_keeps_the_full_move_history(dataset):
 
 
 def _record_of(labels: list[float], inserted_mm: list[float]):
-    from model.policy.train import EpisodeRecord, StepRecord
+    from model.policy.episodes import EpisodeRecord, StepRecord
 
     steps = [StepRecord({"ap": f"{k}.png", "lat": f"{k}.png"}, np.array([t, 0.0], np.float32), mm, 0.0)
              for k, (t, mm) in enumerate(zip(labels, inserted_mm, strict=True))]
@@ -176,7 +178,7 @@ def _record_of(labels: list[float], inserted_mm: list[float]):
 
 
 def test_pull_back_labels_the_driver_kept_ignoring_are_left_out():
-    from model.policy.train import unfollowed_retreat_steps
+    from model.policy.samples import unfollowed_retreat_steps
 
     # The expert says "pull back" from step 2 on; the policy pushes on (2 mm per step) until step 6,
     # then follows it (pulls back 2 mm per step).

@@ -126,7 +126,9 @@ def test_console_agent_and_navigate_agent_run_the_checkpoints_rule():
     from console.inference_worker import console_agent, policy_answer
     from console.messages import FrameMsg
     from model.policy.agents import SplineAgent
-    from model.policy.spline import PolicyConfig, SplinePolicy, build_network
+    from model.policy.config import PolicyConfig
+    from model.policy.network import build_network
+    from model.policy.spline_policy import SplinePolicy
 
     cfg = PolicyConfig(hidden=16, layers=1, stall_recovery_steps=3)
     policy = SplinePolicy(cfg, build_network(cfg).eval(), {})
