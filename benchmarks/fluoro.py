@@ -4,7 +4,7 @@
 
 Uses the procedural phantom (seed 0) and a wire polyline along the aorta into the BCA (2 mm spacing,
 ~150 points), alternating contrast on/off, with randomised frame parameters and noise as in datasets.
-Numbers are written to /work/notes/render_numbers.md by hand; this script only measures.
+The measured numbers are in docs/results.md; this script only measures.
 """
 
 from __future__ import annotations
@@ -86,7 +86,7 @@ def write_samples(folder: str, sizes: tuple[int, ...] = (256, 512), seed: int = 
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(prog="python -m benchmarks.fluoro", description=__doc__.splitlines()[0])
     parser.add_argument("--sizes", default="256,512,1024")
     parser.add_argument("--frames", type=int, default=1000, help="frames timed at 256 px (fewer for larger)")
     parser.add_argument("--json", action="store_true")

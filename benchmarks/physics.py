@@ -43,7 +43,7 @@ def run(episodes: int = 3, seed: int = 2000, target: str = "bca") -> dict:
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(prog="python -m benchmarks.physics", description=__doc__.splitlines()[0])
     parser.add_argument("--episodes", type=int, default=3)
     parser.add_argument("--seed", type=int, default=2000)
     parser.add_argument("--target", default="bca")

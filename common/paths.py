@@ -1,4 +1,4 @@
-"""Where the files the app ships live (`static/`: default checkpoints, model cards, logo and CSS).
+"""Where the files the app ships live (`static/`: the default checkpoints and their model cards).
 
 A checkout or an editable install reads the repository's `static/`; a regular install (`pip install .`)
 reads the copy pip put under `<prefix>/share/splineformer/static` (pyproject's data-files).

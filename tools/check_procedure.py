@@ -31,7 +31,7 @@ def run(*, teleop_mm: float = 60.0, autonomy_s: float = 240.0, seed: int | None 
         factories: dict | None = None) -> dict:
     from console.app import ConsoleApp, ConsoleConfig
     from console.modes import Mode
-    from console.recorder import any_values, read_columns
+    from console.rrd_reader import any_values, read_columns
 
     keep_runs = runs_dir is not None
     runs = Path(runs_dir) if keep_runs else Path(tempfile.mkdtemp(prefix="check-procedure-"))
@@ -101,7 +101,7 @@ def run(*, teleop_mm: float = 60.0, autonomy_s: float = 240.0, seed: int | None 
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(prog="python -m tools.check_procedure", description=__doc__.splitlines()[0])
     parser.add_argument("--teleop-mm", type=float, default=60.0, help="how far the operator pushes first (mm)")
     parser.add_argument("--autonomy-s", type=float, default=240.0, help="how long autonomy may take (wall s)")
     parser.add_argument("--seed", type=int, default=None, help="anatomy seed (default: the console's)")

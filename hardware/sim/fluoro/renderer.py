@@ -1,7 +1,7 @@
 """Bi-planar fluoroscopy renderer with exact ground truth.
 
 Per anatomy (constructor): cone-beam views on the arch (hardware/sim/fluoro/projection.py), the contrast path
-length through the lumen per view (fluoro_lumen.py), and a randomised background anatomy (fluoro_background.py).
+length through the lumen per view (contrast.py), and a randomised background anatomy (background.py).
 Per frame (`render`): the guidewire drawn anti-aliased by supersampling, its distal `tip_opaque_mm` more
 radiopaque; attenuation -> photons (Beer-Lambert, randomised dose and vignetting) -> detector blur ->
 quantum (Poisson-like, Gaussian approximation) + electronic noise -> log display with a jittered window.
