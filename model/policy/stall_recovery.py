@@ -5,7 +5,7 @@ A tip caught on the rim of an ostium it should pass (the LSA above all, on the w
 policy turn the wire in place: insertion does not change, only rotation. The expert then pulls back 15 mm
 and comes again with another bend orientation (hardware/sim/expert.py, `avoid_max_steps`). The policy's
 own DAgger labels for this are unreliable: the expert running beside it keeps saying "pull back" long
-after it decided to, in states the policy cannot tell from ordinary ones (`policy_train.
+after it decided to, in states the policy cannot tell from ordinary ones (`model.policy.samples.
 unfollowed_retreat_steps`). So the rule is kept outside the network, from the robot's encoders only, and the
 same class runs in `splineformer navigate` and in the console.
 

@@ -3,7 +3,7 @@ target's junction, then the target branch's first centimetres.
 
 The route is sampled at a fixed 3-D spacing (`ROUTE_SPACING_MM`), so its projections into the AP and lateral
 planes are index-aligned: point i of one view and point i of the other are the same 3-D point. The policy
-uses that to find the route point nearest the tip in both planes at once (model/policy/spline.py).
+uses that to find the route point nearest the tip in both planes at once (model/policy/features.py).
 """
 
 from __future__ import annotations
