@@ -131,11 +131,11 @@ def run_review(args: argparse.Namespace) -> int:
         raise FileNotFoundError(f"{path}: recording not found (recordings are in runs/ by default)")
     if path.suffix != ".rrd":
         raise ValueError(f"{path}: not a Rerun recording (.rrd)")
-    from console.recorder import check_recording
+    from console.rrd_reader import check_recording
 
     check_recording(path)  # a file that is no recording is refused here, in one line
     if args.export_demos is not None:
-        from console.recorder import export_demonstrations
+        from console.demo_export import export_demonstrations
 
         written = export_demonstrations(path, args.export_demos, target=args.target)
         print(f"wrote {written}")

@@ -27,6 +27,7 @@ from hardware.sim.anatomy.phantom import generate_phantom
 from hardware.sim.anatomy.route import planned_route_mm
 from hardware.sim.anatomy.vessels import BRANCH_NAMES, VesselTree
 from hardware.sim.scene import WIRE_TYPES, SceneConfig, SceneInfo, WireConfig, build_scene
+from hardware.sim.wire_model import WireModel
 
 MM = 1e-3
 
@@ -136,6 +137,7 @@ class NavigationEnv:
         self.data = None
         self.renderer = None
         self._episode: _Episode | None = None
+        self._wire_model: WireModel | None = None  # rebuilt with the model
         self._cache_key: tuple | None = None
         self._renderer_key: tuple | None = None
         self._geometry_key: tuple | None = None
@@ -169,7 +171,7 @@ class NavigationEnv:
             self.data = mujoco.MjData(self.model)
             self.tree = tree
             self._cache_key = key
-            self._index_model()
+            self._wire_model = WireModel(self.model, self.scene, cfg.tip_force_length_mm)
         if target not in self.tree.vessels:
             raise ValueError(f"the vessel tree has no {target!r} branch")
         self.target = target
@@ -179,11 +181,11 @@ class NavigationEnv:
         mujoco.mj_resetData(self.model, self.data)
         twist = float(rng.uniform(-math.pi, math.pi)) if cfg.random_initial_rotation else 0.0
         # Start straight along the sheath axis (rest bends undone) and let the tip relax into the lumen.
-        for qadr, quat in self._straight_qpos:
+        for qadr, quat in self._wire_model.straight_qpos:
             self.data.qpos[qadr : qadr + 4] = quat
-        self.data.qpos[self._twist_q] = twist
-        self.data.ctrl[self._twist_act] = twist
-        self.data.ctrl[self._push_act] = 0.0
+        self.data.qpos[self._wire_model.twist_q] = twist
+        self.data.ctrl[self._wire_model.twist_act] = twist
+        self.data.ctrl[self._wire_model.push_act] = 0.0
         mujoco.mj_forward(self.model, self.data)
         self._episode = _Episode(seed=int(seed), target=target, wire=wire, contrast=contrast, rng=rng,
                                  twist_setpoint_rad=twist)
@@ -226,7 +228,7 @@ class NavigationEnv:
         d = self.data
         # New set-points: the push set-point cannot run ahead of the wire by more than a few mm (no wind-up
         # while the wire is blocked); the insertion range is enforced here, as on the robot.
-        actual_push = float(d.qpos[self._push_q])
+        actual_push = float(d.qpos[self._wire_model.push_q])
         lo = (cfg.min_insertion_mm - self.scene.initial_insertion_mm) * MM
         hi = (cfg.max_insertion_mm - self.scene.initial_insertion_mm) * MM
         start_push = ep.push_setpoint_m
@@ -242,8 +244,8 @@ class NavigationEnv:
         while done_steps < n_phys:
             k = min(chunk, n_phys - done_steps)
             w = (done_steps + k) / n_phys
-            d.ctrl[self._push_act] = start_push + (goal_push - start_push) * w
-            d.ctrl[self._twist_act] = start_twist + (goal_twist - start_twist) * w
+            d.ctrl[self._wire_model.push_act] = start_push + (goal_push - start_push) * w
+            d.ctrl[self._wire_model.twist_act] = start_twist + (goal_twist - start_twist) * w
             self._mj.mj_step(self.model, d, nstep=k)
             done_steps += k
             tf, wf = self.contact_forces()
@@ -311,83 +313,33 @@ class NavigationEnv:
         """(N, 3) wire centreline points (joint positions and the tip), tip first. By default only the inserted
         part, ending at the sheath exit."""
         d = self.data
-        pts = np.concatenate([d.site_xpos[self._tip_site][None], d.xpos[self._wire_ids][::-1]], axis=0) / MM
+        wire_model = self._wire_model
+        pts = np.concatenate([d.site_xpos[wire_model.tip_site][None], d.xpos[wire_model.body_ids][::-1]], axis=0) / MM
         if include_sheath:
             return pts
         inserted = self.inserted_mm()
-        keep = self._arc_from_tip < inserted
+        keep = wire_model.arc_from_tip_mm < inserted
         out = pts[keep]
         n = int(keep.sum())
         if n < len(pts):
             # Interpolate the point at the sheath exit on the first segment that crosses it.
-            a0, a1 = self._arc_from_tip[n - 1], self._arc_from_tip[n]
+            a0, a1 = wire_model.arc_from_tip_mm[n - 1], wire_model.arc_from_tip_mm[n]
             w = (inserted - a0) / max(a1 - a0, 1e-9)
             out = np.concatenate([out, (pts[n - 1] * (1 - w) + pts[n] * w)[None]], axis=0)
         return out
 
     def inserted_mm(self) -> float:
-        return float(self.data.qpos[self._push_q]) / MM + self.scene.initial_insertion_mm
+        return float(self.data.qpos[self._wire_model.push_q]) / MM + self.scene.initial_insertion_mm
 
     def rotation_deg(self) -> float:
-        return math.degrees(float(self.data.qpos[self._twist_q]))
+        return math.degrees(float(self.data.qpos[self._wire_model.twist_q]))
 
     def contact_forces(self) -> tuple[float, float]:
-        """(tip force, whole-wire force) in N: sums of contact force magnitudes (mj_contactForce) over the
-        wire's geoms in the distal `tip_force_length_mm`, and over all wire geoms."""
-        d = self.data
-        ncon = d.ncon
-        if ncon == 0:
-            return 0.0, 0.0
-        tip_total = 0.0
-        wire_total = 0.0
-        buf = self._force_buf
-        for i in range(ncon):
-            con = d.contact[i]
-            g1, g2 = con.geom[0], con.geom[1]
-            is1 = self._wire_geom_min <= g1 < self._wire_geom_end
-            is2 = self._wire_geom_min <= g2 < self._wire_geom_end
-            if not (is1 or is2):
-                continue
-            self._mj.mj_contactForce(self.model, d, i, buf)
-            magnitude = math.sqrt(buf[0] * buf[0] + buf[1] * buf[1] + buf[2] * buf[2])
-            wire_total += magnitude
-            g = g1 if is1 else g2
-            if self._geom_is_tip[g - self._wire_geom_min]:
-                tip_total += magnitude
-        return tip_total, wire_total
+        """(tip force, whole-wire force) in N: sums of contact force magnitudes over the wire's geoms in the
+        distal `tip_force_length_mm`, and over all wire geoms."""
+        return self._wire_model.contact_forces(self.data)
 
     # --- internals ---------------------------------------------------------------------------------------
-    def _index_model(self) -> None:
-        m = self.model
-        mj = self._mj
-        self._wire_ids = np.array([m.body(n).id for n in self.scene.wire_bodies])
-        self._tip_site = m.site("tip").id
-        self._push_q = m.jnt_qposadr[m.joint("push").id]
-        self._twist_q = m.jnt_qposadr[m.joint("twist").id]
-        self._push_act = m.actuator("push").id
-        self._twist_act = m.actuator("twist").id
-        wire_geoms = np.array([g for g in range(m.ngeom) if m.geom_bodyid[g] in set(self._wire_ids.tolist())])
-        self._wire_geom_min = int(wire_geoms.min())
-        self._wire_geom_end = int(wire_geoms.max()) + 1
-        seg = self.scene.segment_lengths_mm
-        # Arc length from the tip to each body origin (proximal end of each segment), tip first.
-        self._arc_from_tip = np.concatenate([[0.0], np.cumsum(seg[::-1])])  # (S+1,)
-        dist_from_tip_start = np.cumsum(seg[::-1])[::-1] - seg  # distal end of each segment, proximal->distal
-        body_to_tipflag = {int(b): bool(dist_from_tip_start[i] < self.config.tip_force_length_mm)
-                           for i, b in enumerate(self._wire_ids)}
-        self._geom_is_tip = np.array([body_to_tipflag[int(m.geom_bodyid[g])]
-                                      for g in range(self._wire_geom_min, self._wire_geom_end)])
-        self._force_buf = np.zeros(6)
-        # Ball-joint positions that undo each body's rest rotation (a straight wire).
-        self._straight_qpos = []
-        for b in self._wire_ids[1:]:
-            jnt = m.body_jntadr[b]
-            q = m.body_quat[b].copy()
-            if abs(q[0]) < 1.0 - 1e-12:
-                conj = np.array([q[0], -q[1], -q[2], -q[3]])
-                self._straight_qpos.append((int(m.jnt_qposadr[jnt]), conj))
-        del mj
-
     def _left_lumen(self, wire_mm: np.ndarray) -> bool:
         return bool(np.min(lumen_clearance(self.tree, wire_mm[:-1])) < -2.0) if len(wire_mm) > 1 else False
 

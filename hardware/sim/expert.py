@@ -34,6 +34,7 @@ import numpy as np
 
 from hardware.sim.anatomy.lumen import cumulative_length, project_points
 from hardware.sim.anatomy.vessels import VesselTree
+from hardware.sim.expert_geometry import aortic_junctions, locate_tip, wire_directions
 
 
 @dataclass(frozen=True)
@@ -91,24 +92,7 @@ class ScriptedExpert:
         aorta = tree["aorta"]
         self._aorta_cum = cumulative_length(aorta.centerline_mm)
         # Junction of each branch on the aorta (arc length of the aortic point nearest its ostium).
-        self._junction_s: dict[str, float] = {}
-        self._ostium_dir: dict[str, np.ndarray] = {}
-        self._leans_forward: dict[str, bool] = {}
-        for name, vessel in tree.vessels.items():
-            if vessel.parent != "aorta":
-                continue
-            proj = project_points(vessel.centerline_mm[:1], aorta.centerline_mm, aorta.radius_mm)
-            self._junction_s[name] = float(proj.arclength[0])
-            out = vessel.centerline_mm[0] - proj.nearest[0]
-            self._ostium_dir[name] = out / max(np.linalg.norm(out), 1e-9)
-            # Does the branch lean forward (along the wire's travel) or back toward the descending aorta? A tip
-            # dipping into the mouth of a backward-leaning branch glides past its rim when pushed on.
-            k = int(np.searchsorted(self._aorta_cum, proj.arclength[0]))
-            k = min(max(k, 1), len(self._aorta_cum) - 1)
-            tangent = aorta.centerline_mm[k] - aorta.centerline_mm[k - 1]
-            tangent /= max(np.linalg.norm(tangent), 1e-9)
-            start_dir = vessel.centerline_mm[min(3, len(vessel.centerline_mm) - 1)] - vessel.centerline_mm[0]
-            self._leans_forward[name] = bool(start_dir @ tangent > 0.0)
+        self._junction_s, self._ostium_dir, self._leans_forward = aortic_junctions(tree, self._aorta_cum)
         s_j = self._junction_s[target]
         keep = self._aorta_cum < s_j
         branch = tree[target].centerline_mm
@@ -193,7 +177,7 @@ class ScriptedExpert:
             self._backoff = 2
             return np.array([-1.0, 0.0])
 
-        tip_dir, shaft_dir, bend_base = self._directions(wire)
+        tip_dir, shaft_dir, bend_base = wire_directions(wire, self.config.bend_base_mm)
         path_s = self._path_progress(tip)
         s_j = self._junction_s[self.target]
         engaging = self.engaging(where, depth, aorta_s)
@@ -340,38 +324,11 @@ class ScriptedExpert:
         self._last_rotate_sign = float(np.sign(rotate)) if abs(error_deg) > 20.0 else 0.0
         return error_deg, rotate
 
-    def _directions(self, wire: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Tip direction, shaft direction behind the bend, and the point where the bend starts (~20 mm)."""
-        arc = cumulative_length(wire)
-        tip_dir = wire[0] - wire[min(1, len(wire) - 1)]
-        tip_dir = tip_dir / max(np.linalg.norm(tip_dir), 1e-9)
-        a = int(np.searchsorted(arc, self.config.bend_base_mm))
-        b = int(np.searchsorted(arc, self.config.bend_base_mm + 4.0))
-        a = min(a, len(wire) - 2)
-        b = min(max(b, a + 1), len(wire) - 1)
-        shaft = wire[a] - wire[b]
-        norm = np.linalg.norm(shaft)
-        shaft = shaft / norm if norm > 1e-9 else tip_dir
-        return tip_dir, shaft, wire[a]
-
     def locate(self, tip: np.ndarray) -> tuple[str, float, float]:
         """(vessel the tip is in, depth past that branch's ostium (mm), aorta arc length of the tip).
 
         Public for the relabeller (tools/relabel_demos.py), which places recorded tips the same way."""
-        tree = self._tree
-        aorta = tree["aorta"]
-        a_proj = project_points(tip[None], aorta.centerline_mm, aorta.radius_mm)
-        best_name, best_depth = "aorta", 0.0
-        best_clear = a_proj.radius[0] - a_proj.distance[0]
-        for name, vessel in tree.vessels.items():
-            if name == "aorta":
-                continue
-            proj = project_points(tip[None], vessel.centerline_mm, vessel.radius_mm)
-            depth = float(proj.arclength[0])
-            clear = proj.radius[0] - proj.distance[0]
-            if clear > -1.0 and depth > 1.0 and (clear > best_clear or best_clear < 0 or depth > 4.0):
-                best_name, best_depth, best_clear = name, depth, clear
-        return best_name, best_depth, float(a_proj.arclength[0])
+        return locate_tip(self._tree, tip)
 
     def _path_progress(self, tip: np.ndarray) -> float:
         proj = project_points(tip[None], self._path, self._path_r)

@@ -16,7 +16,7 @@ import pytest
 
 from console.cli import main as cli_main
 from console.ports import free_local_port
-from console.recorder import read_columns
+from console.rrd_reader import read_columns
 
 SPLINEFORMER = Path(sys.executable).with_name("splineformer")
 
@@ -115,7 +115,7 @@ def test_review_opens_the_rerun_viewer_on_the_run(tmp_path, monkeypatch, capsys)
 
 
 def test_a_recording_cut_off_mid_write_keeps_every_message_before_the_cut(tmp_path, capsys):
-    from console.recorder import _read_chunks, read_columns
+    from console.rrd_reader import _read_chunks, read_columns
 
     full = _small_recording(tmp_path / "full.rrd")
     data = full.read_bytes()

@@ -8,7 +8,8 @@ import cv2
 import numpy as np
 
 from console.messages import FrameMsg, InferenceResult, PlanePrediction
-from console.recorder import FrameRecord, RunRecorder, read_columns, thin_curve
+from console.recorder import FrameRecord, RunRecorder, thin_curve
+from console.rrd_reader import read_columns
 
 
 def _record(index: int, wall_s: float, with_maps: bool) -> FrameRecord:

@@ -9,7 +9,8 @@ from pathlib import Path
 import pytest
 
 from hardware.grbl.config import GrblConfig
-from hardware.grbl.fake import FACTORY_SETTINGS, FakeGrbl
+from hardware.grbl.fake import FakeGrbl
+from hardware.grbl.fake_board import FACTORY_SETTINGS
 
 REPO = Path(__file__).resolve().parents[3]
 

@@ -7,7 +7,8 @@ import pytest
 
 from hardware.grbl.config import GrblConfig
 from hardware.grbl.driver import GrblRobot
-from hardware.grbl.fake import FACTORY_SETTINGS, FakeGrbl, configured_settings
+from hardware.grbl.fake import FakeGrbl
+from hardware.grbl.fake_board import FACTORY_SETTINGS, configured_settings
 from hardware.grbl.protocol import GrblError, GrblSettingsMismatch, GrblTimeout
 from hardware.robot import RobotFault
 

@@ -5,7 +5,8 @@ import time
 import pytest
 import serial
 
-from hardware.grbl.fake import BANNER, FACTORY_SETTINGS, FakeGrbl
+from hardware.grbl.fake import FakeGrbl
+from hardware.grbl.fake_board import BANNER, FACTORY_SETTINGS
 
 
 def read_until(port, predicate, timeout=3.0):

@@ -1,0 +1,124 @@
+"""Reading a console recording (runs/*.rrd, console/recorder.py) back: per-entity columns, by frame.
+
+Rerun's own reader does the reading; a file cut off mid-write gives what came before the cut (with a
+warning, console/rrd_prefix.py), and a file that is not a recording says so in one line.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+RRD_MAGIC = b"RRF2"  # the first four bytes of every .rrd file Rerun writes
+
+
+def _read_chunks(path: Path, limit: int | None = None) -> list:
+    """The chunks of a .rrd (the first `limit` of them); a file that is not one raises ValueError saying so.
+    A file cut off mid-write gives the chunks before the cut, with a warning (`_read_complete_prefix`)."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: recording not found")
+    with path.open("rb") as file:
+        head = file.read(len(RRD_MAGIC))
+    if head != RRD_MAGIC:
+        raise ValueError(f"{path}: not a Rerun recording (the file does not start with {RRD_MAGIC.decode()})")
+    try:
+        return _stream_chunks(path, limit)
+    except RuntimeError as error:
+        reason = str(error).splitlines()[0]
+    chunks = _read_complete_prefix(path, limit)
+    if not chunks:
+        raise ValueError(f"{path}: unreadable Rerun recording ({reason})")
+    return chunks
+
+
+def _stream_chunks(path: Path, limit: int | None) -> list:
+    """Rerun's own reader; RuntimeError for a file it refuses."""
+    import itertools
+    import warnings
+
+    from rerun.chunk import RrdReader
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # a run still being written (or cut off by a crash) has no footer
+        return list(itertools.islice(RrdReader(path).stream(), limit))
+
+
+def _read_complete_prefix(path: Path, limit: int | None) -> list:
+    """The chunks before the point where a file was cut off mid-message (console/rrd_prefix.py), with a warning
+    naming the file and how much was kept; [] when nothing before the cut can be read either."""
+    import os
+    import shutil
+    import sys
+    import tempfile
+
+    from console.rrd_prefix import complete_prefix_bytes
+
+    size = path.stat().st_size
+    with path.open("rb") as file:
+        keep = complete_prefix_bytes(file)
+    if not 0 < keep < size:
+        return []
+    with tempfile.TemporaryDirectory() as tmp:
+        prefix = Path(tmp) / "complete_prefix.rrd"
+        shutil.copyfile(path, prefix)
+        os.truncate(prefix, keep)
+        try:
+            chunks = _stream_chunks(prefix, limit)
+        except RuntimeError:
+            return []
+    print(f"warning: {path}: cut off mid-write; read the first {keep:,} of {size:,} bytes "
+          f"({len(chunks)} chunks), the rest is lost", file=sys.stderr)
+    return chunks
+
+
+def check_recording(path: Path) -> None:
+    """Raise FileNotFoundError / ValueError (one clear line) unless `path` starts like a .rrd file.
+
+    Only the header is checked: the viewer also shows a run cut off mid-write, which Rerun's Python reader
+    refuses as a whole (the export reads what came before the cut: `_read_complete_prefix`).
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: recording not found (recordings are in runs/ by default)")
+    with path.open("rb") as file:
+        head = file.read(64)
+    if not head.startswith(RRD_MAGIC):
+        raise ValueError(f"{path}: not a Rerun recording (the file does not start with {RRD_MAGIC.decode()})")
+    if len(head) < 64:
+        raise ValueError(f"{path}: empty Rerun recording ({len(head)} bytes: nothing was logged)")
+
+
+def read_columns(path: Path) -> dict[str, dict[str, list]]:
+    """entity path -> {"frame": [...], component column: [...]} for every temporal chunk of a .rrd file.
+
+    Static entities (the config) are returned with an empty "frame" list.
+    """
+    chunks = _read_chunks(path)
+    out: dict[str, dict[str, list]] = {}
+    for chunk in chunks:
+        batch = chunk.to_record_batch()
+        entity = chunk.entity_path
+        columns = out.setdefault(entity, {"frame": []})
+        names = batch.schema.names
+        if "frame" in names:
+            columns["frame"].extend(batch.column(names.index("frame")).to_pylist())
+        for name in names:
+            if name in ("frame", "time", "log_time", "rerun.controls.RowId"):
+                continue
+            columns.setdefault(name, []).extend(batch.column(names.index(name)).to_pylist())
+    for columns in out.values():  # chunks may arrive out of order: sort rows by frame
+        frames = columns["frame"]
+        if frames and any(b < a for a, b in zip(frames, frames[1:], strict=False)):
+            order = np.argsort(np.asarray(frames), kind="stable")
+            for key, values in columns.items():
+                if len(values) == len(order):
+                    columns[key] = [values[i] for i in order]
+    return out
+
+
+def any_values(columns: dict, entity: str, field: str) -> list:
+    """The values of one field of an AnyValues entity (read_columns), one per logged row."""
+    col = columns.get(entity, {})
+    return [v[0] if isinstance(v, list) and len(v) == 1 else v for v in col.get(field, [])]
