@@ -30,6 +30,7 @@ from pathlib import Path
 import numpy as np
 
 from console.ports import free_local_port
+from console.timings import PATH_PARTS  # the parts of frame -> web server (FrameTimings.frame_path_ms)
 
 CHROMIUM = "/usr/bin/chromium"
 CHROMIUM_ARGS = ["--headless=new", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
@@ -51,10 +52,6 @@ WATCH_JS = """
 """
 
 
-# The parts of frame -> web server, per displayed frame (ConsoleApp.frame_path_ms).
-PATH_PARTS = ("wait_for_model", "model", "policy", "to_gui", "gui")
-
-
 def _stats(values) -> dict:
     a = np.asarray(list(values), float)
     if a.size == 0:
@@ -64,7 +61,8 @@ def _stats(values) -> dict:
 
 def run(seconds: float = 20.0, stops: int = 10, checkpoint: str | None = None, policy_checkpoint: str | None = None,
         browser: bool = True, factories: dict | None = None, display: dict | None = None) -> dict:
-    from console.app import STALE_FRAME_STOP, ConsoleApp, ConsoleConfig
+    from console.app import ConsoleApp, ConsoleConfig
+    from console.autonomy import STALE_FRAME_STOP
     from console.modes import Mode
 
     runs = Path(tempfile.mkdtemp(prefix="bench-console-"))
@@ -99,10 +97,8 @@ def run(seconds: float = 20.0, stops: int = 10, checkpoint: str | None = None, p
         episodes: list[bool] = []  # episodes that ended while the policy drove (True: target reached)
         t0, f0, wall_t0_ms = time.monotonic(), app.frames_processed, time.time() * 1e3
         steps0 = app.latest_status.tick if app.latest_status else 0
-        app.display_latency_ms.clear()
-        app.model_latency_ms.clear()
-        app.frame_path_ms.clear()
-        app.result_gap_ms.clear()
+        timings = app.timings
+        timings.clear_frame_stats()
         stale_stops: list[str] = []
         app.modes.add_listener(lambda t: stale_stops.append(t.reason) if t.accepted and t.previous is Mode.AUTONOMOUS
                                and t.reason.startswith(STALE_FRAME_STOP) else None)
@@ -127,34 +123,34 @@ def run(seconds: float = 20.0, stops: int = 10, checkpoint: str | None = None, p
         out["control_rate_hz"] = app.latest_status.rate_hz if app.latest_status else None
         out["control_ticks"] = (app.latest_status.tick if app.latest_status else 0) - steps0
         out["policy_moved_mm"] = (app.latest_status.advance_mm - moved_mm) if app.latest_status else None
-        out["model_latency_ms"] = _stats(app.model_latency_ms)
-        out["frame_gap_ms"] = _stats(app.result_gap_ms)  # between processed frames: autonomy stops above the limit
+        out["model_latency_ms"] = _stats(timings.model_latency_ms)
+        out["frame_gap_ms"] = _stats(timings.result_gap_ms)  # between processed frames: autonomy stops above the limit
         out["stale_frame_limit_ms"] = app.config.stale_frame_s * 1e3
         out["stale_frame_stops"] = len(stale_stops)
-        out["frame_to_server_ms"] = _stats(app.display_latency_ms)
-        path = np.asarray(list(app.frame_path_ms), float).reshape(-1, 5)  # (frames, 5) ms
+        out["frame_to_server_ms"] = _stats(timings.display_latency_ms)
+        path = np.asarray(list(timings.frame_path_ms), float).reshape(-1, 5)  # (frames, 5) ms
         for i, name in enumerate(PATH_PARTS):
             out[f"path_{name}_ms"] = _stats(path[:, i])
         if page is not None:
             # Only frames the browser showed while the policy drove (not those of the page's first seconds).
             seen = [(t_ms, fid) for t_ms, fid in page.evaluate("() => window.__sf") if t_ms >= wall_t0_ms]
-            latencies = [t_ms - app.frame_wall_s[fid] * 1e3 for t_ms, fid in seen if fid in app.frame_wall_s]
+            latencies = [t_ms - timings.frame_wall_s[fid] * 1e3 for t_ms, fid in seen if fid in timings.frame_wall_s]
             out["frame_to_browser_ms"] = _stats(latencies)
-            out["path_server_to_browser_ms"] = _stats(t_ms - app.frame_shown_wall_s[fid] * 1e3 for t_ms, fid in seen
-                                                      if fid in app.frame_shown_wall_s)
+            out["path_server_to_browser_ms"] = _stats(t_ms - timings.frame_shown_wall_s[fid] * 1e3 for t_ms, fid in seen
+                                                      if fid in timings.frame_shown_wall_s)
             out["browser_frames_per_s"] = len(seen) / elapsed
         # --- STOP -> robot ---------------------------------------------------------------------------------
         seen_ms, ended_ms = [], []
         for _ in range(stops):
             app.request_autonomy()
             time.sleep(0.6)
-            acks = len(app.stop_acks)
+            acks = len(timings.stop_acks)
             app.press_stop("benchmark STOP")
             deadline = time.monotonic() + 5.0
-            while len(app.stop_acks) == acks and time.monotonic() < deadline:
+            while len(timings.stop_acks) == acks and time.monotonic() < deadline:
                 time.sleep(0.002)
-            if len(app.stop_acks) > acks:
-                ack = app.stop_acks[-1]
+            if len(timings.stop_acks) > acks:
+                ack = timings.stop_acks[-1]
                 seen_ms.append((ack.seen_s - ack.event_set_s) * 1e3)
                 ended_ms.append((ack.robot_stopped_s - ack.event_set_s) * 1e3)
             time.sleep(0.3)
@@ -179,7 +175,9 @@ def run_grbl_stop(stops: int = 10) -> dict:
     fake GRBL 1.1 board from hardware.grbl.fake (a real pseudo-terminal), jogging, then STOP."""
     import multiprocessing as mp
 
-    from console.control_process import ControlConfig, control_main, make_channels
+    from console.control.channels import make_channels
+    from console.control.config import ControlConfig
+    from console.control.loop import control_main
     from console.messages import MoveRequest, ResetStop, StopAck, WorkerEvent
     from hardware.grbl.fake import FakeGrbl
 
@@ -255,7 +253,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     args = parser.parse_args(argv)
     if not args.no_browser and not Path(CHROMIUM).exists():
-        print(f"bench_console: error: {CHROMIUM} not found (use --no-browser)", file=sys.stderr)
+        print(f"benchmarks.console: error: {CHROMIUM} not found (use --no-browser)", file=sys.stderr)
         return 2
     try:
         display = {k: v for k, v in (("display_size_px", args.display_px), ("jpeg_quality", args.jpeg_quality))
@@ -265,7 +263,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.grbl:
             out.update(run_grbl_stop(args.stops))
     except (RuntimeError, FileNotFoundError, ValueError, OSError) as error:
-        print(f"bench_console: error: {error}", file=sys.stderr)
+        print(f"benchmarks.console: error: {error}", file=sys.stderr)
         return 2
     if args.json:
         print(json.dumps(out))

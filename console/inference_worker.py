@@ -176,18 +176,20 @@ def console_agent(policy):
 def load_policy(config: InferenceConfig):
     if config.policy_factory is not None:
         return config.policy_factory(config)
-    from model.policy.spline import SplinePolicy
+    from model.policy.spline_policy import SplinePolicy
 
     return console_agent(SplinePolicy.load(config.policy_checkpoint or default_policy_checkpoint()))
 
 
 def default_policy_checkpoint() -> str:
     """The spline policy shipped in static/ (the same default as `splineformer navigate`)."""
-    from model.policy.agents import DEFAULT_SPLINE_POLICY
+    from model.checkpoint import config_path
+    from model.defaults import SPLINE_POLICY_CHECKPOINT
 
-    if not DEFAULT_SPLINE_POLICY.with_suffix(".json").exists():
-        raise FileNotFoundError(f"{DEFAULT_SPLINE_POLICY}.json: no shipped navigation policy; pass --policy-checkpoint")
-    return str(DEFAULT_SPLINE_POLICY)
+    if not config_path(SPLINE_POLICY_CHECKPOINT).exists():
+        raise FileNotFoundError(f"{config_path(SPLINE_POLICY_CHECKPOINT)}: no shipped navigation policy; "
+                                "pass --policy-checkpoint")
+    return str(SPLINE_POLICY_CHECKPOINT)
 
 
 # ------------------------------------------------------------------------------------------- the worker

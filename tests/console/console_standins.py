@@ -9,7 +9,7 @@ from types import SimpleNamespace
 
 import numpy as np
 
-from console.control_process import TickResult
+from console.control.plant import TickResult
 from console.messages import FrameMsg
 
 SIZE = 128

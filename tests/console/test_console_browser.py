@@ -20,7 +20,8 @@ pytest.importorskip("playwright.sync_api")
 from console_standins import TOY_FACTORIES, wait_for  # noqa: E402
 
 from common.paths import STATIC_DIR  # noqa: E402
-from console.app import STALE_FRAME_STOP, ConsoleApp, ConsoleConfig  # noqa: E402
+from console.app import ConsoleApp, ConsoleConfig  # noqa: E402
+from console.autonomy import STALE_FRAME_STOP  # noqa: E402
 from console.modes import Mode  # noqa: E402
 from console.ports import free_local_port  # noqa: E402
 
@@ -176,8 +177,8 @@ def test_wrong_passcode_controls_nothing(console, pages):
     page.get_by_text("Wrong passcode").wait_for(timeout=10000)
     assert not button(page, "TELEOP").is_visible()
     assert not button(page, "AUTONOMOUS").is_visible()
-    assert console.controller_id is None
-    assert all(not s.authenticated for s in console.sessions.values())
+    assert console.browsers.controller_id is None
+    assert all(not s.authenticated for s in console.browsers.sessions.values())
     assert console.modes.mode is Mode.IDLE, (console.modes.reason, list(console.warnings))
 
 
@@ -286,9 +287,9 @@ def test_stop_stops_within_one_tick_and_latches(console, pages):
     for _ in range(3):
         engage_autonomy(console, page, "autonomy again")
         since = len(console.transitions_seen)
-        acks = len(console.stop_latency_ms)
+        acks = len(console.timings.stop_latency_ms)
         button(page, "STOP").click()
-        wait_for(lambda acks=acks: len(console.stop_latency_ms) > acks, 5, "the control process to acknowledge STOP")
+        wait_for(lambda acks=acks: len(console.timings.stop_latency_ms) > acks, 5, "the control process to acknowledge STOP")
         change = last_change_to(console, Mode.STOPPED, since)
         if change is not None and change.previous is Mode.AUTONOMOUS:
             break
@@ -330,7 +331,7 @@ def test_controlling_browser_leaving_stops_autonomy(console, pages):
 
 
 def test_recording_holds_every_processed_frame(console):
-    from console.recorder import read_columns
+    from console.rrd_reader import read_columns
 
     console.close()
     path = console.run_path

@@ -11,7 +11,9 @@ import numpy as np
 import pytest
 from console_standins import wait_for
 
-from console.control_process import ControlConfig, ControlLoop, make_channels
+from console.control.channels import make_channels
+from console.control.config import ControlConfig
+from console.control.loop import ControlLoop
 from console.messages import MoveRequest
 
 FPS = 20.0

@@ -15,9 +15,12 @@ import time
 import pytest
 from console_standins import TOY_FACTORIES, ToyPlant, wait_for
 
-from console.app import STALE_FRAME_STOP, ConsoleApp, ConsoleConfig
+from console.app import ConsoleApp, ConsoleConfig
+from console.autonomy import STALE_FRAME_STOP
 from console.cli import main as cli_main
-from console.control_process import ControlConfig, ControlLoop, make_channels
+from console.control.channels import make_channels
+from console.control.config import ControlConfig
+from console.control.loop import ControlLoop
 from console.messages import CancelMoves, ControlStatus, MoveRequest, ResetStop, StopAck
 from console.modes import Mode
 
@@ -131,7 +134,7 @@ def toy_console(tmp_path):
 def test_dead_control_process_stops_and_says_so(toy_console):
     app = toy_console
     app.modes.request_teleop()
-    app.control_proc.kill()
+    app.workers.control_proc.kill()
     wait_for(lambda: app.worker_dead is not None, 10, "the console to notice")
     assert "control process died" in app.worker_dead
     assert app.modes.mode is Mode.STOPPED
@@ -142,7 +145,7 @@ def test_dead_control_process_stops_and_says_so(toy_console):
 def test_dead_inference_worker_stops_the_robot(toy_console):
     app = toy_console
     app.modes.request_teleop()
-    app.inference_proc.kill()
+    app.workers.inference_proc.kill()
     wait_for(lambda: app.worker_dead is not None, 10, "the console to notice")
     assert app.channels.stop_event.is_set()  # the robot is told to stop
     wait_for(lambda: app.latest_status is not None and app.latest_status.stopped, 5, "the loop to latch")
@@ -167,7 +170,7 @@ def test_autonomy_stops_when_frames_stop_and_the_policy_moves_no_more(toy_consol
     assert app.request_autonomy().accepted
     wait_for(lambda: any(s.applied_source == "policy" for s in list(app.status_history)), 10, "the policy driving")
     hung_s = time.monotonic()
-    os.kill(app.inference_proc.pid, signal.SIGSTOP)
+    os.kill(app.workers.inference_proc.pid, signal.SIGSTOP)
     try:
         wait_for(lambda: app.modes.mode is Mode.IDLE, 5, "autonomy to stop")
         stopped_s, reason = stops[-1]
@@ -177,13 +180,13 @@ def test_autonomy_stops_when_frames_stop_and_the_policy_moves_no_more(toy_consol
         assert all(s.applied_source == "none" for s in list(app.status_history) if s.tick_started_s > stopped_s)
         assert not app.request_autonomy().accepted  # still no fresh frame: refused
     finally:
-        os.kill(app.inference_proc.pid, signal.SIGCONT)
+        os.kill(app.workers.inference_proc.pid, signal.SIGCONT)
     wait_for(lambda: app.request_autonomy().accepted and app.modes.mode is Mode.AUTONOMOUS, 10, "autonomy again")
 
 
 def test_recording_and_export_as_demonstrations(tmp_path):
     from common.formats.demos import read_episodes
-    from console.recorder import read_columns
+    from console.rrd_reader import read_columns
 
     app = ConsoleApp(ConsoleConfig(http_port=0, runs_dir=tmp_path / "runs", control_factories=TOY_FACTORIES))
     app.start()
@@ -293,7 +296,7 @@ def test_a_video_source_that_ends_is_reported_not_fatal(tmp_path):
         assert app.planes == ("ap",)
         assert 1 <= app.frames_processed <= 10
         assert any("ended" in w for _, w in app.warnings)
-        assert app.worker_dead is None and app.inference_proc.is_alive() and app.control_proc.is_alive()
+        assert app.worker_dead is None and app.workers.inference_proc.is_alive() and app.workers.control_proc.is_alive()
         app.modes.request_teleop()
         assert app.operator_move((0.5, 0.0))  # the robot still answers the operator
     finally:
@@ -304,7 +307,7 @@ CRASH_SCRIPT = """
 import sys, time
 sys.path.insert(0, {standins!r})
 from console_standins import TOY_FACTORIES
-from console.app import STALE_FRAME_STOP, ConsoleApp, ConsoleConfig
+from console.app import ConsoleApp, ConsoleConfig
 
 if __name__ == "__main__":
     app = ConsoleApp(ConsoleConfig(http_port=0, runs_dir={runs!r}, control_factories=TOY_FACTORIES))
@@ -323,7 +326,7 @@ def test_a_crash_loses_at_most_about_a_second_of_recording(tmp_path):
     import sys
     from pathlib import Path
 
-    from console.recorder import read_columns
+    from console.rrd_reader import read_columns
 
     script = tmp_path / "crash.py"
     script.write_text(CRASH_SCRIPT.format(standins=str(Path(__file__).parent), runs=str(tmp_path / "runs")))
@@ -349,7 +352,7 @@ def test_a_crash_loses_at_most_about_a_second_of_recording(tmp_path):
 
 
 def test_a_new_episode_starts_a_new_recording(toy_console):
-    from console.recorder import read_columns
+    from console.rrd_reader import read_columns
 
     app = toy_console
     first = app.run_path

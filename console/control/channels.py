@@ -1,0 +1,59 @@
+"""The queues and shared flags the control process shares with the GUI and the inference worker."""
+
+from __future__ import annotations
+
+import contextlib
+import multiprocessing as mp
+import queue
+from dataclasses import dataclass
+
+from console.signals import SharedFlag, StopSignal, WakeFlag
+
+
+@dataclass
+class ControlChannels:
+    """Everything the control process shares with the others (all picklable for spawn)."""
+
+    commands: object  # mp.Queue of MoveRequest / CancelMoves / NewEpisode / ResetStop / Shutdown (bounded)
+    status: object  # mp.Queue of ControlStatus (bounded, oldest dropped)
+    events: object  # mp.Queue of StopAck / WorkerEvent (bounded, never dropped while there is room)
+    frames: object  # mp.Queue of FrameMsg to the inference worker (bounded, oldest dropped)
+    stop_event: object  # console.signals.StopSignal: STOP requested (latched until the GUI clears it)
+    stop_time: object  # RawValue("d"): monotonic time STOP was requested (= stop_event.set_time)
+    shutdown: object  # console.signals.SharedFlag: leave the loop
+    position: object  # RawArray("d", 3): advance_mm, rotate_deg, known (read by the inference worker)
+    frame_request: object = None  # console.signals.WakeFlag: the model wants the next frame (frames_on_demand)
+
+
+def make_channels(ctx=None, frame_queue_size: int = 2) -> ControlChannels:
+    ctx = ctx or mp.get_context("spawn")
+    stop = StopSignal(ctx)
+    return ControlChannels(
+        commands=ctx.Queue(maxsize=64),
+        status=ctx.Queue(maxsize=32),
+        events=ctx.Queue(maxsize=256),
+        frames=ctx.Queue(maxsize=frame_queue_size),
+        stop_event=stop,
+        stop_time=stop.set_time,
+        shutdown=SharedFlag(ctx),
+        position=ctx.RawArray("d", 3),
+        frame_request=WakeFlag(ctx),
+    )
+
+
+def put_latest(q: mp.Queue, item) -> bool:
+    """Put without blocking; when the queue is full drop its oldest item (stale frames go first)."""
+    for _ in range(3):
+        try:
+            q.put_nowait(item)
+            return True
+        except queue.Full:
+            with contextlib.suppress(queue.Empty):
+                q.get_nowait()
+    return False
+
+
+def put_nowait(q: mp.Queue, item) -> None:
+    """Put without blocking; when the queue is full the item is dropped."""
+    with contextlib.suppress(queue.Full):
+        q.put_nowait(item)

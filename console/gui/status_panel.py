@@ -1,0 +1,84 @@
+"""The status table, the warnings list and the past runs (refreshed 4 times a second, sent when changed)."""
+
+from __future__ import annotations
+
+import html
+import time
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from console.app import ConsoleApp
+    from console.sessions import ClientSession
+
+RUNS_LISTED_EVERY_S = 5.0  # the past runs are listed again this often (a directory listing)
+RUNS_SHOWN = 10  # the newest this many recordings
+
+
+def _fmt(value, spec: str, unit: str = "") -> str:
+    return "–" if value is None else f"{value:{spec}}{unit}"
+
+
+def refresh_status(app: ConsoleApp, session: ClientSession) -> None:
+    w = session.widgets
+    if w is None or not session.authenticated:
+        return
+    s = app.status_snapshot()
+    action = s["policy_action"]
+    stop_ms = s["stop_latency_ms"][-1] if s["stop_latency_ms"] else None
+    disp = s["display_latency_ms"]
+    disp_ms = sorted(disp)[len(disp) // 2] if disp else None
+    robot = "connected" if s["robot_connected"] else "**NOT CONNECTED**"
+    lines = [
+        "| | |\n|---|---|",
+        f"| Robot | {app.config.robot} · {robot} · {s['robot_state']}{' · STOP latched' if s['stopped_latch'] else ''} |",
+        f"| Position | {_fmt(s['advance_mm'], '.1f', ' mm')} · {_fmt(s['rotate_deg'], '.1f', '°')} |",
+        f"| Target | {s['target'].upper()} · distance {_fmt(s['distance_to_target_mm'], '.1f', ' mm')} |",
+        f"| Tip force | {_fmt(s['tip_force_n'], '.2f', ' N')} |",
+        f"| Frames | {s['fps']:.1f} /s · {s['frames_processed']} shown · {s['frames_dropped']} stale dropped |",
+        f"| Control loop | {s['control_rate_hz']:.1f} Hz |",
+        f"| Model latency | {_fmt(s['model_latency_ms'], '.1f', ' ms')} (all planes) |",
+        f"| Frame → web server | {_fmt(disp_ms, '.0f', ' ms')} (median, acquired → handed to viser) |",
+        "| Policy action | "
+        + ("–" if action is None else f"advance {action[0]:+.2f} · rotate {action[1]:+.2f}")
+        + (f" · **stall recovery: {s['policy_rule']}**" if s["policy_rule"] else "")
+        + f" · {_fmt(s['policy_latency_ms'], '.1f', ' ms')} |",
+        f"| Last STOP → robot | {_fmt(stop_ms, '.1f', ' ms')} |",
+        f"| Recording | {'off' if not s['recording'] else Path(s['recording']).name + ' · ' + str(s['frames_recorded']) + ' frames'} |",
+    ]
+    if app.source_note:
+        lines.append(f"| Source | {html.escape(app.source_note)} |")
+    if app.joystick is not None:
+        js = app.joystick
+        lines.append(f"| Joystick | {html.escape(js.device_name or '?')} · "
+                     f"{'connected' if js.connected else '**LOST**'} |")
+    text = "\n".join(lines)
+    if w.shown_status != text:
+        w.shown_status = text
+        w.status.content = text
+    warnings = list(app.warnings)
+    if app.worker_dead:
+        warnings.append((time.strftime("%H:%M:%S"), f"WORKER FAILED: {app.worker_dead}"))
+    warnings_text = "\n".join(f"- `{stamp}` {html.escape(note)}" for stamp, note in reversed(warnings)) or "none"
+    if w.shown_warnings != warnings_text:
+        w.shown_warnings = warnings_text
+        w.warnings.content = warnings_text
+    now = time.monotonic()
+    if now - w.runs_listed_s > RUNS_LISTED_EVERY_S:
+        w.runs_listed_s = now
+        w.runs.content = runs_markdown(app)
+
+
+def runs_markdown(app: ConsoleApp) -> str:
+    """The newest recordings in runs_dir, each with the command that reviews it."""
+    runs_dir = Path(app.config.runs_dir)
+    files = (sorted(runs_dir.glob("*.rrd"), key=lambda p: p.stat().st_mtime, reverse=True)[:RUNS_SHOWN]
+             if runs_dir.is_dir() else [])
+    if not files:
+        return "no runs yet"
+    lines = []
+    for path in files:
+        current = " (recording now)" if app.run_path and path.resolve() == Path(app.run_path).resolve() else ""
+        size_mb = path.stat().st_size / 1e6
+        lines.append(f"- `splineformer review {path}`{current} · {size_mb:.1f} MB")
+    return "\n".join(lines)

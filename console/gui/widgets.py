@@ -1,0 +1,173 @@
+"""One browser's widgets (`ClientWidgets`, one field per widget) and where they sit on the page.
+
+The frames get their own large panel docked left; the controls stay in the main panel on the right.
+"""
+
+from __future__ import annotations
+
+import contextlib
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+from console.config import ConsoleConfig
+from console.gui.mode_panel import mode_html
+from console.gui.passcode import passcode_mask_css
+
+if TYPE_CHECKING:
+    from viser import (
+        GuiButtonHandle,
+        GuiCheckboxHandle,
+        GuiDropdownHandle,
+        GuiFolderHandle,
+        GuiHtmlHandle,
+        GuiImageHandle,
+        GuiMarkdownHandle,
+        GuiSliderHandle,
+        GuiTabHandle,
+        GuiTextHandle,
+        PanelHandle,
+    )
+
+MAX_TOKENS = 23  # the attention map dropdown offers the encoder and these many decoder tokens
+MAIN_PANEL_WIDTH_PX = 420
+
+
+@dataclass
+class ClientWidgets:
+    """Every widget of one browser's page. Fields that are None were not made for this console's setup."""
+
+    title: GuiMarkdownHandle
+    # Unlock (only with a passcode)
+    unlock_folder: GuiFolderHandle | None
+    passcode: GuiTextHandle | None
+    passcode_mask: GuiHtmlHandle | None  # a <style> that shows the passcode box as dots
+    unlock: GuiButtonHandle | None
+    unlock_note: GuiMarkdownHandle | None
+    # Mode and control
+    mode: GuiHtmlHandle
+    role: GuiMarkdownHandle  # holds control / view only / locked
+    take_control: GuiButtonHandle
+    release_control: GuiButtonHandle
+    stop: GuiButtonHandle
+    reset_stop: GuiButtonHandle
+    teleop: GuiButtonHandle
+    autonomous: GuiButtonHandle
+    idle: GuiButtonHandle
+    target: GuiDropdownHandle
+    new_episode: GuiButtonHandle | None  # only with the simulated robot
+    # The frames panel
+    frames_panel: PanelHandle
+    frames_tab: GuiTabHandle
+    stop_big: GuiButtonHandle
+    mode_big: GuiHtmlHandle
+    frame_info: GuiMarkdownHandle
+    # Jog
+    jog_folder: GuiFolderHandle
+    joystick_reconnect: GuiButtonHandle | None  # only with --joystick
+    jog_speed: GuiSliderHandle
+    advance: GuiButtonHandle
+    retract: GuiButtonHandle
+    rotate_ccw: GuiButtonHandle
+    rotate_cw: GuiButtonHandle
+    # Overlay
+    overlay_folder: GuiFolderHandle
+    show_spline: GuiCheckboxHandle
+    show_attention: GuiCheckboxHandle
+    attention_map: GuiDropdownHandle
+    attention_opacity: GuiSliderHandle
+    # Status, warnings, past runs
+    status_folder: GuiFolderHandle
+    status: GuiMarkdownHandle
+    warnings_folder: GuiFolderHandle
+    warnings: GuiMarkdownHandle
+    runs_folder: GuiFolderHandle
+    runs: GuiMarkdownHandle
+    # What was last sent (only changes are sent again)
+    frame_image: GuiImageHandle | None = None  # made on the first frame, again when its size changes
+    frame_shape: tuple | None = None  # (H, W, 3) of frame_image
+    shown_frame_info: str | None = None
+    shown_status: str | None = None
+    shown_warnings: str | None = None
+    runs_listed_s: float = 0.0  # monotonic time the past runs were last listed
+
+    def shown_when_unlocked(self) -> list:
+        """The widgets a locked browser must not see."""
+        return [w for w in (self.mode, self.role, self.stop, self.reset_stop, self.teleop, self.autonomous,
+                            self.idle, self.target, self.new_episode, self.frames_panel, self.jog_folder,
+                            self.overlay_folder, self.status_folder, self.warnings_folder, self.runs_folder)
+                if w is not None]
+
+    def controls(self) -> list:
+        """The inputs only the browser that holds control may use."""
+        return [w for w in (self.reset_stop, self.teleop, self.autonomous, self.idle, self.target,
+                            self.new_episode, self.joystick_reconnect, self.advance, self.retract,
+                            self.rotate_ccw, self.rotate_cw, self.jog_speed)
+                if w is not None]
+
+
+def add_widgets(gui, config: ConsoleConfig, target: str, runs_markdown: str) -> ClientWidgets:
+    """Make every widget on one browser's page (`gui`: its viser ClientHandle.gui), in page order."""
+    title = gui.add_markdown("### SplineFormer console", order=0)
+    unlock_folder = passcode = passcode_mask = unlock = unlock_note = None
+    if config.passcode is not None:
+        with gui.add_folder("Unlock", order=1) as unlock_folder:
+            passcode = gui.add_text("Passcode", "", hint="the passcode the console was started with")
+            passcode_mask = gui.add_html(passcode_mask_css(passcode))
+            unlock = gui.add_button("Unlock", icon=None)
+            unlock_note = gui.add_markdown("Enter the passcode to view and control.")
+    mode = gui.add_html(mode_html("IDLE", "starting"), order=2)
+    role = gui.add_markdown("", order=3)
+    take_control = gui.add_button("Take control", order=4, visible=False)
+    release_control = gui.add_button("Release control", order=9.5, visible=False, color="gray",
+                                     hint="let another browser take control (motion stops)")
+    stop = gui.add_button("STOP", color="red", order=5, hint="emergency stop: latches until Reset stop")
+    reset_stop = gui.add_button("Reset stop", order=6, color="gray")
+    teleop = gui.add_button("TELEOP", color="green", order=7.1, hint="operator drives (jog buttons, joystick)")
+    autonomous = gui.add_button("AUTONOMOUS", color="blue", order=7.2, hint="the policy drives; any jog overrides")
+    idle = gui.add_button("IDLE (hold still)", color="gray", order=7.3)
+    target_choice = gui.add_dropdown("Target", ("BCA", "LCCA"), initial_value=target.upper(), order=8)
+    new_episode = None
+    if config.robot == "sim":
+        new_episode = gui.add_button("New episode (simulator)", order=9, color="gray")
+    frames_panel = gui.add_panel()
+    with frames_panel.add_tab("Fluoroscopy") as frames_tab:
+        stop_big = gui.add_button("STOP", color="red", hint="emergency stop: latches until Reset stop")
+        mode_big = gui.add_html(mode_html("IDLE", "starting"))
+        frame_info = gui.add_markdown("waiting for the first frame ...")
+    with contextlib.suppress(Exception):
+        frames_panel.dock_left()
+        frames_panel.set_width(2 * config.display_size_px + 60)  # two planes side by side at their display size
+        gui.main_panel.dock_right()
+        gui.main_panel.set_width(MAIN_PANEL_WIDTH_PX)
+    with gui.add_folder("Jog (hold)", order=20) as jog_folder:
+        joystick_reconnect = None
+        if config.joystick is not None:
+            joystick_reconnect = gui.add_button("Reconnect joystick", color="gray")
+        jog_speed = gui.add_slider("Jog speed", min=0.1, max=1.0, step=0.05, initial_value=0.5)
+        advance = gui.add_button("Advance", icon=None)
+        retract = gui.add_button("Retract")
+        rotate_ccw = gui.add_button("Rotate CCW")
+        rotate_cw = gui.add_button("Rotate CW")
+    with gui.add_folder("Overlay", order=30, expand_by_default=False) as overlay_folder:
+        show_spline = gui.add_checkbox("Spline, control points, tip", True)
+        show_attention = gui.add_checkbox("Attention heatmap", False)
+        attention_map = gui.add_dropdown(
+            "Map", ["encoder"] + [f"token {i}" for i in range(MAX_TOKENS)], initial_value="encoder")
+        attention_opacity = gui.add_slider("Opacity", min=0.0, max=1.0, step=0.05, initial_value=0.45)
+    with gui.add_folder("Status", order=40) as status_folder:
+        status = gui.add_markdown("starting ...")
+    with gui.add_folder("Warnings", order=50) as warnings_folder:
+        warnings = gui.add_markdown("none")
+    with gui.add_folder("Past runs", order=60, expand_by_default=False) as runs_folder:
+        runs = gui.add_markdown(runs_markdown)
+    return ClientWidgets(
+        title=title, unlock_folder=unlock_folder, passcode=passcode, passcode_mask=passcode_mask, unlock=unlock,
+        unlock_note=unlock_note, mode=mode, role=role, take_control=take_control, release_control=release_control,
+        stop=stop, reset_stop=reset_stop, teleop=teleop, autonomous=autonomous, idle=idle, target=target_choice,
+        new_episode=new_episode, frames_panel=frames_panel, frames_tab=frames_tab, stop_big=stop_big,
+        mode_big=mode_big, frame_info=frame_info, jog_folder=jog_folder, joystick_reconnect=joystick_reconnect,
+        jog_speed=jog_speed, advance=advance, retract=retract, rotate_ccw=rotate_ccw, rotate_cw=rotate_cw,
+        overlay_folder=overlay_folder, show_spline=show_spline, show_attention=show_attention,
+        attention_map=attention_map, attention_opacity=attention_opacity, status_folder=status_folder,
+        status=status, warnings_folder=warnings_folder, warnings=warnings, runs_folder=runs_folder, runs=runs,
+    )

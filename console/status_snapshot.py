@@ -1,0 +1,41 @@
+"""The numbers on the console's status panel, as one dict (also read by tests)."""
+
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from console.app import ConsoleApp
+
+
+def status_snapshot(app: ConsoleApp) -> dict:
+    status = app.latest_status
+    result = app.latest_result
+    policy = app.last_policy
+    return {
+        "mode": app.modes.mode.value,
+        "mode_reason": app.modes.reason,
+        "robot_connected": bool(status and status.connected),
+        "robot_state": status.state if status else "Unknown",
+        "advance_mm": status.advance_mm if status else None,
+        "rotate_deg": status.rotate_deg if status else None,
+        "control_rate_hz": status.rate_hz if status else 0.0,
+        "stopped_latch": bool(status and status.stopped),
+        "fps": app.timings.fps,
+        "frames_processed": app.frames_processed,
+        "frames_dropped": app.frames_dropped,
+        "model_latency_ms": result.model_latency_ms if result else None,
+        "policy_latency_ms": policy.latency_ms if policy else None,
+        "policy_action": policy.action if policy else None,
+        "policy_note": policy.note if policy else None,
+        "policy_rule": policy.rule if policy else None,
+        "distance_to_target_mm": status.distance_to_target_mm if status else None,
+        "tip_force_n": status.tip_force_n if status else None,
+        "recording": str(app.run_path) if app.run_path else None,
+        "frames_recorded": app.recorder.frames_recorded if app.recorder else 0,
+        "stop_latency_ms": list(app.timings.stop_latency_ms),
+        "display_latency_ms": list(app.timings.display_latency_ms),
+        "warnings": [w for _, w in app.warnings],
+        "worker_dead": app.worker_dead,
+        "target": app.target,
+    }
