@@ -27,7 +27,7 @@ def is_loopback(host: str) -> bool:
 class ConsoleConfig:
     """Everything `splineformer console` can set. Validated on creation."""
 
-    source: str = "sim"  # sim | video path | image folder | capture:N (see console.sources)
+    source: str = "sim"  # sim | video path | image folder | capture:N (see hardware.sources)
     robot: str = "sim"  # sim | grbl
     serial_port: str | None = None  # GRBL serial device
     joystick: str | None = None  # None = no joystick; "" or a name/index = use a game controller

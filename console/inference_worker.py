@@ -33,7 +33,7 @@ class InferenceConfig:
     checkpoint: str | None = None  # shape model checkpoint (None = the one shipped in static/)
     policy_checkpoint: str | None = None  # navigation policy checkpoint (None = the one shipped in static/)
     use_policy: bool = True  # load a policy (AUTONOMOUS needs one)
-    source: str = "sim"  # "sim" (frames from the control process) or a source spec (see console.sources)
+    source: str = "sim"  # "sim" (frames from the control process) or a source spec (see hardware.sources)
     attention_size_px: int = 64  # attention maps are sent to the GUI at this coarse size (uint8)
     attention_every_s: float = 1.0  # attention maps once per this for the recording (every frame while shown)
     torch_threads: int = 1  # CPU threads for torch in this worker
@@ -220,8 +220,9 @@ class _SourceReader(threading.Thread):
         self.latest: queue.Queue = queue.Queue(maxsize=1)
 
     def run(self) -> None:
-        from console.sources import open_source, to_frame_msg
+        from console.messages import to_frame_msg
         from hardware.frames import FrameSourceEnded
+        from hardware.sources import open_source
 
         try:
             source = open_source(self.spec)

@@ -7,9 +7,12 @@ processes) unless the name says otherwise.
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass, field
 
 import numpy as np
+
+from hardware.frames import Frame
 
 # --- GUI -> control process ---------------------------------------------------------------------------
 
@@ -151,3 +154,16 @@ class InferenceResult:
     policy_note: str | None = None  # why the policy gave no action for this frame (None when it acted)
     policy_ran: bool = False  # the policy was asked on this frame (once per simulator step; every frame otherwise)
     policy_rule: str | None = None  # the stall recovery's phase when it, not the network, gave the action
+
+
+def to_frame_msg(frame: Frame, target: str | None = None) -> FrameMsg:
+    """A live source's frame (hardware.sources) as the console's message, stamped with its arrival time."""
+    return FrameMsg(
+        frame_id=int(frame.frame_id),
+        acquired_s=time.monotonic(),
+        images=dict(frame.images),
+        target=target,
+        target_px={k: np.asarray(v, float) for k, v in frame.target_px.items()},
+        route_px={k: np.asarray(v, float) for k, v in frame.route_px.items()},
+        distance_to_target_mm=frame.distance_to_target_mm,
+    )

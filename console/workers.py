@@ -44,7 +44,7 @@ class WorkerProcesses:
             env_options=env_options, plant_factory=factories.get("plant"),
         )
         if cfg.source != "sim":
-            from console.sources import parse_source
+            from hardware.sources import parse_source
 
             parse_source(cfg.source)  # a bad --source fails here, before anything starts
         self.inference_channels = make_inference_channels(self.ctx, self.channels.frames)

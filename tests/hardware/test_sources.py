@@ -4,16 +4,16 @@ import cv2
 import numpy as np
 import pytest
 
-from console.sources import (
+from console.messages import to_frame_msg
+from hardware.frames import FrameSourceEnded
+from hardware.sources import (
     CaptureSource,
     ImageFolderSource,
     VideoFileSource,
     open_source,
     parse_source,
-    to_frame_msg,
     to_gray,
 )
-from hardware.frames import FrameSourceEnded
 
 
 def write_video(path, frames=5, size=(64, 48)):

@@ -1,4 +1,4 @@
-"""Frame sources for the console (hardware.frames.FrameSource): video file, image folder, capture device.
+"""Frame sources (hardware.frames.FrameSource): video file, image folder, capture device.
 
 The simulator is not here: its frames come from the environment that the control process steps.
 
@@ -24,7 +24,6 @@ from pathlib import Path
 
 import numpy as np
 
-from console.messages import FrameMsg
 from hardware.frames import Frame, FrameSource, FrameSourceEnded
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
@@ -245,16 +244,4 @@ def open_source(spec: str) -> FrameSource:
         except OSError:
             ap.close()
             raise
-    raise ValueError("the simulator source lives in the control process, not in console.sources")
-
-
-def to_frame_msg(frame: Frame, target: str | None = None) -> FrameMsg:
-    return FrameMsg(
-        frame_id=int(frame.frame_id),
-        acquired_s=time.monotonic(),
-        images=dict(frame.images),
-        target=target,
-        target_px={k: np.asarray(v, float) for k, v in frame.target_px.items()},
-        route_px={k: np.asarray(v, float) for k, v in frame.route_px.items()},
-        distance_to_target_mm=frame.distance_to_target_mm,
-    )
+    raise ValueError("the simulator source lives in the control process, not in hardware.sources")
