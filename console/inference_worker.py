@@ -12,18 +12,16 @@ from __future__ import annotations
 import contextlib
 import gc
 import multiprocessing
-import os
 import queue
 import threading
 import time
-import traceback
 from dataclasses import dataclass
 
 import numpy as np
 
 from common.agent import AgentRefusal, Observation
 from console.messages import FrameMsg, InferenceResult, PlanePrediction, WorkerEvent
-from console.signals import SharedFlag, leave_on_signals
+from console.signals import SharedFlag, run_worker
 
 
 @dataclass(frozen=True)
@@ -382,13 +380,4 @@ class InferenceLoop:
 
 def inference_main(config: InferenceConfig, channels: InferenceChannels) -> None:
     """Process entry point (spawn). A failure is reported on the events queue before the process exits."""
-    leave_on_signals(channels.shutdown)
-    try:
-        InferenceLoop(config, channels).run()
-    except BaseException as error:  # noqa: BLE001 - the GUI must learn why the model died
-        detail = "".join(traceback.format_exception_only(type(error), error)).strip()
-        with contextlib.suppress(Exception):
-            channels.events.put(WorkerEvent("inference", "error", f"inference worker failed: {detail}"), timeout=1.0)
-        if os.environ.get("SPLINEFORMER_DEBUG"):
-            traceback.print_exc()
-        raise SystemExit(1) from None
+    run_worker(lambda: InferenceLoop(config, channels).run(), channels, "inference", "inference worker failed")

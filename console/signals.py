@@ -13,6 +13,10 @@ import contextlib
 import os
 import signal
 import time
+import traceback
+from collections.abc import Callable
+
+from console.messages import WorkerEvent
 
 POLL_S = 0.002  # how often a waiting SharedFlag looks again
 
@@ -99,3 +103,19 @@ def leave_on_signals(shutdown: SharedFlag) -> None:
     GUI process shuts the workers down in order."""
     signal.signal(signal.SIGTERM, lambda _signum, _frame: shutdown.set())
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+
+
+def run_worker(run: Callable[[], None], channels, source: str, failure: str) -> None:
+    """The body of a worker process (spawn): `run()` until shutdown. SIGTERM ends it the clean way; any
+    failure is reported on `channels.events` as `WorkerEvent(source, "error", "<failure>: <why>")` before
+    the process exits with status 1, so the GUI learns why the worker died."""
+    leave_on_signals(channels.shutdown)
+    try:
+        run()
+    except BaseException as error:  # noqa: BLE001 - reported, then the process exits
+        detail = "".join(traceback.format_exception_only(type(error), error)).strip()
+        with contextlib.suppress(Exception):
+            channels.events.put(WorkerEvent(source, "error", f"{failure}: {detail}"), timeout=1.0)
+        if os.environ.get("SPLINEFORMER_DEBUG"):
+            traceback.print_exc()
+        raise SystemExit(1) from None

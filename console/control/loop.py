@@ -10,11 +10,9 @@ from __future__ import annotations
 
 import contextlib
 import multiprocessing as mp
-import os
 import queue
 import threading
 import time
-import traceback
 
 import numpy as np
 
@@ -33,7 +31,7 @@ from console.messages import (
     StopAck,
     WorkerEvent,
 )
-from console.signals import leave_on_signals
+from console.signals import run_worker
 
 
 def make_plant(config: ControlConfig):
@@ -256,13 +254,4 @@ class ControlLoop:
 
 def control_main(config: ControlConfig, channels: ControlChannels) -> None:
     """Process entry point (spawn). Any failure is reported on the events queue before the process exits."""
-    leave_on_signals(channels.shutdown)
-    try:
-        ControlLoop(config, channels).run()
-    except BaseException as error:  # noqa: BLE001 - the GUI must learn why the robot process died
-        detail = "".join(traceback.format_exception_only(type(error), error)).strip()
-        with contextlib.suppress(Exception):
-            channels.events.put(WorkerEvent("control", "error", f"control process failed: {detail}"), timeout=1.0)
-        if os.environ.get("SPLINEFORMER_DEBUG"):
-            traceback.print_exc()
-        raise SystemExit(1) from None
+    run_worker(lambda: ControlLoop(config, channels).run(), channels, "control", "control process failed")

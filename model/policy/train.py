@@ -73,15 +73,9 @@ def train_spline_policy(arrays: PolicyArrays, config: PolicyConfig, train: Train
             count += len(b)
         sched.step()
         val_loss = _evaluate(net, tc, tp, ta, idx_val, config.pooled_dim > 0, train.rotation_weight)
-        history.append({"epoch": epoch + 1, "train_loss": total / max(count, 1), "val_loss": val_loss})
-        log(f"epoch {epoch + 1}/{train.epochs} train {total / max(count, 1):.4f} val {val_loss:.4f}")
-        score = val_loss if idx_val.size else total / max(count, 1)
-        if score < best:
-            best = score
-            policy.meta.update({"epoch": epoch + 1, "val_loss": val_loss if idx_val.size else None,
-                                "train_loss": total / max(count, 1)})
-            net.eval()
-            policy.save(Path(out_dir) / "policy")
+        net.eval()
+        best = _end_epoch(policy, history, log, epoch=epoch, epochs=train.epochs, train_loss=total / max(count, 1),
+                          val_loss=val_loss, has_val=bool(idx_val.size), best=best, out_dir=out_dir)
     policy.meta["train_seconds"] = round(time.monotonic() - start, 1)
     (Path(out_dir) / "history.json").write_text(json.dumps(history, indent=1))
     best_policy = SplinePolicy.load(Path(out_dir) / "policy")
@@ -99,6 +93,20 @@ def _optimizer_step(net, opt, loss) -> float:
     torch.nn.utils.clip_grad_norm_(net.parameters(), 1.0)
     opt.step()
     return float(loss.detach())
+
+
+def _end_epoch(policy, history: list, log, *, epoch: int, epochs: int, train_loss: float, val_loss: float,
+               has_val: bool, best: float, out_dir: Path) -> float:
+    """Log epoch `epoch` (from 0) and save the policy when its score (the validation loss, else the training
+    loss) is the best so far; returns the best score."""
+    history.append({"epoch": epoch + 1, "train_loss": train_loss, "val_loss": val_loss})
+    log(f"epoch {epoch + 1}/{epochs} train {train_loss:.4f} val {val_loss:.4f}")
+    score = val_loss if has_val else train_loss
+    if not score < best:  # a NaN score is never the best
+        return best
+    policy.meta.update({"epoch": epoch + 1, "val_loss": val_loss if has_val else None, "train_loss": train_loss})
+    policy.save(Path(out_dir) / "policy")
+    return score
 
 
 def _evaluate(net, tc, tp, ta, idx, use_pooled: bool, rotation_weight: float) -> float:
@@ -160,14 +168,8 @@ def train_image_bc(frames: np.ndarray, side: np.ndarray, actions: np.ndarray, se
                     f, s, a = batch(b)
                     acc += _action_mse(net.actions(f, s), a) * len(b)
                 val_loss = acc / idx_val.size
-        history.append({"epoch": epoch + 1, "train_loss": total / max(count, 1), "val_loss": val_loss})
-        log(f"epoch {epoch + 1}/{train.epochs} train {total / max(count, 1):.4f} val {val_loss:.4f}")
-        score = val_loss if idx_val.size else total / max(count, 1)
-        if score < best:
-            best = score
-            policy.meta.update({"epoch": epoch + 1, "val_loss": val_loss if idx_val.size else None,
-                                "train_loss": total / max(count, 1)})
-            policy.save(Path(out_dir) / "policy")
+        best = _end_epoch(policy, history, log, epoch=epoch, epochs=train.epochs, train_loss=total / max(count, 1),
+                          val_loss=val_loss, has_val=bool(idx_val.size), best=best, out_dir=out_dir)
     seconds = round(time.monotonic() - start, 1)
     (Path(out_dir) / "history.json").write_text(json.dumps(history, indent=1))
     best_policy = ImageBCPolicy.load(Path(out_dir) / "policy")
