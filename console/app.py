@@ -33,8 +33,10 @@ from console.gui.client import build_client_gui
 from console.gui.mode_panel import refresh_mode
 from console.gui.status_panel import refresh_status
 from console.inference_worker import AttentionWanted, PolicyDriving, PolicyPoke, PolicyTarget
+from console.joystick_bridge import start_bridge
 from console.messages import CancelMoves, ControlStatus, InferenceResult, MoveRequest, NewEpisode, ResetStop
 from console.modes import Mode, ModeMachine, Transition
+from console.recorder import RunRecorder, run_path
 from console.sessions import BrowserSessions, ClientSession
 from console.status_snapshot import status_snapshot
 from console.timings import FrameTimings
@@ -102,8 +104,6 @@ class ConsoleApp:
         cfg = self.config
         self.workers.prepare()
         if cfg.record:
-            from console.recorder import RunRecorder, run_path
-
             self.run_path = run_path(cfg.runs_dir)
             self.recorder = RunRecorder(self.run_path, cfg.summary())
         self.workers.start()
@@ -136,8 +136,6 @@ class ConsoleApp:
         self.server.on_client_disconnect(self._on_disconnect)
 
     def _start_joystick(self, name: str) -> None:
-        from console.joystick_bridge import start_bridge
-
         self.joystick, thread = start_bridge(name, self)  # raises OSError with a clear message if absent
         self._threads.append(thread)
         self._warn(f"joystick: {self.joystick.device_name} (hold the dead-man button to drive)")
@@ -281,8 +279,6 @@ class ConsoleApp:
         """One recording per procedure: a new episode starts a new runs/<timestamp>.rrd."""
         if self.recorder is None:
             return
-        from console.recorder import RunRecorder, run_path
-
         old = self.recorder
         self.run_path = run_path(self.config.runs_dir)
         self.recorder = RunRecorder(self.run_path, {**self.config.summary(), "seed": self.seed, "target": self.target})

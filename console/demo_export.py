@@ -6,6 +6,7 @@ from pathlib import Path
 
 import numpy as np
 
+from common.formats.demos import DemoEpisode, DemoStep, write_episode
 from console.rrd_reader import any_values, read_columns
 
 
@@ -20,8 +21,6 @@ def export_demonstrations(rrd_path: Path, out_dir: Path, *, episode: int | None 
     `splineformer train-policy` needs.
     """
     import cv2
-
-    from common.formats.demos import DemoEpisode, DemoStep, write_episode
 
     columns = read_columns(rrd_path)
     planes = sorted({e.strip("/").split("/")[0] for e in columns if e.strip("/").endswith("/image")},

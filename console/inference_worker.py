@@ -20,8 +20,14 @@ from dataclasses import dataclass
 import numpy as np
 
 from common.agent import AgentRefusal, Observation
-from console.messages import FrameMsg, InferenceResult, PlanePrediction, WorkerEvent
+from console.messages import FrameMsg, InferenceResult, PlanePrediction, WorkerEvent, to_frame_msg
 from console.signals import SharedFlag, run_worker
+from hardware.frames import FrameSourceEnded
+from hardware.sources import open_source
+from model.checkpoint import config_path
+from model.defaults import SPLINE_POLICY_CHECKPOINT
+from model.policy.agents import SplineAgent
+from model.policy.spline_policy import SplinePolicy
 
 
 @dataclass(frozen=True)
@@ -137,7 +143,7 @@ def to_plane_prediction(prediction, size_px: int) -> PlanePrediction:
 def load_predictor(config: InferenceConfig):
     if config.predictor_factory is not None:
         return config.predictor_factory(config)
-    from model.shape.predictor import ShapePredictor
+    from model.shape.predictor import ShapePredictor  # torch loads in the worker process only
 
     return ShapePredictor.load(config.checkpoint)
 
@@ -164,8 +170,6 @@ def policy_answer(agent, frame: FrameMsg, raw: dict, position: tuple[float, floa
 def console_agent(policy):
     """The console's agent for a spline policy: it acts on the worker's own predictions (no second shape
     model) and drives only when the console says its moves are executed (AUTONOMOUS)."""
-    from model.policy.agents import SplineAgent
-
     agent = SplineAgent(policy)
     agent.set_driving(False)
     return agent
@@ -174,16 +178,11 @@ def console_agent(policy):
 def load_policy(config: InferenceConfig):
     if config.policy_factory is not None:
         return config.policy_factory(config)
-    from model.policy.spline_policy import SplinePolicy
-
     return console_agent(SplinePolicy.load(config.policy_checkpoint or default_policy_checkpoint()))
 
 
 def default_policy_checkpoint() -> str:
     """The spline policy shipped in static/ (the same default as `splineformer navigate`)."""
-    from model.checkpoint import config_path
-    from model.defaults import SPLINE_POLICY_CHECKPOINT
-
     if not config_path(SPLINE_POLICY_CHECKPOINT).exists():
         raise FileNotFoundError(f"{config_path(SPLINE_POLICY_CHECKPOINT)}: no shipped navigation policy; "
                                 "pass --policy-checkpoint")
@@ -218,10 +217,6 @@ class _SourceReader(threading.Thread):
         self.latest: queue.Queue = queue.Queue(maxsize=1)
 
     def run(self) -> None:
-        from console.messages import to_frame_msg
-        from hardware.frames import FrameSourceEnded
-        from hardware.sources import open_source
-
         try:
             source = open_source(self.spec)
         except (OSError, ValueError) as error:

@@ -12,6 +12,8 @@ from __future__ import annotations
 import threading
 import time
 
+from hardware.joystick import Joystick, JoystickConfig
+
 READ_HZ = 50.0
 
 
@@ -30,8 +32,6 @@ class JoystickBridge:
         self._reconnect.set()
 
     def _open(self):
-        from hardware.joystick import Joystick, JoystickConfig
-
         index = int(self.name) if self.name.strip().isdigit() else 0
         joystick = Joystick(JoystickConfig(device_index=index))
         if self.name and not self.name.strip().isdigit() and self.name.lower() not in (joystick.name or "").lower():

@@ -16,6 +16,7 @@ from console.gui.frame_view import show_result
 from console.inference_worker import PolicyPoke
 from console.messages import InferenceResult
 from console.modes import Mode
+from console.recorder import FrameRecord
 
 if TYPE_CHECKING:
     from console.app import ConsoleApp
@@ -53,8 +54,6 @@ def apply_result(app: ConsoleApp, result: InferenceResult) -> None:
     show_result(watching, result, app.planes, app.target, app.config.jpeg_quality)
     display_ms = app.timings.frame_shown(result, received_s, time.monotonic()) if watching else None
     if app.recorder is not None:
-        from console.recorder import FrameRecord
-
         status = app.latest_status
         action, source = command if command is not None else ((0.0, 0.0), "none")
         app.recorder.record_frame(FrameRecord(

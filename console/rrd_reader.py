@@ -10,6 +10,8 @@ from pathlib import Path
 
 import numpy as np
 
+from console.rrd_prefix import complete_prefix_bytes
+
 RRD_MAGIC = b"RRF2"  # the first four bytes of every .rrd file Rerun writes
 
 
@@ -52,8 +54,6 @@ def _read_complete_prefix(path: Path, limit: int | None) -> list:
     import shutil
     import sys
     import tempfile
-
-    from console.rrd_prefix import complete_prefix_bytes
 
     size = path.stat().st_size
     with path.open("rb") as file:

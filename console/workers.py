@@ -16,6 +16,7 @@ from console.control.config import ControlConfig
 from console.control.loop import control_main
 from console.inference_worker import InferenceConfig, inference_main, make_inference_channels
 from console.messages import Shutdown
+from hardware.sources import parse_source
 
 
 class WorkerProcesses:
@@ -44,8 +45,6 @@ class WorkerProcesses:
             env_options=env_options, plant_factory=factories.get("plant"),
         )
         if cfg.source != "sim":
-            from hardware.sources import parse_source
-
             parse_source(cfg.source)  # a bad --source fails here, before anything starts
         self.inference_channels = make_inference_channels(self.ctx, self.channels.frames)
         self.inference_channels.position = self.channels.position

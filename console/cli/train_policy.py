@@ -7,6 +7,8 @@ import json
 import sys
 from pathlib import Path
 
+from common.errors import CommandError
+
 KINDS = ("splineformer", "image-bc")
 
 
@@ -66,7 +68,6 @@ def register(subparsers) -> None:
 
 
 def run_combine(args: argparse.Namespace) -> int:
-    from common.errors import CommandError
     from model.policy.spline_policy import SplinePolicy, combine_policies
 
     try:

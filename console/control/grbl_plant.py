@@ -8,6 +8,8 @@ import numpy as np
 
 from console.control.config import ControlConfig
 from console.control.plant import SafetyPlant, TickResult
+from hardware.grbl.driver import GrblRobot
+from hardware.safety import SafetyLayer
 
 
 class GrblPlant(SafetyPlant):
@@ -17,9 +19,6 @@ class GrblPlant(SafetyPlant):
     steps = 0
 
     def __init__(self, config: ControlConfig) -> None:
-        from hardware.grbl.driver import GrblRobot
-        from hardware.safety import SafetyLayer
-
         self.config = config
         self.robot = SafetyLayer(GrblRobot(config.serial_port))  # clamps, rate limit, watchdog
         self.robot.connect()

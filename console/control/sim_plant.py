@@ -12,6 +12,10 @@ import numpy as np
 from console.control.config import ControlConfig
 from console.control.plant import SafetyPlant, TickResult
 from console.messages import FrameMsg, WorkerEvent
+from hardware.robot import MAX_ADVANCE_MM_PER_STEP, MAX_ROTATE_DEG_PER_STEP
+from hardware.safety import SafetyConfig, SafetyLayer
+from hardware.sim.env import EnvConfig, NavigationEnv
+from hardware.sim.robot import SimRobot
 
 
 @dataclass(frozen=True)
@@ -56,10 +60,6 @@ class SimPlant(SafetyPlant):
         return 1.0 / float(self.env.config.control_dt_s)  # real time
 
     def __init__(self, config: ControlConfig) -> None:
-        from hardware.safety import SafetyLayer
-        from hardware.sim.env import EnvConfig, NavigationEnv
-        from hardware.sim.robot import SimRobot
-
         self.config = config
         options = {"max_steps": 10**7, **config.env_options, "render": True}
         self.env = NavigationEnv(EnvConfig(**options))
@@ -89,7 +89,7 @@ class SimPlant(SafetyPlant):
 
     # --- physics (the control loop's thread) ---------------------------------------------------------
     def new_episode(self, seed: int, target: str, wire: str) -> None:
-        from hardware.sim.fluoro.renderer import FluoroRenderer
+        from hardware.sim.fluoro.renderer import FluoroRenderer  # cv2 and scipy
 
         observation = self.sim_robot.reset(seed=int(seed), target=target, wire=wire)
         if self._renderer_key != int(seed):
@@ -253,8 +253,5 @@ class SimPlant(SafetyPlant):
 
 def sim_safety_config(rate_hz: float):
     """Safety limits for the simulated robot: full steps at the control rate pass (x1.5 for jitter)."""
-    from hardware.robot import MAX_ADVANCE_MM_PER_STEP, MAX_ROTATE_DEG_PER_STEP
-    from hardware.safety import SafetyConfig
-
     return SafetyConfig(max_advance_speed_mm_s=1.5 * MAX_ADVANCE_MM_PER_STEP * rate_hz,
                         max_rotate_speed_deg_s=1.5 * MAX_ROTATE_DEG_PER_STEP * rate_hz)

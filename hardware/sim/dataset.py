@@ -32,6 +32,13 @@ from pathlib import Path
 
 import numpy as np
 
+from common.formats.cvat import Annotation, write_cvat
+from common.formats.demos import DemoEpisode, DemoStep, write_episode
+from hardware.sim.anatomy.vessels import BRANCH_NAMES
+from hardware.sim.env import EnvConfig, NavigationEnv
+from hardware.sim.expert import ScriptedExpert
+from hardware.sim.scene import WIRE_TYPES
+
 CONTRAST_MODES = {"both": (True, False), "on": (True,), "off": (False,)}
 MIN_VISIBLE_PX = 2.0  # frames whose ground truth is shorter than this are left out of the CVAT file
 ANNOTATION_FILE = "annotations.xml"
@@ -58,8 +65,6 @@ class PushPolicy:
 def make_policy(name: str, env):
     if name == "push":
         return PushPolicy(env)
-    from hardware.sim.expert import ScriptedExpert
-
     return ScriptedExpert(env)
 
 
@@ -81,9 +86,6 @@ class SimulateConfig:
     policy: str = "expert"  # "expert" (hardware/sim/expert.py) or "push" (advance only: smoke tests)
 
     def __post_init__(self) -> None:
-        from hardware.sim.anatomy.vessels import BRANCH_NAMES
-        from hardware.sim.scene import WIRE_TYPES
-
         if self.episodes < 1:
             raise ValueError(f"--episodes must be >= 1, got {self.episodes}")
         for label, values, allowed in (("--targets", self.targets, BRANCH_NAMES), ("--wires", self.wires, WIRE_TYPES),
@@ -165,9 +167,6 @@ def run_episode(config: SimulateConfig, spec: EpisodeSpec) -> EpisodeResult:
     """Run one expert episode, write its PNGs, return its annotations and demonstration."""
     import cv2
 
-    from common.formats.cvat import Annotation
-    from common.formats.demos import DemoEpisode, DemoStep
-    from hardware.sim.env import EnvConfig, NavigationEnv
     from hardware.sim.fluoro.renderer import FluoroRenderer, FrameParams
 
     cv2.setNumThreads(1)
@@ -272,9 +271,6 @@ def _worker_init() -> None:
 
 def simulate(config: SimulateConfig, *, workers: int = 1, progress: bool = True, overwrite: bool = False) -> dict:
     """Generate the dataset; returns the summary written to DIR/simulate.json."""
-    from common.formats.cvat import write_cvat
-    from common.formats.demos import write_episode
-
     if workers < 1:
         raise ValueError(f"--workers must be >= 1, got {workers}")
     out = Path(config.out_dir)

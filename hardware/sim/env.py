@@ -23,7 +23,7 @@ import numpy as np
 
 from hardware.robot import MAX_ADVANCE_MM_PER_STEP, MAX_ROTATE_DEG_PER_STEP
 from hardware.sim.anatomy.lumen import cumulative_length, lumen_clearance, project_points
-from hardware.sim.anatomy.phantom import generate_phantom
+from hardware.sim.anatomy.phantom import generate_phantom, load_vessel_tree_json
 from hardware.sim.anatomy.route import planned_route_mm
 from hardware.sim.anatomy.vessels import BRANCH_NAMES, VesselTree
 from hardware.sim.scene import WIRE_TYPES, SceneConfig, SceneInfo, WireConfig, build_scene
@@ -157,8 +157,6 @@ class NavigationEnv:
         key = (int(seed) if cfg.vessel_tree_json is None else cfg.vessel_tree_json, wire)
         if key != self._cache_key:
             if cfg.vessel_tree_json is not None:
-                from hardware.sim.anatomy.phantom import load_vessel_tree_json
-
                 tree = load_vessel_tree_json(cfg.vessel_tree_json)
             else:
                 tree = generate_phantom(int(seed))
@@ -195,7 +193,9 @@ class NavigationEnv:
         if cfg.render:
             rkey = (key[0], tuple(cfg.views), cfg.image_size_px)
             if rkey != self._renderer_key:
-                from hardware.sim.fluoro.renderer import FluoroRenderer
+                from hardware.sim.fluoro.renderer import (
+                    FluoroRenderer,  # cv2 and scipy: only when frames are rendered
+                )
 
                 self.renderer = FluoroRenderer(self.tree, views=cfg.views, size_px=cfg.image_size_px, seed=int(seed))
                 self._renderer_key = rkey
@@ -357,7 +357,7 @@ class NavigationEnv:
                 truth[name] = view.wire_px
                 target_px[name] = self._target_px[name]
         else:  # physics only: the projections are cheap, so the ground truth is still there
-            from hardware.sim.fluoro.renderer import cut_polyline_to_image
+            from hardware.sim.fluoro.renderer import cut_polyline_to_image  # cv2 and scipy
 
             size = (self.config.image_size_px, self.config.image_size_px)
             for name, geometry in self._geometries.items():

@@ -17,7 +17,13 @@ from pathlib import Path
 import numpy as np
 
 from common.agent import AgentRefusal
+from hardware.sim.expert import ScriptedExpert
+from model.checkpoint import file_digest
 from model.defaults import IMAGE_BC_POLICY_CHECKPOINT, SPLINE_POLICY_CHECKPOINT
+from model.policy.features import ViewState
+from model.policy.image_bc import ImageBCPolicy, ImageBCStateBuilder
+from model.policy.spline_policy import SplinePolicy
+from model.policy.state import PolicyStateBuilder
 
 AGENT_NEEDS_IMAGES = {"expert": False, "splineformer": True, "image-bc": True}  # False: render off (faster)
 
@@ -80,8 +86,6 @@ class SplineAgent:
     name = "splineformer"
 
     def __init__(self, policy, predictor=None, *, state: str = "predicted") -> None:
-        from model.policy.state import PolicyStateBuilder
-
         if state not in ("predicted", "gt"):
             raise ValueError(f"state must be 'predicted' or 'gt', got {state!r}")
         self.policy = policy
@@ -97,12 +101,10 @@ class SplineAgent:
     @staticmethod
     def load(policy_checkpoint: Path | None = None, shape_checkpoint: Path | None = None, *,
              state: str = "predicted") -> SplineAgent:
-        from model.policy.spline_policy import SplinePolicy
-
         policy = SplinePolicy.load(Path(policy_checkpoint) if policy_checkpoint else SPLINE_POLICY_CHECKPOINT)
         predictor = None
         if state == "predicted":
-            from model.shape.predictor import ShapePredictor
+            from model.shape.predictor import ShapePredictor  # torch, cv2 and scipy
 
             predictor = ShapePredictor.load(shape_checkpoint)
             _warn_if_other_shape_model(policy, predictor, shape_checkpoint)
@@ -139,8 +141,6 @@ class SplineAgent:
         return self.predictor.predict_batch([images[v] for v in self.views], attention=False)
 
     def view_states(self, obs) -> tuple[list, AgentStep]:
-        from model.policy.features import ViewState
-
         views = self.views
         images = {v: np.asarray(obs.images[v]) for v in views}
         states, curves, tips, eos, valid, pooled = [], {}, {}, {}, {}, {}
@@ -203,8 +203,6 @@ class ImageBCAgent:
     name = "image-bc"
 
     def __init__(self, policy) -> None:
-        from model.policy.image_bc import ImageBCStateBuilder
-
         self.policy = policy
         self.builder = ImageBCStateBuilder(policy.config)
         self.target = "bca"
@@ -212,8 +210,6 @@ class ImageBCAgent:
 
     @staticmethod
     def load(policy_checkpoint: Path | None = None) -> ImageBCAgent:
-        from model.policy.image_bc import ImageBCPolicy
-
         return ImageBCAgent(ImageBCPolicy.load(Path(policy_checkpoint) if policy_checkpoint else IMAGE_BC_POLICY_CHECKPOINT))
 
     def reset(self, target: str, wire: str = "angled") -> None:
@@ -236,8 +232,6 @@ class ImageBCAgent:
 def shape_checkpoint_id(predictor, checkpoint: Path | None) -> str:
     """Short digest of the shape model's weights file ("default" when none is found): keys prediction caches
     and tells which shape model a policy was trained on."""
-    from model.checkpoint import file_digest
-
     for candidate in (checkpoint, getattr(predictor, "checkpoint_path", None), getattr(predictor, "path", None)):
         if candidate is None:
             continue
@@ -253,8 +247,6 @@ def make_agent(name: str, env=None, *, policy_checkpoint: Path | None = None, sh
     """The agent `navigate --policy NAME` runs: "expert" (the scripted expert on `env`, simulator ground
     truth), "splineformer" or "image-bc" (the shipped checkpoints unless others are given)."""
     if name == "expert":
-        from hardware.sim.expert import ScriptedExpert
-
         if env is None:
             raise ValueError("the scripted expert needs the simulator environment")
         return ScriptedExpert(env)

@@ -23,7 +23,12 @@ from pathlib import Path
 
 import numpy as np
 
+from common.formats.cvat import Annotation, read_cvat, write_cvat
 from common.formats.demos import DemoEpisode, DemoStep, write_episode
+from hardware.sim.env import EnvConfig, NavigationEnv
+from hardware.sim.expert import ScriptedExpert
+from model.policy.frame_states import CURVE_CACHE_POINTS, FrameStates, merge_states, resample_curve
+from model.policy.samples import ignored_pull_back
 
 
 @dataclass(frozen=True)
@@ -79,12 +84,6 @@ def collect(out_dir: Path, config: CollectConfig, *, env=None, agent=None, exper
     labels (a hardware.sim.expert.ScriptedExpert on `env` by default)."""
     import cv2
     from tqdm import tqdm
-
-    from common.formats.cvat import Annotation, read_cvat, write_cvat
-    from hardware.sim.env import EnvConfig, NavigationEnv
-    from hardware.sim.expert import ScriptedExpert
-    from model.policy.frame_states import CURVE_CACHE_POINTS, FrameStates, merge_states, resample_curve
-    from model.policy.samples import ignored_pull_back
 
     if config.mode == "dagger" and agent is None:
         raise ValueError("DAgger collection needs a learned agent")

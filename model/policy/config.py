@@ -11,6 +11,8 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass, fields
 
+from model.policy.action_head import HEADS
+
 VIEWS = ("ap", "lat")
 INSERTED_SCALE_MM = 400.0  # inserted length is divided by this before entering the network
 PROGRESS_WINDOW_STEPS = 20  # progress features: executed moves averaged over this many steps
@@ -48,8 +50,6 @@ class PolicyConfig:
     RUN_FIELDS = ("dropout", "stall_recovery_steps", "stall_reapproach", "stall_no_progress_steps")
 
     def __post_init__(self) -> None:
-        from model.policy.action_head import HEADS
-
         if self.head not in HEADS:
             raise ValueError(f"PolicyConfig.head must be one of {HEADS}, got {self.head!r}")
         if self.translation_bins < 2 or self.rotation_bins < 2:

@@ -14,6 +14,10 @@ from pathlib import Path
 import numpy as np
 
 from common.formats.demos import read_episodes
+from hardware.sim.anatomy.lumen import cumulative_length
+from hardware.sim.anatomy.phantom import generate_phantom
+from hardware.sim.anatomy.route import planned_route_mm
+from hardware.sim.env import EnvConfig
 
 
 @dataclass(frozen=True)
@@ -39,8 +43,7 @@ class EpisodeRecord:
 @functools.lru_cache(maxsize=32)
 def _simulator_anatomy(seed: int, views: tuple[str, ...], size_px: int):
     """(vessel tree, view geometries) of a simulator anatomy, generated once per seed."""
-    from hardware.sim.anatomy.phantom import generate_phantom
-    from hardware.sim.fluoro.renderer import view_geometries
+    from hardware.sim.fluoro.renderer import view_geometries  # the renderer pulls in cv2 and scipy
 
     tree = generate_phantom(int(seed))
     return tree, view_geometries(tree, views, int(size_px))
@@ -49,9 +52,6 @@ def _simulator_anatomy(seed: int, views: tuple[str, ...], size_px: int):
 def simulator_target_px(seed: int, target: str, views: tuple[str, ...], size_px: int) -> dict[str, np.ndarray]:
     """The target site of a simulator anatomy in each view (as NavigationEnv computes it), for demonstration
     folders written without meta.target_px (`splineformer simulate`)."""
-    from hardware.sim.anatomy.lumen import cumulative_length
-    from hardware.sim.env import EnvConfig
-
     tree, geometries = _simulator_anatomy(int(seed), tuple(views), int(size_px))
     centreline = tree[target].centerline_mm
     cum = cumulative_length(centreline)
@@ -62,8 +62,6 @@ def simulator_target_px(seed: int, target: str, views: tuple[str, ...], size_px:
 
 def simulator_route_px(seed: int, target: str, views: tuple[str, ...], size_px: int) -> dict[str, np.ndarray]:
     """The planned route of a simulator anatomy in each view (as NavigationEnv gives it)."""
-    from hardware.sim.anatomy.route import planned_route_mm
-
     tree, geometries = _simulator_anatomy(int(seed), tuple(views), int(size_px))
     route = planned_route_mm(tree, target)
     return {v: geometries[v].project(route) for v in views}

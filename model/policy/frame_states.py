@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
+from common.formats.cvat import read_cvat
 from model.policy.episodes import EpisodeRecord, read_grey, used_steps
 from model.policy.features import ViewState, resample_even
 
@@ -78,8 +79,6 @@ def frame_names(records: list[EpisodeRecord], folder: Path, views: tuple[str, ..
 
 def ground_truth_states(folder: Path, names: list[str]) -> FrameStates:
     """Stand-in state for pipeline development: the simulator's exact projected wire (annotations.xml)."""
-    from common.formats.cvat import read_cvat
-
     annotations = {a.name: a for a in read_cvat(Path(folder) / "annotations.xml", tip="first")}
     curves, sizes, valid, index = [], [], [], {}
     for name in names:

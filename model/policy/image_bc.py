@@ -17,6 +17,8 @@ import numpy as np
 
 from hardware.robot import MAX_ADVANCE_MM_PER_STEP, MAX_ROTATE_DEG_PER_STEP
 from model.checkpoint import IMAGE_BC_POLICY, load_checkpoint, save_checkpoint
+from model.policy.action_head import decode, output_size
+from model.policy.action_head import loss as head_loss
 from model.policy.config import INSERTED_SCALE_MM, VIEWS
 
 
@@ -135,9 +137,6 @@ class ImageBCStateBuilder:
 def build_network(config: ImageBCConfig):
     import torch
     from torch import nn
-
-    from model.policy.action_head import decode, output_size
-    from model.policy.action_head import loss as head_loss
 
     class ImageBCNet(nn.Module):
         def __init__(self, cfg: ImageBCConfig) -> None:

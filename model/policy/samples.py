@@ -13,9 +13,11 @@ from pathlib import Path
 
 import numpy as np
 
+from hardware.robot import MAX_ADVANCE_MM_PER_STEP
 from model.policy.config import PolicyConfig
 from model.policy.episodes import EpisodeRecord, read_grey, used_steps
 from model.policy.frame_states import FrameStates
+from model.policy.image_bc import ImageBCStateBuilder
 from model.policy.state import PolicyStateBuilder
 
 
@@ -37,8 +39,6 @@ FOLLOWED_MOVE = -0.25  # an executed move translating back at least this fast fo
 def ignored_pull_back(label_advance, moved_mm):
     """Whether a label said pull back (advance <= RETREAT_LABEL) and the move executed after it (mm on the
     insertion encoder) did not follow it; scalars or arrays."""
-    from hardware.robot import MAX_ADVANCE_MM_PER_STEP
-
     return (np.asarray(label_advance) <= RETREAT_LABEL) & (np.asarray(moved_mm) / MAX_ADVANCE_MM_PER_STEP > FOLLOWED_MOVE)
 
 
@@ -119,8 +119,6 @@ def split_by_seed(seeds: np.ndarray, val_fraction: float, seed: int) -> tuple[np
 def build_image_arrays(records: list[EpisodeRecord], config, *, progress: bool = True):
     """(frames (N, V, S, S) uint8, side (N, D) float32, actions (N, 2), seeds (N,)); frames cached per folder."""
     from tqdm import tqdm
-
-    from model.policy.image_bc import ImageBCStateBuilder
 
     builder = ImageBCStateBuilder(config)
     frames, side, actions, seeds = [], [], [], []

@@ -15,6 +15,7 @@ import numpy as np
 
 from model.checkpoint import SPLINE_POLICY, load_checkpoint, save_checkpoint
 from model.policy.config import PolicyConfig
+from model.policy.stall_recovery import StallRecovery
 
 
 @dataclass
@@ -36,8 +37,6 @@ class SplinePolicy:
 
     def stall_recovery(self):
         """The pull-back rule this policy runs with (model/policy/stall_recovery.py; off when its config says 0)."""
-        from model.policy.stall_recovery import StallRecovery
-
         return StallRecovery(stall_steps=int(self.config.stall_recovery_steps),
                              no_progress_steps=int(self.config.stall_no_progress_steps),
                              reapproach=bool(self.config.stall_reapproach))
@@ -57,7 +56,7 @@ def combine_policies(members: list[SplinePolicy], note: str = "") -> SplinePolic
     """One ensemble policy from policies trained apart on the same state (every config field equal but
     `PolicyConfig.RUN_FIELDS`: dropout only acts in training, and the stall recovery is the first member's).
     Members that are ensembles themselves are flattened."""
-    from model.policy.network import build_network
+    from model.policy.network import build_network  # torch
 
     nets, metas = [], []
     for policy in members:

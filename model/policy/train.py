@@ -14,6 +14,8 @@ from pathlib import Path
 import numpy as np
 
 from model.policy.config import PolicyConfig
+from model.policy.image_bc import ImageBCPolicy
+from model.policy.image_bc import build_network as build_cnn
 from model.policy.network import build_network
 from model.policy.samples import PolicyArrays, split_by_seed
 from model.policy.spline_policy import SplinePolicy
@@ -129,9 +131,6 @@ def train_image_bc(frames: np.ndarray, side: np.ndarray, actions: np.ndarray, se
     """Fits the CNN baseline; writes out_dir/policy.{safetensors,json} at the best validation loss."""
     import torch
     from tqdm import tqdm
-
-    from model.policy.image_bc import ImageBCPolicy
-    from model.policy.image_bc import build_network as build_cnn
 
     torch.manual_seed(train.seed)
     train_mask, val_mask = split_by_seed(seeds, train.val_fraction, train.seed)

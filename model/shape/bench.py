@@ -11,10 +11,12 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from model.checkpoint import load_checkpoint
+
 
 def _frames(data: Path | None, count: int, size: int) -> list[np.ndarray]:
     if data is not None:
-        from model.shape.frame_cache import load_frame_cache
+        from model.shape.frame_cache import load_frame_cache  # cv2 and scipy
 
         cache = load_frame_cache([data], size, 23)
         index = np.linspace(0, len(cache) - 1, min(count, len(cache))).astype(int)
@@ -31,8 +33,7 @@ def _stats(times_s: list[float]) -> dict:
 
 
 def run_benchmark(checkpoint: Path, *, data: Path | None = None, frames: int = 50, threads: int = 2) -> dict:
-    from model.checkpoint import load_checkpoint
-    from model.shape.predictor import ShapePredictor
+    from model.shape.predictor import ShapePredictor  # cv2 and scipy
 
     torch.set_num_threads(threads)
     model, document = load_checkpoint(checkpoint)

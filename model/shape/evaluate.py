@@ -14,6 +14,7 @@ from model.shape.bspline import tokens_to_curve
 from model.shape.frame_cache import FrameCache
 from model.shape.metrics import SIM_FIELD_OF_VIEW_MM, compare_curves, pixel_spacing_mm, summarize
 from model.shape.refine import RefineConfig, refine_tokens
+from model.shape.unet import UNet, mask_to_polyline
 
 CURVE_SAMPLES = 200
 
@@ -37,8 +38,6 @@ def predict_polylines(
     `refine` snaps SplineFormer splines onto the wire as the predictor does (model/shape/refine.py); None keeps
     the network's own output (the training loop's validation).
     """
-    from model.shape.unet import UNet, mask_to_polyline
-
     model.eval()
     size = cache.image_size_px
     polylines: list[np.ndarray] = []

@@ -21,6 +21,8 @@ import cv2
 import numpy as np
 import torch
 
+from model.checkpoint import load_checkpoint
+from model.defaults import SHAPE_CHECKPOINT
 from model.shape.attention import (
     DEFAULT_DISCARD_RATIO,
     cross_attention_maps,
@@ -108,11 +110,7 @@ class ShapePredictor:
         cls, path: str | Path | None = None, device: str = "cpu", refine: RefineConfig | None = DEFAULT_REFINE
     ) -> ShapePredictor:
         """From a checkpoint (default: the shipped static/splineformer_small.safetensors)."""
-        from model.checkpoint import load_checkpoint
-
         if path is None:
-            from model.defaults import SHAPE_CHECKPOINT
-
             path = SHAPE_CHECKPOINT
         model, document = load_checkpoint(path, device=device)
         if document["model"] != "splineformer":

@@ -26,7 +26,11 @@ import torch.distributed as dist
 from torch import nn
 
 from model.checkpoint import load_checkpoint, save_checkpoint
+from model.shape.evaluate import evaluate_model
 from model.shape.frame_cache import FrameCache, load_frame_cache, split_videos
+from model.shape.loss import spline_loss
+from model.shape.network import CONFIGS, SplineFormer
+from model.shape.unet import UNet, UNetConfig, segmentation_loss, target_masks
 
 
 @dataclass(frozen=True)
@@ -66,11 +70,7 @@ class TrainConfig:
 
 def build_model(config: TrainConfig) -> nn.Module:
     if config.model == "unet":
-        from model.shape.unet import UNet, UNetConfig
-
         return UNet(UNetConfig(**config.overrides))
-    from model.shape.network import CONFIGS, SplineFormer
-
     if config.preset not in CONFIGS:
         raise ValueError(f"unknown config {config.preset!r}; choose from {sorted(CONFIGS)}")
     base = CONFIGS[config.preset]()
@@ -142,16 +142,12 @@ def batch_loss(
     images = images.to(device, non_blocking=True)
     amp = torch.autocast("cuda", dtype=torch.bfloat16) if device.type == "cuda" else nullcontext()
     if kind == "unet":
-        from model.shape.unet import segmentation_loss, target_masks
-
         size = cache.image_size_px
         target = target_masks([cache.model_points(i) for i in index], size, model_config(model).mask_thickness_px)
         with amp:
             logits = model(images)
         loss = segmentation_loss(logits.float(), target.to(device))
         return loss, {"loss": float(loss.detach())}
-    from model.shape.loss import spline_loss
-
     tokens, eos, mask = (t[tindex].to(device, non_blocking=True) for t in (cache.tokens, cache.eos, cache.mask))
     inputs = tokens
     if token_noise_px > 0:
@@ -176,8 +172,6 @@ def learning_rate(step: int, total: int, config: TrainConfig) -> float:
 
 
 def validate(model: nn.Module, cache: FrameCache, device) -> dict:
-    from model.shape.evaluate import evaluate_model
-
     net = getattr(model, "module", model)
     summary = evaluate_model(net, cache, device=device)
     net.train()

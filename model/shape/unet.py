@@ -84,7 +84,7 @@ class UNet(nn.Module):
 
 def target_masks(polylines_px: list[np.ndarray], size_px: int, thickness_px: int) -> torch.Tensor:
     """(B, S, S) float32 {0, 1} masks with each polyline drawn `thickness_px` wide."""
-    from model.shape.bspline import rasterize_curve
+    from model.shape.bspline import rasterize_curve  # bspline pulls in cv2 and scipy
 
     masks = [rasterize_curve(p, (size_px, size_px), thickness_px) for p in polylines_px]
     return torch.from_numpy(np.stack(masks)).float().div_(255.0)
