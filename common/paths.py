@@ -6,7 +6,7 @@ reads the copy pip put under `<prefix>/share/splineformer/static` (pyproject's d
 
 from __future__ import annotations
 
-import sys
+import os
 import sysconfig
 from pathlib import Path
 
@@ -15,13 +15,10 @@ INSTALLED_STATIC = Path("share") / "splineformer" / "static"
 
 def find_static_dir() -> Path:
     checkout = Path(__file__).resolve().parents[1] / "static"
-    candidates = [checkout]
-    for scheme in (None, f"{sysconfig.get_default_scheme()}", "posix_user", "nt_user"):
-        try:
-            data = sysconfig.get_path("data", scheme) if scheme else sys.prefix
-        except KeyError:
-            continue
-        candidates.append(Path(data) / INSTALLED_STATIC)
+    user_scheme = f"{os.name}_user"  # `pip install --user`
+    candidates = [checkout, Path(sysconfig.get_path("data")) / INSTALLED_STATIC]
+    if user_scheme in sysconfig.get_scheme_names():
+        candidates.append(Path(sysconfig.get_path("data", user_scheme)) / INSTALLED_STATIC)
     for candidate in candidates:
         if candidate.is_dir():
             return candidate

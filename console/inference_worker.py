@@ -159,8 +159,6 @@ def observation_of(frame: FrameMsg, raw: dict, position: tuple[float, float] | N
 
 def policy_answer(agent, frame: FrameMsg, raw: dict, position: tuple[float, float] | None):
     """(2,) action, or a string saying why the agent cannot act on this frame."""
-    if agent.target is None and frame.target is not None:
-        agent.reset(frame.target)
     try:
         return np.asarray(agent.act(observation_of(frame, raw, position)), np.float64).reshape(2)
     except AgentRefusal as refusal:
@@ -354,8 +352,8 @@ class InferenceLoop:
             position = None
             if self.channels.position is not None and self.channels.position[2] > 0.5:
                 position = (float(self.channels.position[0]), float(self.channels.position[1]))
-            if self.policy.target is None and self.target:
-                self.policy.reset(self.target)
+            if self.policy.target is None and (self.target or frame.target):
+                self.policy.reset(self.target or frame.target)
             try:
                 answer = policy_answer(self.policy, frame, raw, position)
             except Exception as failure:  # noqa: BLE001 - reported; autonomy stops on it
