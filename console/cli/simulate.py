@@ -34,6 +34,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--max-steps", type=int, default=300, help="control steps per episode (0.1 s each)")
     p.add_argument("--policy", choices=("expert", "push"), default="expert",
                    help="who drives: the scripted expert, or 'push' (advance only; smoke tests)")
+    p.add_argument("--realism", metavar="CONFIG", default=None,
+                   help="render frames that cover real fluoroscopy (hardware/sim/fluoro/realistic.py): 'default' "
+                        "or a JSON file of RealismConfig fields (random view poses, phantom or patient scenes, "
+                        "distractors, imaging chain, no-wire frames); drawn at 1024 and area-reduced to --size")
     p.add_argument("--overwrite", action="store_true", help="replace an existing dataset in --out")
     p.add_argument("--json", action="store_true", help="print one JSON summary instead of text")
     p.set_defaults(handler=_simulate)
@@ -45,7 +49,7 @@ def _simulate(args: argparse.Namespace) -> int:
     config = SimulateConfig(
         out_dir=args.out, episodes=args.episodes, targets=args.targets, wires=args.wires, views=args.views,
         size_px=args.size, seed=args.seed, contrast=args.contrast, every=args.every, max_steps=args.max_steps,
-        policy=args.policy,
+        policy=args.policy, realism=args.realism,
     )
     summary = simulate(config, workers=args.workers, progress=not args.json, overwrite=args.overwrite)
     if args.json:

@@ -84,6 +84,7 @@ class SimulateConfig:
     max_steps: int = 300  # control steps per episode (0.1 s each)
     png_compression: int = 1  # 0..9 (cv2), 1 is fast
     policy: str = "expert"  # "expert" (hardware/sim/expert.py) or "push" (advance only: smoke tests)
+    realism: str | None = None  # None: the first renderer; "default" or a JSON file: realistic.RealismConfig
 
     def __post_init__(self) -> None:
         if self.episodes < 1:
@@ -109,6 +110,10 @@ class SimulateConfig:
             raise ValueError(f"--seed must be >= 0, got {self.seed}")
         if self.policy not in POLICIES:
             raise ValueError(f"--policy must be one of {', '.join(POLICIES)}, got {self.policy!r}")
+        if self.realism is not None:
+            from hardware.sim.fluoro.realistic import RealismConfig
+
+            RealismConfig.load(self.realism)  # a bad file or field fails here, before any episode runs
         if not 0 <= self.png_compression <= 9:
             raise ValueError(f"png_compression must be in [0, 9], got {self.png_compression}")
 
@@ -178,7 +183,13 @@ def run_episode(config: SimulateConfig, spec: EpisodeSpec) -> EpisodeResult:
     env = NavigationEnv(EnvConfig(image_size_px=config.size_px, views=config.views, render=False,
                                   contrast=spec.contrast, max_steps=config.max_steps))
     obs = env.reset(seed=spec.anatomy_seed, target=spec.target, wire=spec.wire)
-    renderer = FluoroRenderer(env.tree, views=config.views, size_px=config.size_px, seed=spec.anatomy_seed)
+    if config.realism is None:
+        renderer = FluoroRenderer(env.tree, views=config.views, size_px=config.size_px, seed=spec.anatomy_seed)
+    else:
+        from hardware.sim.fluoro.realistic import RealismConfig, RealisticRenderer
+
+        renderer = RealisticRenderer(env.tree, views=config.views, size_px=config.size_px, seed=spec.anatomy_seed,
+                                     config=RealismConfig.load(config.realism))
     expert = make_policy(config.policy, env)
     expert.reset(spec.target, spec.wire)
     rng = np.random.default_rng(np.random.SeedSequence([spec.anatomy_seed, 0xDA7A5E7]))
@@ -203,6 +214,10 @@ def run_episode(config: SimulateConfig, spec: EpisodeSpec) -> EpisodeResult:
                 raise OSError(f"could not write {out / name}")
             ids[view_name] = name
             written += 1
+            if view.wire_visible is False:  # realistic frames without any wire: "no wire" is their ground truth
+                annotations.append(Annotation(name=name, width=config.size_px, height=config.size_px,
+                                              points_px=np.zeros((0, 2)), task=task_name(spec, view_name)))
+                continue
             gt = view.wire_px
             length = float(np.linalg.norm(np.diff(gt, axis=0), axis=1).sum()) if len(gt) > 1 else 0.0
             if not view.tip_in_view or length < MIN_VISIBLE_PX:
@@ -269,6 +284,15 @@ def _worker_init() -> None:
         pass
 
 
+def _realism_settings(config: SimulateConfig) -> dict | None:
+    """Every realistic-renderer setting of this run (the file may change later; the dataset keeps them)."""
+    if config.realism is None:
+        return None
+    from hardware.sim.fluoro.realistic import RealismConfig
+
+    return RealismConfig.load(config.realism).to_dict()
+
+
 def simulate(config: SimulateConfig, *, workers: int = 1, progress: bool = True, overwrite: bool = False) -> dict:
     """Generate the dataset; returns the summary written to DIR/simulate.json."""
     if workers < 1:
@@ -315,6 +339,7 @@ def simulate(config: SimulateConfig, *, workers: int = 1, progress: bool = True,
     summary = {
         "out_dir": str(out),
         "config": {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(config).items()},
+        "realism": _realism_settings(config),
         "workers": workers,
         "anatomy_seeds": [config.seed, config.seed + config.episodes - 1],
         "episodes": [
@@ -326,6 +351,7 @@ def simulate(config: SimulateConfig, *, workers: int = 1, progress: bool = True,
         ],
         "frames_written": frames,
         "frames_annotated": len(annotations),
+        "frames_without_wire": sum(1 for a in annotations if not len(a.points_px)),
         "frames_skipped": sum(r.frames_skipped for r in results),
         "success_rate": float(np.mean([r.demo.success for r in results])),
         "wall_s": round(wall, 2),

@@ -111,6 +111,7 @@ class RenderedView:
     image: np.ndarray  # (H, W) uint8
     wire_px: np.ndarray  # (K, 2) float pixels, tip first, cut at the image border; (0, 2) if the tip is outside
     tip_in_view: bool
+    wire_visible: bool | None = None  # realistic.py: False when no part of the wire is in the visible field
 
 
 def view_geometries(tree: VesselTree, views: Sequence[str] = ("ap", "lat"), size_px: int = 256,

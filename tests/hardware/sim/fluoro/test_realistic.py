@@ -1,0 +1,156 @@
+import json
+
+import cv2
+import numpy as np
+import pytest
+
+from common.formats.cvat import read_cvat
+from hardware.sim.anatomy.fixtures import simple_arch_tree, wire_along
+from hardware.sim.fluoro.realistic import RealismConfig, RealisticRenderer
+
+cv2.setNumThreads(1)
+
+# Small frames keep the tests quick; the knobs behave the same at 1024.
+QUIET = dict(render_size_px=256, phantom_tubes=(0, 0), tank_edges=(0, 0), screws=(0, 0), ruler_probability=0.0,
+             catheters=(0, 0), leads=(0, 0), electrodes=(0, 0), sternal_wires=(0, 0), beads_probability=0.0,
+             markers=(0, 0), no_wire_probability=0.0, jpeg_probability=0.0, bit_depths=(8,))
+STILL_POSE = dict(angulation_deg=0.0, roll_deg=(0.0, 0.0), mirror_probability=0.0, zoom=(1.0, 1.0), pan_mm=0.0)
+
+
+@pytest.fixture(scope="module")
+def tree():
+    return simple_arch_tree(seed=3)
+
+
+@pytest.fixture(scope="module")
+def wire(tree):
+    return wire_along(tree, "bca", into_branch_mm=30.0)
+
+
+def _renderer(tree, seed=0, size_px=256, **fields):
+    return RealisticRenderer(tree, views=("ap",), size_px=size_px, seed=seed, config=RealismConfig(**fields))
+
+
+def test_config_loads_a_json_subset_and_names_unknown_fields(tmp_path):
+    good = tmp_path / "real.json"
+    good.write_text(json.dumps({"wire_width_px": [2, 3], "circle_probability": 1.0}))
+    config = RealismConfig.load(good)
+    assert config.wire_width_px == (2, 3) and config.circle_probability == 1.0
+    assert config.zoom == RealismConfig().zoom
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps({"wire_widht_px": [2, 3]}))
+    with pytest.raises(ValueError, match=r"bad\.json.*wire_widht_px"):
+        RealismConfig.load(bad)
+    with pytest.raises(ValueError, match="zoom range is reversed"):
+        RealismConfig(zoom=(2.0, 1.0))
+    with pytest.raises(ValueError, match="no such file"):
+        RealismConfig.load(tmp_path / "missing.json")
+
+
+def test_wire_is_drawn_along_its_ground_truth(tree, wire):
+    r = _renderer(tree, **QUIET, wire_width_px=(3.0, 3.0), wire_attenuation=(0.6, 0.6), dose_photons=(1e5, 1e5),
+                  circle_probability=0.0)
+    view = r.render(wire, contrast=False, rng=np.random.default_rng(0))["ap"]
+    gt = view.wire_px
+    assert len(gt) > 5 and view.tip_in_view and view.wire_visible
+    seg = np.diff(gt, axis=0)
+    normal = np.stack([-seg[:, 1], seg[:, 0]], 1) / np.linalg.norm(seg, axis=1, keepdims=True)
+    mid = 0.5 * (gt[1:] + gt[:-1])
+    inside = (mid > 12).all(1) & (mid < 244).all(1)
+
+    def sample(points):
+        ij = np.clip(np.floor(points).astype(int), 0, 255)
+        return view.image[ij[:, 1], ij[:, 0]].astype(float)
+
+    on = sample(mid[inside])
+    off = 0.5 * (sample(mid[inside] + 8 * normal[inside]) + sample(mid[inside] - 8 * normal[inside]))
+    assert np.median(off - on) > 10  # the wire is darker than the frame beside it, all along
+
+
+def test_roll_rotates_the_projection_about_the_frame_centre(tree, wire):
+    still = _renderer(tree, **QUIET, **STILL_POSE)
+    rolled = _renderer(tree, **QUIET, **{**STILL_POSE, "roll_deg": (90.0, 90.0)})
+    a = still.project("ap", wire) - 128.0
+    b = rolled.project("ap", wire) - 128.0
+    # Rotating the detector's u, v axes by +90 degrees maps image (x, y) to (y, -x).
+    np.testing.assert_allclose(b, np.stack([a[:, 1], -a[:, 0]], 1), atol=1e-6)
+
+
+def test_random_poses_bring_the_wire_in_from_every_border(tree, wire):
+    borders = set()
+    for seed in range(24):
+        r = _renderer(tree, seed=seed, **{**QUIET, "circle_probability": 0.0})
+        gt = r.render(wire, contrast=False, rng=np.random.default_rng(seed))["ap"].wire_px
+        if len(gt) < 2:
+            continue
+        x, y = gt[-1]
+        side = int(np.argmin([x, 256 - x, y, 256 - y]))
+        if min(x, 256 - x, y, 256 - y) < 1e-6:
+            borders.add(side)
+    assert borders == {0, 1, 2, 3}
+
+
+def test_round_detector_field_is_black_outside_and_cuts_the_ground_truth(tree, wire):
+    r = _renderer(tree, **QUIET, circle_probability=1.0, circle_radius=(0.4, 0.4))
+    view = r.render(wire, contrast=False, rng=np.random.default_rng(1))["ap"]
+    assert view.image[:8, :8].max() == 0 and view.image[-8:, -8:].max() == 0
+    cx, cy, radius = r.scenes["ap"].circle
+    if len(view.wire_px):
+        d = np.hypot(view.wire_px[:, 0] - cx, view.wire_px[:, 1] - cy)
+        assert d.max() <= radius + 1e-6
+
+
+def test_no_wire_frames_have_no_ground_truth_and_say_so(tree, wire):
+    r = _renderer(tree, **{**QUIET, "no_wire_probability": 1.0})
+    view = r.render(wire, contrast=False, rng=np.random.default_rng(0))["ap"]
+    assert view.wire_visible is False and len(view.wire_px) == 0 and not view.tip_in_view
+
+
+@pytest.mark.parametrize("bits, dtype, step", [(8, np.uint8, 1), (12, np.uint16, 16), (16, np.uint16, 1)])
+def test_bit_depth_sets_dtype_and_quantisation(tree, wire, bits, dtype, step):
+    r = _renderer(tree, size_px=256, **{**QUIET, "bit_depths": (bits,)})
+    image = r.render(wire, contrast=False, rng=np.random.default_rng(0))["ap"].image
+    assert image.dtype == dtype
+    assert np.all(image.astype(np.int64) % step == 0)
+    assert image.max() > (200 if bits == 8 else 40000)  # the full range is used
+
+
+def test_frames_are_area_reduced_from_the_render_size_with_scaled_ground_truth(tree, wire):
+    big = _renderer(tree, size_px=256, **{**QUIET, "dose_photons": (1e6, 1e6), "electronic_sigma": (0, 0)})
+    small = _renderer(tree, size_px=128, **{**QUIET, "dose_photons": (1e6, 1e6), "electronic_sigma": (0, 0)})
+    a = big.render(wire, contrast=False, rng=np.random.default_rng(5))["ap"]
+    b = small.render(wire, contrast=False, rng=np.random.default_rng(5))["ap"]
+    np.testing.assert_allclose(b.wire_px, a.wire_px * 0.5)
+    reduced = cv2.resize(a.image, (128, 128), interpolation=cv2.INTER_AREA).astype(float)
+    assert np.abs(reduced - b.image).mean() < 3.0  # same scene, same chain, only the noise differs
+
+
+def test_same_seed_gives_identical_frames(tree, wire):
+    a = _renderer(tree, seed=9, render_size_px=256).render(wire, True, np.random.default_rng(2))["ap"]
+    b = _renderer(tree, seed=9, render_size_px=256).render(wire, True, np.random.default_rng(2))["ap"]
+    assert np.array_equal(a.image, b.image) and np.array_equal(a.wire_px, b.wire_px)
+
+
+def test_simulate_with_realism_writes_no_wire_frames_as_images_without_polyline(tmp_path):
+    from hardware.sim.dataset import SimulateConfig, simulate
+
+    settings = tmp_path / "realism.json"
+    settings.write_text(json.dumps({"render_size_px": 256, "no_wire_probability": 0.5, "bit_depths": [16]}))
+    out = tmp_path / "data"
+    summary = simulate(SimulateConfig(out_dir=str(out), episodes=1, size_px=128, seed=4, every=4, max_steps=24,
+                                      policy="push", realism=str(settings)), progress=False)
+    annotations = read_cvat(out / "annotations.xml", include_empty=True)
+    empty = [a for a in annotations if not len(a.points_px)]
+    assert empty and summary["frames_without_wire"] == len(empty)
+    assert summary["realism"]["no_wire_probability"] == 0.5
+    image = cv2.imread(str(out / empty[0].name), cv2.IMREAD_UNCHANGED)
+    assert image.dtype == np.uint16 and image.shape == (128, 128)
+
+
+def test_simulate_rejects_a_bad_realism_file_before_running(tmp_path):
+    from hardware.sim.dataset import SimulateConfig
+
+    bad = tmp_path / "r.json"
+    bad.write_text("{not json")
+    with pytest.raises(ValueError, match=r"r\.json: not valid JSON"):
+        SimulateConfig(out_dir=str(tmp_path / "d"), episodes=1, realism=str(bad))
