@@ -37,6 +37,7 @@ from console.joystick_bridge import start_bridge
 from console.messages import CancelMoves, ControlStatus, InferenceResult, MoveRequest, NewEpisode, ResetStop
 from console.modes import Mode, ModeMachine, Transition
 from console.recorder import RunRecorder, run_path
+from console.review_web import ReviewWebServer, RunsFolder
 from console.sessions import BrowserSessions, ClientSession
 from console.status_snapshot import status_snapshot
 from console.timings import FrameTimings
@@ -80,8 +81,10 @@ class ConsoleApp:
         self.last_command: tuple[tuple[float, float], str] | None = None  # newest move sent: (action, source)
         self._last_command_lock = threading.Lock()
         self.recorder = None  # console.recorder.RunRecorder with --record
+        self._old_recorders: list = []  # recorders of earlier episodes, until they are closed
         self.run_path: Path | None = None
         self.server = None  # viser.ViserServer
+        self.review_web = None  # console.review_web.ReviewWebServer: Past runs in Rerun's web viewer
         self.port: int | None = None  # the real HTTP port
         self.joystick = None  # console.joystick_bridge.JoystickBridge with --joystick
         self._threads: list[threading.Thread] = []
@@ -109,6 +112,7 @@ class ConsoleApp:
         self.workers.start()
         self._put(self.inference_channels.commands, PolicyTarget(self.target))
         self._start_server()
+        self._start_review_web()
         gc.collect()
         gc.freeze()  # everything loaded so far (viser, rerun, numpy) is never scanned again: short GC pauses
         for target, args, name in ((result_feed.run, (self,), "results"), (status_feed.run, (self,), "status"),
@@ -134,6 +138,22 @@ class ConsoleApp:
                                         brand_color=(40, 120, 200))
         self.server.on_client_connect(self._on_connect)
         self.server.on_client_disconnect(self._on_disconnect)
+
+    def _start_review_web(self) -> None:
+        """Rerun's web viewer for the Past runs (and the run in progress), on the console's host and passcode."""
+        review = ReviewWebServer(RunsFolder(self.config.runs_dir, live=self.live_runs), host=self.config.host,
+                                 port=(self.port or 0) + 1, passcode=self.config.passcode, port_search=20)
+        try:
+            review.start()
+        except OSError as error:
+            self._warn(f"reviewing in the browser is unavailable: {error}")
+            return
+        self.review_web = review
+
+    def live_runs(self) -> list[Path]:
+        """The recordings still being written: the current one first, then any whose closing is under way."""
+        recorders = [self.recorder, *self._old_recorders]
+        return [r.path for r in recorders if r is not None and not r.finished]
 
     def _start_joystick(self, name: str) -> None:
         self.joystick, thread = start_bridge(name, self)  # raises OSError with a clear message if absent
@@ -164,6 +184,8 @@ class ConsoleApp:
         self.workers.release_queues()
         if self.recorder is not None:
             self.recorder.close()
+        if self.review_web is not None:
+            self.review_web.close()  # after the recording: a browser following it gets its last bytes
         if self.server is not None:
             with contextlib.suppress(Exception):
                 self.server.stop()
@@ -282,6 +304,7 @@ class ConsoleApp:
         old = self.recorder
         self.run_path = run_path(self.config.runs_dir)
         self.recorder = RunRecorder(self.run_path, {**self.config.summary(), "seed": self.seed, "target": self.target})
+        self._old_recorders = [r for r in self._old_recorders if not r.finished] + [old]
         closer = threading.Thread(target=old.close, name="recorder-close", daemon=True)
         closer.start()
         self._threads.append(closer)  # joined by close()

@@ -23,6 +23,17 @@ def is_loopback(host: str) -> bool:
             return False
 
 
+def listen_rule_error(host: str, passcode: str | None) -> str | None:
+    """Why a web server may not listen on `host` with this passcode (None: it may). A non-loopback address
+    needs a passcode; a passcode has at least 4 characters. The console and `review --web` both apply it."""
+    if not is_loopback(host) and not passcode:
+        return (f"--host {host} is not a loopback address: --passcode is required "
+                "(a browser must enter it before anything works)")
+    if passcode is not None and len(passcode) < 4:
+        return "--passcode must be at least 4 characters"
+    return None
+
+
 @dataclass(frozen=True)
 class ConsoleConfig:
     """Everything `splineformer console` can set. Validated on creation."""
@@ -58,11 +69,9 @@ class ConsoleConfig:
             raise ValueError("--robot grbl needs --serial-port")
         if not 0 <= int(self.http_port) <= 65535:
             raise ValueError(f"--http-port must be within 0..65535, got {self.http_port}")
-        if not is_loopback(self.host) and not self.passcode:
-            raise ValueError(f"--host {self.host} is not a loopback address: --passcode is required "
-                             "(a browser must enter it before anything works)")
-        if self.passcode is not None and len(self.passcode) < 4:
-            raise ValueError("--passcode must be at least 4 characters")
+        why = listen_rule_error(self.host, self.passcode)
+        if why:
+            raise ValueError(why)
         if self.target not in TARGETS:
             raise ValueError(f"target must be one of {TARGETS}, got {self.target!r}")
         if not 0.0 <= self.min_confidence <= 1.0:

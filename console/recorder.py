@@ -25,6 +25,7 @@ Entities (per plane P, e.g. "ap", "lat"):
     mode                         TextLog: every mode change with its reason
     warnings                     TextLog (level WARN)
 Timelines: "frame" (the console's processed-frame counter, from 0) and "time" (wall clock).
+The file also holds the viewer's layout (console/blueprint.py), sent with the first frame, for its planes.
 A thread flushes the file every `flush_every_s`, so a crash loses at most about that much; Rerun's batcher
 collects each entity's rows for that long too (one chunk per entity per second: little per-chunk overhead).
 Size, policy driving on the simulator: about 21 kB per frame (19 MB per minute at 15 frames/s), 80 % JPEGs.
@@ -43,6 +44,7 @@ from pathlib import Path
 
 import numpy as np
 
+from console.blueprint import DEFAULT_PLANES, review_blueprint
 from console.messages import InferenceResult
 
 APPLICATION_ID = "splineformer-console"
@@ -95,9 +97,11 @@ class RunRecorder:
         self.frames_recorded = 0
         self.warnings_recorded = 0
         self.error: str | None = None
+        self.finished = False  # close() has written and flushed everything: the file is complete
         batcher = rr.ChunkBatcherConfig(flush_tick=self.flush_every_s, flush_num_bytes=4 << 20)
         self.rec = rr.RecordingStream(APPLICATION_ID, recording_id=self.path.stem, batcher_config=batcher)
         self.rec.save(str(self.path))
+        self._planes: tuple[str, ...] | None = None  # the planes the blueprint laid out (sent with the first frame)
         self.rec.log("config", rr.TextDocument(json.dumps(config, indent=2, default=str)), static=True)
         self._queue: queue.Queue = queue.Queue(maxsize=256)
         self._closed = threading.Event()
@@ -182,6 +186,10 @@ class RunRecorder:
         self._times(record.index, record.wall_time_s)
         log = self.rec.log
         frame = result.frame
+        planes = tuple(frame.images) or DEFAULT_PLANES
+        if planes != self._planes:  # the first frame (or a source with other planes): lay out the planes it has
+            self._planes = planes
+            self.rec.send_blueprint(review_blueprint(planes))  # the viewer's layout, kept in the .rrd
         has_maps = any(p.encoder_attention is not None or p.cross_attention is not None
                        for p in result.predictions.values())
         # 0.8: the worker makes maps about once per attention_every_s for the recording; never skip one of those.
@@ -238,6 +246,7 @@ class RunRecorder:
             self.rec.flush(timeout_sec=5.0)
         with contextlib.suppress(Exception):
             self.rec.disconnect()
+        self.finished = True
 
 
 def jpeg_bytes(image: np.ndarray, quality: int) -> bytes:

@@ -122,3 +122,85 @@ def any_values(columns: dict, entity: str, field: str) -> list:
     """The values of one field of an AnyValues entity (read_columns), one per logged row."""
     col = columns.get(entity, {})
     return [v[0] if isinstance(v, list) and len(v) == 1 else v for v in col.get(field, [])]
+
+
+CONTAINER_KINDS = {1: "Tabs", 2: "Horizontal", 3: "Vertical", 4: "Grid"}  # Rerun's ContainerKind
+
+
+def read_blueprint(path: Path) -> dict | None:
+    """The layout stored in a .rrd (console/blueprint.py) as the viewer will read it, or None without one.
+
+    A tree from the viewport's root container: a container is {"kind": "Horizontal" | "Vertical" | "Tabs" |
+    "Grid", "name", "contents": [...]}, a view {"kind": Rerun's view class ("2D", "TimeSeries", "TextLog",
+    "Tensor", ...), "name", "origin", "query": its entity queries}. The newest blueprint in the file wins."""
+    import uuid
+    import warnings
+
+    from rerun.chunk import RrdReader
+
+    reader = RrdReader(Path(path))
+    stores = reader.blueprints()
+    if not stores:
+        return None
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        by_store = [list(reader.stream(store=store)) for store in stores]
+
+    def sent_ns(chunks: list) -> int:  # when a blueprint was sent: its rows' newest log_time
+        times = [c.to_record_batch().column("log_time").cast("int64").to_pylist() for c in chunks
+                 if "log_time" in c.to_record_batch().schema.names]
+        return max((t for ts in times for t in ts if t is not None), default=0)
+
+    chunks = max(by_store, key=sent_ns)
+    parts: dict[str, dict] = {}  # "view/<id>" or "container/<id>" -> its latest values
+    root = None
+    for chunk in chunks:
+        batch = chunk.to_record_batch()
+        names = batch.schema.names
+        entity = chunk.entity_path.strip("/")
+        if entity == "viewport":
+            root_id = _latest(batch, "ViewportBlueprint:root_container")
+            root = f"container/{uuid.UUID(bytes=bytes(root_id))}" if root_id else root
+        elif entity.startswith("view/") and entity.endswith("/ViewContents"):
+            parts.setdefault(entity.rsplit("/", 1)[0], {})["query"] = _latest(batch, "ViewContents:query", whole=True)
+        elif entity.startswith("view/"):
+            part = parts.setdefault(entity, {})
+            for key, column in (("kind", "ViewBlueprint:class_identifier"), ("name", "ViewBlueprint:display_name"),
+                                ("origin", "ViewBlueprint:space_origin")):
+                part[key] = _latest(batch, column) if column in names else part.get(key)
+        elif entity.startswith("container/"):
+            part = parts.setdefault(entity, {})
+            kind = _latest(batch, "ContainerBlueprint:container_kind")
+            part["kind"] = CONTAINER_KINDS.get(kind, kind)
+            part["name"] = _latest(batch, "ContainerBlueprint:display_name")
+            part["contents"] = _latest(batch, "ContainerBlueprint:contents", whole=True)
+
+    def tree(key: str) -> dict:
+        part = dict(parts.get(key, {}))
+        if key.startswith("container/"):
+            part["contents"] = [tree(child) for child in part.get("contents", [])]
+        else:
+            part.setdefault("query", [])
+        return part
+
+    return tree(root) if root else None
+
+
+def _latest(batch, column: str, whole: bool = False):
+    """The newest row's value of `column` in a record batch (None / [] when absent); a one-element list is
+    unwrapped unless `whole` (a list component such as a view's queries)."""
+    names = batch.schema.names
+    values = batch.column(names.index(column)).to_pylist() if column in names else []
+    value = values[-1] if values else None
+    if whole:
+        return list(value or [])
+    return value[0] if isinstance(value, list) and len(value) == 1 else value
+
+
+def blueprint_views(layout: dict | None) -> list[dict]:
+    """Every view of a read_blueprint() tree, in layout order."""
+    if not layout:
+        return []
+    if "query" in layout:
+        return [layout]
+    return [view for part in layout.get("contents", []) for view in blueprint_views(part)]

@@ -1,12 +1,16 @@
-"""`splineformer console` (the operator console) and `splineformer review` (open a run in Rerun)."""
+"""`splineformer console` (the operator console) and `splineformer review` (open runs in Rerun, natively or in
+the browser with --web: console/review_web.py)."""
 
 from __future__ import annotations
 
 import argparse
+import os
+import shlex
 import shutil
 import signal
 import subprocess
 import sys
+import threading
 from pathlib import Path
 
 from common.errors import CommandError
@@ -42,11 +46,18 @@ def register(subparsers) -> None:
 
     r = subparsers.add_parser(
         "review",
-        help="open a recorded console run in the Rerun viewer (or export it as demonstrations)",
-        description="Open RUN.rrd in the Rerun viewer, or with --export-demos write it as a demonstration "
-        "episode (docs/design.md) for `splineformer train-policy`.",
+        help="open recorded console runs in the Rerun viewer (--web: in the browser; or export as demonstrations)",
+        description="Open RUN.rrd in the Rerun viewer; with --web serve it to a browser instead (Rerun's web "
+        "viewer from the rerun-sdk wheel, for a machine without a display); or with --export-demos write it "
+        "as a demonstration episode (docs/design.md) for `splineformer train-policy`.",
     )
-    r.add_argument("run", type=Path, help="a recording, e.g. runs/20260101-120000.rrd")
+    r.add_argument("run", type=Path, nargs="+", metavar="RUN", help="recordings, e.g. runs/20260101-120000.rrd")
+    r.add_argument("--web", action="store_true",
+                   help="serve the recordings in Rerun's web viewer and print its address (Ctrl-C to quit)")
+    r.add_argument("--host", default="127.0.0.1",
+                   help="with --web: address to listen on (default 127.0.0.1; others need --passcode)")
+    r.add_argument("--port", type=int, default=9090, help="with --web: web port (default 9090; the next free one if taken)")
+    r.add_argument("--passcode", default=None, help="with --web: a browser must enter this before it sees a recording")
     r.add_argument("--export-demos", type=Path, default=None, metavar="DIR",
                    help="write DIR/demonstrations/episode_N.json and DIR/images/... instead of opening the viewer")
     r.add_argument("--target", choices=("bca", "lcca"), default=None, help="target to write (default: the recorded one)")
@@ -91,6 +102,9 @@ def _serve(app, config) -> int:
     print(f"SplineFormer console: http://{host}:{port}  (Ctrl-C to quit)", flush=True)
     if app.run_path:
         print(f"recording this run to {app.run_path}", flush=True)
+    if app.review_web is not None:
+        print(f"Rerun web viewer: {app.review_web.base_url()}/  (this run, live; earlier ones under Past runs)",
+              flush=True)
     try:
         ready = app.wait_ready(timeout_s=180.0)
         if app.shutdown_reason is None:
@@ -120,29 +134,84 @@ def rerun_executable() -> str:
     return found
 
 
-def viewer_command(path: Path) -> list[str]:
-    """The command `splineformer review` runs: the Rerun viewer on this recording."""
-    return [rerun_executable(), str(path)]
+def viewer_command(paths: list[Path]) -> list[str]:
+    """The command `splineformer review` runs: the Rerun viewer on these recordings."""
+    return [rerun_executable(), *(str(path) for path in paths)]
+
+
+def has_display() -> bool:
+    """Whether a native window can open here (on Linux: an X11 or Wayland display is set)."""
+    if not sys.platform.startswith("linux"):
+        return True
+    return any(os.environ.get(name) for name in ("DISPLAY", "WAYLAND_DISPLAY", "WAYLAND_SOCKET"))
 
 
 def run_review(args: argparse.Namespace) -> int:
-    path: Path = args.run
-    if not path.is_file():
-        raise FileNotFoundError(f"{path}: recording not found (recordings are in runs/ by default)")
-    if path.suffix != ".rrd":
-        raise ValueError(f"{path}: not a Rerun recording (.rrd)")
+    paths: list[Path] = list(args.run)
     from console.rrd_reader import check_recording
 
-    check_recording(path)  # a file that is no recording is refused here, in one line
+    for path in paths:
+        if not path.is_file():
+            raise FileNotFoundError(f"{path}: recording not found (recordings are in runs/ by default)")
+        if path.suffix != ".rrd":
+            raise ValueError(f"{path}: not a Rerun recording (.rrd)")
+        check_recording(path)  # a file that is no recording is refused here, in one line
     if args.export_demos is not None:
+        if len(paths) != 1:
+            raise CommandError("--export-demos takes one recording")
         from console.demo_export import export_demonstrations
 
-        written = export_demonstrations(path, args.export_demos, target=args.target)
+        written = export_demonstrations(paths[0], args.export_demos, target=args.target)
         print(f"wrote {written}")
         return 0
-    command = viewer_command(path)
+    if args.web:
+        return serve_review_web(paths, host=args.host, port=args.port, passcode=args.passcode)
+    if not has_display():
+        runs = " ".join(shlex.quote(str(path)) for path in paths)
+        raise CommandError("no display for the Rerun viewer (DISPLAY and WAYLAND_DISPLAY are not set): "
+                           f"review it in a browser with `splineformer review {runs} --web`")
+    command = viewer_command(paths)
     print(" ".join(command), flush=True)
     try:
         return subprocess.call(command)
     except OSError as error:
         raise CommandError(f"cannot start the Rerun viewer: {error}") from None
+
+
+def serve_review_web(paths: list[Path], *, host: str, port: int, passcode: str | None) -> int:
+    """`review --web`: the recordings in Rerun's web viewer until Ctrl-C or SIGTERM (console/review_web.py)."""
+    from console.config import listen_rule_error
+    from console.review_web import RecordingFiles, ReviewWebServer
+
+    why = listen_rule_error(host, passcode)
+    if why:
+        raise CommandError(why)
+    if not 0 <= port <= 65535:
+        raise CommandError(f"--port must be within 0..65535, got {port}")
+    server = ReviewWebServer(RecordingFiles(paths), host=host, port=port, passcode=passcode, port_search=20)
+    stop = threading.Event()
+    received: list[str] = []
+
+    def on_signal(signum: int, _frame) -> None:
+        received.append(signal.Signals(signum).name)
+        stop.set()
+
+    previous = {signum: signal.signal(signum, on_signal) for signum in (signal.SIGTERM, signal.SIGINT)}
+    try:
+        try:
+            server.start()
+        except OSError as error:
+            raise CommandError(str(error)) from None
+        what = paths[0].name if len(paths) == 1 else f"{len(paths)} recordings"
+        print(f"Rerun web viewer: {server.base_url()}/  ({what}; Ctrl-C to quit)", flush=True)
+        if passcode is not None:
+            print("a browser must enter the passcode first", flush=True)
+        while not stop.wait(0.5):
+            if not server.child.alive():
+                raise CommandError("the Rerun web viewer stopped unexpectedly")
+    finally:
+        server.close()
+        for signum, handler in previous.items():
+            signal.signal(signum, handler)
+    print(f"review stopped ({received[0] if received else 'done'}): web viewer ended", flush=True)
+    return 0

@@ -6,7 +6,7 @@ from typing import TYPE_CHECKING
 
 from console.gui.callbacks import connect_callbacks
 from console.gui.mode_panel import refresh_mode, set_visible
-from console.gui.status_panel import runs_markdown
+from console.gui.status_panel import runs_html
 from console.gui.widgets import add_widgets
 from console.overlay import OverlayOptions
 
@@ -17,7 +17,7 @@ if TYPE_CHECKING:
 
 def build_client_gui(app: ConsoleApp, session: ClientSession) -> None:
     """Make this browser's widgets (hidden until it is unlocked, when there is a passcode)."""
-    session.widgets = add_widgets(session.client.gui, app.config, app.target, runs_markdown(app))
+    session.widgets = add_widgets(session.client.gui, app.config, app.target, runs_html(app, session))
     connect_callbacks(app, session)
     session.overlay = OverlayOptions(display_size_px=app.config.display_size_px)
     set_visible(session.widgets, session.authenticated)

@@ -66,19 +66,43 @@ def refresh_status(app: ConsoleApp, session: ClientSession) -> None:
     now = time.monotonic()
     if now - w.runs_listed_s > RUNS_LISTED_EVERY_S:
         w.runs_listed_s = now
-        w.runs.content = runs_markdown(app)
+        runs = runs_html(app, session)
+        if runs != w.shown_runs:
+            w.shown_runs = runs
+            w.runs.content = runs
 
 
-def runs_markdown(app: ConsoleApp) -> str:
-    """The newest recordings in runs_dir, each with the command that reviews it."""
+def runs_html(app: ConsoleApp, session: ClientSession) -> str:
+    """The newest recordings in runs_dir, each with a link that opens it in Rerun's web viewer in a new tab
+    (the run being recorded: live) and the command that reviews it.
+
+    A locked browser gets no links: with a passcode they carry the review server's key (console/review_web.py),
+    and what a page holds reaches the browser even while hidden. A link's host is the one the browser used to
+    reach the console (set as it is pressed), so it works from another machine too."""
     runs_dir = Path(app.config.runs_dir)
     files = (sorted(runs_dir.glob("*.rrd"), key=lambda p: p.stat().st_mtime, reverse=True)[:RUNS_SHOWN]
              if runs_dir.is_dir() else [])
     if not files:
-        return "no runs yet"
-    lines = []
+        return "<p>no runs yet</p>"
+    review = app.review_web
+    links = review is not None and review.port is not None and session.authenticated
+    live = [Path(p).resolve() for p in app.live_runs()] if links else []
+    items = []
     for path in files:
-        current = " (recording now)" if app.run_path and path.resolve() == Path(app.run_path).resolve() else ""
+        recording = app.run_path is not None and path.resolve() == Path(app.run_path).resolve()
         size_mb = path.stat().st_size / 1e6
-        lines.append(f"- `splineformer review {path}`{current} · {size_mb:.1f} MB")
-    return "\n".join(lines)
+        command = f"<code>splineformer review {html.escape(str(path))}</code>"
+        if links:
+            view = review.view_path(path.name, with_key=True)
+            label = "open live" if path.resolve() in live else "open"
+            link = (f'<a class="sf-run" href="{html.escape(review.base_url() + view, quote=True)}" target="_blank" '
+                    f'rel="noopener" data-port="{review.port}" data-path="{html.escape(view, quote=True)}" '
+                    f'onmousedown="this.href=location.protocol+\'//\'+location.hostname+\':\'+this.dataset.port'
+                    f'+this.dataset.path">{label}</a>')
+            head = f"<b>{html.escape(path.name)}</b> · {link}"
+        else:
+            head = f"<b>{html.escape(path.name)}</b>"
+        note = " (recording now)" if recording else ""
+        items.append(f"<li>{head}{note} · {size_mb:.1f} MB<br>{command}</li>")
+    style = "margin:0;padding-left:1.2em;font-size:0.85em;line-height:1.5"
+    return f'<ul id="sf-runs" style="{style}">' + "".join(items) + "</ul>"

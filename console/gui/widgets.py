@@ -81,13 +81,14 @@ class ClientWidgets:
     warnings_folder: GuiFolderHandle
     warnings: GuiMarkdownHandle
     runs_folder: GuiFolderHandle
-    runs: GuiMarkdownHandle
+    runs: GuiHtmlHandle  # console.gui.status_panel.runs_html
     # What was last sent (only changes are sent again)
     frame_image: GuiImageHandle | None = None  # made on the first frame, again when its size changes
     frame_shape: tuple | None = None  # (H, W, 3) of frame_image
     shown_frame_info: str | None = None
     shown_status: str | None = None
     shown_warnings: str | None = None
+    shown_runs: str | None = None
     runs_listed_s: float = 0.0  # monotonic time the past runs were last listed
 
     def shown_when_unlocked(self) -> list:
@@ -105,7 +106,7 @@ class ClientWidgets:
                 if w is not None]
 
 
-def add_widgets(gui, config: ConsoleConfig, target: str, runs_markdown: str) -> ClientWidgets:
+def add_widgets(gui, config: ConsoleConfig, target: str, runs_html: str) -> ClientWidgets:
     """Make every widget on one browser's page (`gui`: its viser ClientHandle.gui), in page order."""
     title = gui.add_markdown("### SplineFormer console", order=0)
     unlock_folder = passcode = passcode_mask = unlock = unlock_note = None
@@ -159,7 +160,7 @@ def add_widgets(gui, config: ConsoleConfig, target: str, runs_markdown: str) -> 
     with gui.add_folder("Warnings", order=50) as warnings_folder:
         warnings = gui.add_markdown("none")
     with gui.add_folder("Past runs", order=60, expand_by_default=False) as runs_folder:
-        runs = gui.add_markdown(runs_markdown)
+        runs = gui.add_html(runs_html)
     return ClientWidgets(
         title=title, unlock_folder=unlock_folder, passcode=passcode, passcode_mask=passcode_mask, unlock=unlock,
         unlock_note=unlock_note, mode=mode, role=role, take_control=take_control, release_control=release_control,

@@ -1,11 +1,13 @@
 """`splineformer console` and `splineformer review` as real processes: signals shut the console down cleanly,
-`review` launches the Rerun viewer on the run and refuses what is not a recording in one line.
+`review` launches the Rerun viewer on the run and refuses what is not a recording in one line (`review --web`:
+test_review_web.py, test_review_browser.py).
 """
 
 from __future__ import annotations
 
 import os
 import signal
+import socket
 import subprocess
 import sys
 import time
@@ -66,6 +68,11 @@ def test_signal_stops_the_console_cleanly_and_saves_the_run(tmp_path, how):
     assert "Traceback" not in stderr_text, stderr_text
     path = Path(saved[0].rsplit(" ", 1)[1])
     assert path.parent == runs and path.exists()
+    # The Past-runs web viewer was served on loopback and went with the console.
+    (viewer,) = [line for line in stdout_text.splitlines() if line.startswith("Rerun web viewer: http://127.0.0.1:")]
+    viewer_port = int(viewer.split()[3].rstrip("/").rsplit(":", 1)[1])
+    with pytest.raises(OSError), socket.create_connection(("127.0.0.1", viewer_port), timeout=3):
+        pass
     columns = read_columns(path)  # Rerun's own reader: the file was closed properly
     assert len(columns["/ap/image"]["frame"]) >= 1 and len(columns["/lat/image"]["frame"]) >= 1
     assert "/config" in columns
@@ -105,6 +112,7 @@ def test_review_opens_the_rerun_viewer_on_the_run(tmp_path, monkeypatch, capsys)
 
     path = _small_recording(tmp_path / "run.rrd")
     launched = []
+    monkeypatch.setenv("DISPLAY", ":0")  # the native viewer needs a display (without one: test_review_web)
     monkeypatch.setattr(cli_console.subprocess, "call", lambda command: launched.append(command) or 0)
     assert cli_main(["review", str(path)]) == 0
     (command,) = launched
