@@ -9,12 +9,19 @@ Frames are converted to one channel (the mean of the colour channels, so RGB and
 an alpha channel is dropped), scaled to [0, 1] (uint8 / 255, uint16 / 65535, floats as they are when within
 [0, 1], else / 255), resized to the model's square input and normalised to [-1, 1]. Non-square frames are
 resized anisotropically and the outputs are mapped back with separate x and y scales.
+
+`valid` says whether the spline may be trusted: a usable curve (finite, ended within max_tokens, at least 2 %
+of the frame long, tip inside), and the image evidence of model/shape/validity.py in the model frame: a thin
+dark line under most of the curve without a long gap, no second line about as strong beside it, a refinement
+that did not jump onto another line (then the network's own curve is returned, invalid), and, for a network
+with a wire head, its presence probability and wire map agreeing. `reason` says which rule failed.
 """
 
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from collections.abc import Mapping
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import cv2
@@ -31,6 +38,7 @@ from model.shape.attention import (
 )
 from model.shape.bspline import tokens_to_curve
 from model.shape.refine import RefineConfig, refine_tokens
+from model.shape.validity import judge, sigmoid, to_frame, wire_probability_map
 
 DEFAULT_REFINE = RefineConfig()  # frozen: safe to share
 
@@ -53,6 +61,9 @@ class ShapePrediction:
     cross_attention: np.ndarray | None  # (n, H, W) float32 in [0, 1], row 0 = tip heatmap; None when attention=False
     pooled_features: np.ndarray  # (d,) float32 mean-pooled encoder output (policy input)
     latency_ms: float  # wall time of this prediction (share of the batch for predict_batch)
+    presence: float | None = None  # sigmoid(presence_logit): a wire in the frame; None without a wire head
+    wire_map: np.ndarray | None = None  # (H, W) float32 wire probability in the input frame; None without a wire head
+    support: float | None = None  # share of the curve on a thin dark line (validity.py); None when not checked
 
 
 def to_gray_unit(image: np.ndarray) -> np.ndarray:
@@ -96,9 +107,11 @@ class ShapePredictor:
         discard_ratio: float = DEFAULT_DISCARD_RATIO,
         checkpoint_path: Path | None = None,
         refine: RefineConfig | None = DEFAULT_REFINE,
+        image_check: bool = True,
     ):
         self.model = model.to(device).eval()
         self.refine = refine  # None: the network's spline as it is (model/shape/refine.py)
+        self.image_check = image_check  # False: `valid` from the curve alone, without the image evidence
         self.checkpoint_path = checkpoint_path
         self.document = document or {}
         self.device = torch.device(device)
@@ -107,7 +120,8 @@ class ShapePredictor:
 
     @classmethod
     def load(
-        cls, path: str | Path | None = None, device: str = "cpu", refine: RefineConfig | None = DEFAULT_REFINE
+        cls, path: str | Path | None = None, device: str = "cpu", refine: RefineConfig | None = DEFAULT_REFINE,
+        image_check: bool = True,
     ) -> ShapePredictor:
         """From a checkpoint (default: the shipped static/splineformer_small.safetensors)."""
         if path is None:
@@ -115,7 +129,7 @@ class ShapePredictor:
         model, document = load_checkpoint(path, device=device)
         if document["model"] != "splineformer":
             raise ValueError(f"checkpoint {path} holds a {document['model']!r} model, not a SplineFormer")
-        return cls(model, document, device, checkpoint_path=Path(path), refine=refine)
+        return cls(model, document, device, checkpoint_path=Path(path), refine=refine, image_check=image_check)
 
     @property
     def image_size_px(self) -> int:
@@ -145,18 +159,40 @@ class ShapePredictor:
         tokens = generation.tokens.float().cpu().numpy()
         lengths = generation.lengths.cpu().numpy()
         eos = generation.eos_prob.float().cpu().numpy()
+        presence_logits = _network_output(generation, "presence_logit")  # (B,) with a wire head, else None
+        wire_logits = _network_output(generation, "wire_logits")  # (B, S/4, S/4) with a wire head, else None
         results = []
         for i, image in enumerate(images):
             height, width = image.shape[:2]
             n = int(lengths[i])
-            own = tokens[i, :n]
-            if self.refine is not None:  # snapped onto the wire in the model's frame (model/shape/refine.py)
-                own = refine_tokens(batch[i, 0].cpu().numpy(), own, self.refine)
-            results.append(self._one(own, float(eos[i, n - 1]), (height, width), pooled[i], generation, i, attention))
+            presence = None if presence_logits is None else float(sigmoid(float(presence_logits[i])))
+            wire_grid = None if wire_logits is None else wire_probability_map(wire_logits[i])
+            own, checked = self._refine_and_check(batch[i, 0].cpu().numpy(), tokens[i, :n], presence, wire_grid)
+            prediction = self._one(own, float(eos[i, n - 1]), (height, width), pooled[i], generation, i, attention,
+                                   checked)
+            results.append(replace(prediction, presence=presence, wire_map=None if wire_grid is None
+                                   else to_frame(wire_grid, (height, width))))
         elapsed_ms = (time.perf_counter() - start) * 1000.0 / len(images)
         return [_with_latency(r, elapsed_ms) for r in results]
 
-    def _one(self, tokens, eos_confidence, frame_hw, pooled, generation, i, attention) -> ShapePrediction:
+    def _refine_and_check(self, gray: np.ndarray, network: np.ndarray, presence: float | None,
+                          wire_grid: np.ndarray | None) -> tuple[np.ndarray, tuple[bool, str, float | None] | None]:
+        """Network tokens (n, 3) -> the tokens to report and the image verdict (valid, reason, support), or None
+        where the image is not checked (image_check off, or a non-finite curve)."""
+        if not np.all(np.isfinite(network)):
+            return network, None
+        if not self.image_check:
+            return (network if self.refine is None else refine_tokens(gray, network, self.refine)), None
+        config = DEFAULT_REFINE if self.refine is None else self.refine  # its wire scale serves the check too
+        refined = None if self.refine is None else refine_tokens(gray, network, self.refine)
+        size = (gray.shape[1], gray.shape[0])
+        judgement = judge(gray, tokens_to_curve(network, size),
+                          None if refined is None else tokens_to_curve(refined, size), config,
+                          presence=presence, wire_probability=wire_grid)
+        keep_refined = refined is not None and judgement.refinement is not None and judgement.refinement.accepted
+        return (refined if keep_refined else network), (judgement.valid, judgement.reason, judgement.support)
+
+    def _one(self, tokens, eos_confidence, frame_hw, pooled, generation, i, attention, checked) -> ShapePrediction:
         height, width = frame_hw
         curve = tokens_to_curve(tokens, (width, height))  # tokens are in [0, 1]: scale straight to the input
         knots = curve.knots / curve.knots[-1] if curve.knots[-1] > 0 else curve.knots
@@ -172,6 +208,8 @@ class ShapePredictor:
             tip = points[0]
             if not (-1.0 <= tip[0] <= width + 1.0 and -1.0 <= tip[1] <= height + 1.0):
                 valid, reason = False, "tip lies outside the frame"
+            elif checked is not None:
+                valid, reason = checked[0], checked[1]
         encoder_map = cross_maps = None
         if attention:
             grid = self.config.grid_size
@@ -194,10 +232,17 @@ class ShapePredictor:
             cross_attention=cross_maps,
             pooled_features=pooled.astype(np.float32),
             latency_ms=0.0,
+            support=None if checked is None else checked[2],
         )
 
 
 def _with_latency(prediction: ShapePrediction, latency_ms: float) -> ShapePrediction:
-    from dataclasses import replace
-
     return replace(prediction, latency_ms=latency_ms)
+
+
+def _network_output(generation, name: str):
+    """An optional output of the network (the wire head's `presence_logit`, `wire_logits`): a Generation field or
+    a dict key; None where the network has no such output."""
+    value = generation.get(name) if isinstance(generation, Mapping) else getattr(generation, name, None)
+    return None if value is None else value.detach().float().cpu().numpy()
+

@@ -57,7 +57,7 @@ def ridge_response(gray: np.ndarray, config: RefineConfig) -> np.ndarray:
     return wide - narrow
 
 
-def _bilinear(image: np.ndarray, points_px: np.ndarray) -> np.ndarray:
+def sample_bilinear(image: np.ndarray, points_px: np.ndarray) -> np.ndarray:
     """Values of (H, W) at points (..., 2) in the CVAT convention (pixel centres at +0.5), edges clamped."""
     height, width = image.shape
     x = np.clip(points_px[..., 0] - 0.5, 0.0, width - 1.001)
@@ -109,7 +109,7 @@ def refine_curve(gray: np.ndarray, curve: BSplineCurve, config: RefineConfig | N
         normal = np.stack([-tangent[:, 1], tangent[:, 0]], axis=1)  # (S, 2)
         offsets = np.arange(-half_px, half_px + 1e-9, config.step_px)  # (D,)
         candidates = points[:, None, :] + offsets[None, :, None] * normal[:, None, :]  # (S, D, 2)
-        response = _bilinear(ridge, candidates)  # (S, D)
+        response = sample_bilinear(ridge, candidates)  # (S, D)
         best = response.argmax(axis=1)
         strength = np.clip(response[np.arange(len(u)), best] - np.median(response, axis=1), 0.0, None)
         weight = (strength / (strength.max() + 1e-9))[:, None]  # (S, 1)

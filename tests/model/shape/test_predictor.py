@@ -48,6 +48,9 @@ def test_prediction_fields_and_frame_coordinates(predictor):
     assert p.cross_attention.shape == (n, 96, 80) and p.cross_attention.max() <= 1
     assert p.pooled_features.shape == (TINY.d_model,) and p.pooled_features.dtype == np.float32
     assert p.latency_ms > 0
+    assert p.presence is None and p.wire_map is None  # this network has no wire head
+    assert p.support is not None and 0.0 <= p.support <= 1.0  # the image evidence (model/shape/validity.py)
+    assert p.valid or p.reason
     with pytest.raises(dataclasses.FrozenInstanceError):
         p.valid = True
 
