@@ -1,4 +1,9 @@
-"""Read and write CVAT "for images 1.1" XML with one guidewire polyline per image (docs/design.md)."""
+"""Read and write CVAT "for images 1.1" XML with one guidewire polyline per image (docs/design.md).
+
+An <image> without a polyline of the label means "no guidewire in this frame": `read_cvat` skips such images
+unless asked for them (`include_empty=True`: an Annotation with `points_px` of shape (0, 2)), and `write_cvat`
+writes an Annotation without points as an <image> without a polyline.
+"""
 
 from __future__ import annotations
 
@@ -16,8 +21,12 @@ class Annotation:
     name: str  # image path relative to the image folder, as written in the XML
     width: int
     height: int
-    points_px: np.ndarray  # (K, 2) float64 (x, y) pixels, tip first
+    points_px: np.ndarray  # (K, 2) float64 (x, y) pixels, tip first; (0, 2): no guidewire in the frame
     task: str | None = None  # CVAT task name, e.g. "0-bca-straight-4-1" (video + camera)
+
+    @property
+    def has_wire(self) -> bool:
+        return len(self.points_px) > 0
 
 
 def _parse_points(text: str, where: str) -> np.ndarray:
@@ -40,8 +49,11 @@ def _orient_auto(points: np.ndarray, width: int, height: int) -> np.ndarray:
     return points[::-1].copy() if border_distance(points[0]) < border_distance(points[-1]) else points
 
 
-def read_cvat(path: str | Path, *, label: str = "guidewire", tip: str = "first") -> list[Annotation]:
-    """Every <image> holding a polyline with `label`; images without one are skipped.
+def read_cvat(
+    path: str | Path, *, label: str = "guidewire", tip: str = "first", include_empty: bool = False
+) -> list[Annotation]:
+    """Every <image> holding a polyline with `label`; images without one are skipped, or with `include_empty`
+    returned as frames without a wire (`points_px` of shape (0, 2)), in document order either way.
 
     `tip`: "first" (real Guide3D exports: first point is the tip), "last", or "auto" (the end farther from the
     image border is the tip).
@@ -69,14 +81,17 @@ def read_cvat(path: str | Path, *, label: str = "guidewire", tip: str = "first")
         except ValueError as error:
             raise ValueError(f"{where}: missing or non-integer width/height") from error
         polylines = [p for p in image.iter("polyline") if p.get("label") == label]
-        if not polylines:
+        if not polylines and not include_empty:
             continue
         if len(polylines) > 1:
             raise ValueError(f"{where}: {len(polylines)} polylines labelled {label!r}, expected one")
-        points = _parse_points(polylines[0].get("points", ""), where)
+        if polylines:
+            points = _parse_points(polylines[0].get("points", ""), where)
+        else:
+            points = np.zeros((0, 2), dtype=np.float64)
         if tip == "last":
             points = points[::-1].copy()
-        elif tip == "auto":
+        elif tip == "auto" and len(points):
             points = _orient_auto(points, width, height)
         task = image.get("task") or task_names.get(image.get("task_id"))
         annotations.append(Annotation(name=name, width=width, height=height, points_px=points, task=task))
@@ -84,7 +99,8 @@ def read_cvat(path: str | Path, *, label: str = "guidewire", tip: str = "first")
 
 
 def write_cvat(path: str | Path, annotations: list[Annotation], *, label: str = "guidewire") -> None:
-    """Write CVAT for images 1.1 (tip first), with one <task> per distinct Annotation.task in <meta>."""
+    """Write CVAT for images 1.1 (tip first), with one <task> per distinct Annotation.task in <meta>; an
+    annotation without points becomes an <image> without a polyline (no wire in that frame)."""
     path = Path(path)
     root = ET.Element("annotations")
     ET.SubElement(root, "version").text = "1.1"
@@ -112,7 +128,10 @@ def write_cvat(path: str | Path, annotations: list[Annotation], *, label: str = 
         if annotation.task is not None:
             attributes["task_id"] = task_ids[annotation.task]
         image = ET.SubElement(root, "image", attributes)
-        points = ";".join(f"{x:.2f},{y:.2f}" for x, y in np.asarray(annotation.points_px))
+        points_px = np.asarray(annotation.points_px, dtype=np.float64).reshape(-1, 2)
+        if not len(points_px):
+            continue
+        points = ";".join(f"{x:.2f},{y:.2f}" for x, y in points_px)
         ET.SubElement(image, "polyline", {"label": label, "source": "manual", "occluded": "0", "points": points, "z_order": "0"})
     ET.indent(root, space="  ")
     path.parent.mkdir(parents=True, exist_ok=True)

@@ -16,7 +16,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     parser.add_argument("--data", nargs="+", metavar="DIR", help="dataset folder(s); optional with --resume")
     parser.add_argument("--out", required=True, metavar="RUN_DIR", help="run folder for checkpoints and logs")
-    parser.add_argument("--config", choices=["small", "paper"], default="small", help="SplineFormer size (default small)")
+    parser.add_argument("--config", choices=["small", "paper", "real"], default="small",
+                        help="SplineFormer preset (default small; real: 512 px, conv stem, wire head, for X-ray frames)")
     parser.add_argument("--model", choices=["splineformer", "unet"], default="splineformer", help="network to train")
     parser.add_argument("--epochs", type=int, default=None, help="epochs in total (default 8)")
     parser.add_argument("--batch-size", type=int, default=None, help="frames per step (default 32)")
@@ -34,6 +35,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                         help="random-walk noise on teacher-forced input tokens, px (default 0)")
     parser.add_argument("--control-spacing-px", type=float, default=None,
                         help="spline targets: one control point per this much arc length, px (default: tolerance only)")
+    parser.add_argument("--augment", choices=["auto", "none", "photometric", "real"], default=None,
+                        help="frame augmentation: photometric (gain, offset, noise), real (also gamma, blur, 90-degree "
+                        "rotations and flips), none; auto (default) = real for a model with a wire head")
     parser.add_argument("--resume", action="store_true", help="continue from RUN_DIR/last.safetensors")
     parser.add_argument("--init", metavar="CKPT", help="start from these weights (fine-tuning; new schedule)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -76,12 +80,12 @@ def run(args: argparse.Namespace) -> int:
                       ("warmup_steps", args.warmup_steps),
                       ("val_fraction", args.val_fraction), ("save_every_min", args.save_every_min),
                       ("num_threads", args.threads), ("token_noise_px", args.token_noise_px),
-                      ("control_spacing_px", args.control_spacing_px)):
+                      ("control_spacing_px", args.control_spacing_px), ("augment", args.augment)):
         if arg is not None:
             values[name] = arg
         elif name in base:
             values[name] = base[name]
-    for name in ("weight_decay", "grad_clip", "val_frames", "augment"):
+    for name in ("weight_decay", "grad_clip", "val_frames"):
         if name in base:
             values[name] = base[name]
     for folder in values["data_dirs"]:
@@ -91,5 +95,6 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError("--init and --resume exclude each other")
     summary = train(TrainConfig(**values), resume=args.resume, progress=not args.no_progress, init=args.init)
     if summary:
-        print(json.dumps({k: summary[k] for k in ("frames", "tip_error_px", "curve_distance_px", "hausdorff_px")}))
+        keys = ("frames", "tip_error_px", "curve_distance_px", "hausdorff_px", "presence_accuracy", "wire_dice")
+        print(json.dumps({k: summary[k] for k in keys if k in summary}))
     return 0

@@ -18,12 +18,15 @@ Sample = tuple[Annotation, Path]  # an annotation and the folder its image name 
 ANNOTATION_FILE = "annotations.xml"
 
 
-def load_samples(dirs: list[str | Path], *, label: str = "guidewire", tip: str = "first") -> list[Sample]:
-    """Every annotated frame of each dataset folder (DIR/annotations.xml plus the images it names)."""
+def load_samples(
+    dirs: list[str | Path], *, label: str = "guidewire", tip: str = "first", include_empty: bool = False
+) -> list[Sample]:
+    """Every annotated frame of each dataset folder (DIR/annotations.xml plus the images it names); with
+    `include_empty` also the images without a polyline (no wire: `points_px` of shape (0, 2))."""
     samples: list[Sample] = []
     for folder in map(Path, dirs):
         xml = folder / ANNOTATION_FILE if folder.is_dir() else folder
-        samples += [(a, xml.parent) for a in read_cvat(xml, label=label, tip=tip)]
+        samples += [(a, xml.parent) for a in read_cvat(xml, label=label, tip=tip, include_empty=include_empty)]
     return samples
 
 
@@ -70,7 +73,9 @@ def load_frame(path: Path) -> np.ndarray:
 
 
 class SplineDataset(Dataset):
-    """Items: image (1, S, S) float32 in [-1, 1], tokens (L, 3), eos (L,), mask (L,) bool, points_px (K, 2)."""
+    """Items: image (1, S, S) float32 in [-1, 1], tokens (L, 3), eos (L,), mask (L,) bool, points_px (K, 2),
+    has_wire () bool. A frame without a wire (samples from `load_samples(..., include_empty=True)`) has
+    all-padding tokens (mask and eos all zero) and no points."""
 
     def __init__(self, samples: list[Sample], *, image_size_px: int = 256, max_tokens: int = MAX_CONTROL_POINTS):
         self.samples = samples
@@ -82,6 +87,10 @@ class SplineDataset(Dataset):
         for annotation, _ in samples:
             scale = np.array([image_size_px / annotation.width, image_size_px / annotation.height])
             points = annotation.points_px * scale
+            if not len(points):
+                self._tokens.append(np.zeros((0, 3), np.float32))
+                self._points.append(np.zeros((0, 2), np.float32))
+                continue
             fit = fit_polyline(points, max_control_points=max_tokens, image_size_px=size, frame=annotation.name)
             self._tokens.append(curve_to_tokens(fit.curve, size))
             self._points.append(points.astype(np.float32))
@@ -105,19 +114,22 @@ class SplineDataset(Dataset):
     def __getitem__(self, index: int) -> dict[str, torch.Tensor]:
         image = torch.from_numpy(self.load_image(index)).float().div(255.0).sub(0.5).div(0.5)[None]  # (1, S, S)
         tokens, eos, mask = pad_tokens([self._tokens[index]], self.max_tokens)
+        has_wire = len(self._tokens[index]) > 0
+        eos *= has_wire  # pad_tokens marks the last row of an empty sequence
         return {
             "image": image,
             "tokens": torch.from_numpy(tokens[0]),  # (L, 3)
             "eos": torch.from_numpy(eos[0]),  # (L,)
             "mask": torch.from_numpy(mask[0]),  # (L,)
             "points_px": torch.from_numpy(self._points[index]),  # (K, 2), variable K: use collate_samples
+            "has_wire": torch.tensor(has_wire),
         }
 
 
 def collate_samples(items: list[dict[str, torch.Tensor]]) -> dict[str, torch.Tensor | list[torch.Tensor]]:
     """Stack fixed-size fields; keep the variable-length ground-truth polylines as a list."""
     batch: dict[str, torch.Tensor | list[torch.Tensor]] = {
-        key: torch.stack([item[key] for item in items]) for key in ("image", "tokens", "eos", "mask")
+        key: torch.stack([item[key] for item in items]) for key in ("image", "tokens", "eos", "mask", "has_wire")
     }
     batch["points_px"] = [item["points_px"] for item in items]
     return batch

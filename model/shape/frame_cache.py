@@ -3,6 +3,12 @@
 Reading thousands of PNGs and fitting a spline to each takes minutes on two cores, so the result is cached
 next to the data as `DIR/.splineformer_cache_{S}px_{L}tok.pt` and reused while `annotations.xml` is
 unchanged (same size and modification time). Frames whose polyline cannot be fitted are skipped and counted.
+
+Images without a polyline (CVAT: no guidewire in the frame) are kept in the on-disk cache with `has_wire`
+False, all-padding tokens and no points; `load_frame_cache` hands them out only with `include_empty=True`
+(training a model with a wire head), so every other reader sees the frames it always saw. A cache written
+before `has_wire` existed holds no such frames: it serves readers without `include_empty` and is rebuilt
+for the others.
 """
 
 from __future__ import annotations
@@ -35,6 +41,11 @@ class FrameCache:
     videos: list[str]  # video key (task without the view) for splitting
     tasks: list[str]  # full task names
     skipped: int = 0  # frames whose polyline could not be fitted
+    has_wire: torch.Tensor | None = None  # (N,) bool, False = no guidewire in the frame; None = all True
+
+    def __post_init__(self) -> None:
+        if self.has_wire is None:
+            self.has_wire = torch.ones(len(self.names), dtype=torch.bool)
 
     def __len__(self) -> int:
         return int(self.images.shape[0])
@@ -50,7 +61,7 @@ class FrameCache:
             images=self.images[tindex], tokens=self.tokens[tindex], eos=self.eos[tindex], mask=self.mask[tindex],
             points=[self.points[i] for i in index], frame_size_px=self.frame_size_px[index],
             names=[self.names[i] for i in index], videos=[self.videos[i] for i in index],
-            tasks=[self.tasks[i] for i in index], skipped=0,
+            tasks=[self.tasks[i] for i in index], skipped=0, has_wire=self.has_wire[tindex],
         )
 
     def model_points(self, i: int) -> np.ndarray:
@@ -70,6 +81,8 @@ def _load_one(job: tuple[str, str, int, int, np.ndarray, int, int, float | None]
         raise ValueError(f"{path}: image is {image.shape[1]}x{image.shape[0]}, annotation says {width}x{height}")
     if image.shape != (size, size):
         image = cv2.resize(image, (size, size), interpolation=cv2.INTER_AREA)
+    if not len(points):  # no wire in this frame: nothing to fit
+        return (image, np.zeros((0, 3), np.float32)), None
     scaled = points * np.array([size / width, size / height])
     try:
         fit = fit_polyline(
@@ -81,7 +94,7 @@ def _load_one(job: tuple[str, str, int, int, np.ndarray, int, int, float | None]
 
 
 def _build_folder(folder: Path, size: int, max_tokens: int, workers: int, spacing_px: float | None) -> dict:
-    samples = load_samples([folder])
+    samples = load_samples([folder], include_empty=True)
     jobs = [
         (str(root / a.name), a.name, a.width, a.height, np.asarray(a.points_px, np.float64), size, max_tokens, spacing_px)
         for a, root in samples
@@ -106,6 +119,8 @@ def _build_folder(folder: Path, size: int, max_tokens: int, workers: int, spacin
     if not images:
         raise ValueError(f"{folder}: no usable frames ({skipped} skipped)")
     padded, eos, mask = pad_tokens(tokens, max_tokens)
+    has_wire = mask.any(axis=1)
+    eos[~has_wire] = 0.0  # pad_tokens marks the last row of an empty sequence
     videos = [video_key(a) for (a, _), (r, _) in zip(samples, results, strict=True) if r is not None]
     return {
         "version": CACHE_VERSION,
@@ -119,6 +134,7 @@ def _build_folder(folder: Path, size: int, max_tokens: int, workers: int, spacin
         "videos": [f"{folder.name}/{v}" for v in videos],
         "tasks": tasks,
         "skipped": skipped,
+        "has_wire": torch.from_numpy(has_wire),
     }
 
 
@@ -135,11 +151,12 @@ def load_frame_cache(
     workers: int = 2,
     use_disk_cache: bool = True,
     control_spacing_px: float | None = None,
+    include_empty: bool = False,
 ) -> FrameCache:
     """Frames of every folder (DIR/annotations.xml + images), from the on-disk cache when it is current.
 
     `control_spacing_px` is the spline targets' control-point spacing (model.shape.bspline.fit_polyline); None
-    fits by tolerance alone.
+    fits by tolerance alone. `include_empty` also returns the frames without a wire (`has_wire` False).
     """
     parts = []
     for folder in map(Path, dirs):
@@ -156,6 +173,8 @@ def load_frame_cache(
                 data = None
             if data is not None and (data.get("version") != CACHE_VERSION or data.get("stamp") != _stamp(xml)):
                 data = None
+            if data is not None and include_empty and "has_wire" not in data:
+                data = None  # written before frames without a wire were kept
         if data is None:
             data = _build_folder(folder, image_size_px, max_tokens, workers, control_spacing_px)
             data["stamp"] = _stamp(xml)
@@ -163,6 +182,10 @@ def load_frame_cache(
                 tmp = cache_file.with_name(cache_file.name + ".tmp")
                 torch.save(data, tmp)
                 tmp.replace(cache_file)
+        if not include_empty:
+            data = _wire_frames_only(data)
+            if not data["names"]:
+                raise ValueError(f"{folder}: no frame with a wire ({data['skipped']} skipped)")
         parts.append(data)
     return FrameCache(
         images=torch.cat([p["images"] for p in parts]),
@@ -175,7 +198,26 @@ def load_frame_cache(
         videos=[q for p in parts for q in p["videos"]],
         tasks=[q for p in parts for q in p["tasks"]],
         skipped=sum(p["skipped"] for p in parts),
+        has_wire=torch.cat([p["has_wire"] for p in parts]),
     )
+
+
+def _wire_frames_only(data: dict) -> dict:
+    """One folder's cached fields without the frames that hold no wire."""
+    has_wire = data.get("has_wire")
+    if has_wire is None:  # an older cache: every frame has a wire
+        return {**data, "has_wire": torch.ones(len(data["names"]), dtype=torch.bool)}
+    if bool(has_wire.all()):
+        return data
+    keep = np.flatnonzero(has_wire.numpy())
+    tkeep = torch.from_numpy(keep)
+    out = dict(data)
+    for key in ("images", "tokens", "eos", "mask", "has_wire"):
+        out[key] = data[key][tkeep]
+    out["frame_size_px"] = data["frame_size_px"][keep]
+    for key in ("points", "names", "videos", "tasks"):
+        out[key] = [data[key][i] for i in keep]
+    return out
 
 
 def split_videos(cache: FrameCache, fraction: float, seed: int) -> tuple[np.ndarray, np.ndarray]:

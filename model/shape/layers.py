@@ -1,4 +1,5 @@
-"""SplineFormer's building blocks (model/shape/network.py): positions, attention, post-LN layers, step weights.
+"""SplineFormer's building blocks (model/shape/network.py): positions, the convolutional patch stem, attention,
+post-LN layers, step weights.
 
 A decoder layer runs either over whole sequences (`forward`: training, uncached decoding) or one token at a
 time against a key/value cache (`step_cached`: greedy generation), from its weights laid out once for that
@@ -38,6 +39,47 @@ def sinusoid_2d(grid: int, dim: int) -> torch.Tensor:
     rows = row[:, None, :].expand(grid, grid, dim // 2)
     cols = row[None, :, :].expand(grid, grid, dim // 2)
     return torch.cat([rows, cols], dim=-1).reshape(grid * grid, dim)
+
+
+# ---------------------------------------------------------------- convolutional stem
+
+
+def conv_stem_stages(patch_size_px: int, base: int) -> list[tuple[int, int]]:
+    """(output channels, stride) of the conv stem's stages: a 4 x 4 stage of stride 4 (stride p for patches
+    smaller than 4) with 2 base channels, then one stride-2 stage per remaining halving with 4, 8, 8, ...
+    base channels (patch 32, base 8: (16, 4), (32, 2), (64, 2), (64, 2))."""
+    first = min(4, patch_size_px)
+    stages = [(2 * base, first)]
+    for i in range(int(round(math.log2(patch_size_px // first)))):
+        stages.append((base * min(2 ** (i + 2), 8), 2))
+    return stages
+
+
+class ConvStem(nn.Module):
+    """Image (B, 1, S, S) -> tokens (B, N, d) on the patch grid, for thin wires.
+
+    First a 4 x 4, stride-4 conv (+ BN + ReLU): with 16 channels a full-rank linear map of each 4 x 4 block,
+    so a 1-2 px line reaches the next stage whole instead of being one of p * p weights of a linear patch
+    embedding; then stride-2 4 x 4 conv + BN + ReLU stages (padding 1) down to 1/patch_size_px and a 1 x 1
+    projection to d. Every stage keeps each output cell centred on the input cells it covers (3 x 3 stride-2
+    windows would drift half a cell to the top left per stage), so token (r, c) sees a window centred on
+    patch (r, c), the place its 2-D position names: 88 px wide for patch 32."""
+
+    def __init__(self, patch_size_px: int, d_model: int, base_channels: int) -> None:
+        super().__init__()
+        layers: list[nn.Module] = []
+        cin = 1
+        for cout, stride in conv_stem_stages(patch_size_px, base_channels):
+            kernel, padding = (stride, 0) if cin == 1 else (4, 1)
+            layers += [nn.Conv2d(cin, cout, kernel, stride=stride, padding=padding, bias=False), nn.BatchNorm2d(cout),
+                       nn.ReLU(inplace=True)]
+            cin = cout
+        self.stages = nn.Sequential(*layers)
+        self.project = nn.Conv2d(cin, d_model, 1)
+
+    def forward(self, image: torch.Tensor) -> torch.Tensor:
+        grid = self.project(self.stages(image))  # (B, d, G, G)
+        return grid.flatten(2).transpose(1, 2)  # (B, G*G, d), row-major like sinusoid_2d
 
 
 # ---------------------------------------------------------------- attention

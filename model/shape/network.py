@@ -1,13 +1,20 @@
 """SplineFormer: ViT encoder + CNN tip predictor + autoregressive B-spline token decoder (docs/design.md).
 
-A frame (B, 1, S, S) normalised to [-1, 1] is cut into patches, linearly embedded, given 2-D sinusoidal
-positions and read by a post-LN transformer encoder. A small strided CNN predicts the tip (soft-argmax of a
-heatmap at 1/4 resolution) and the first knot: that is the first token (t_0, x_0, y_0), all in [0, 1]. The
-decoder (masked self-attention, cross-attention to the encoder output, FFN; post-LN) reads tokens 0..i and
-predicts token i+1 and whether token i is the last one (end of sequence).
+A frame (B, 1, S, S) normalised to [-1, 1] is cut into patches, linearly embedded (`stem="patch"`) or
+brought down to the patch grid by a strided CNN (`stem="conv"`, layers.ConvStem: thin wires survive into
+the tokens), given 2-D sinusoidal positions and read by a post-LN transformer encoder. A small strided CNN
+predicts the tip (soft-argmax of a heatmap at 1/4 resolution) and the first knot: that is the first token
+(t_0, x_0, y_0), all in [0, 1]. The decoder (masked self-attention, cross-attention to the encoder output,
+FFN; post-LN) reads tokens 0..i and predicts token i+1 and whether token i is the last one (end of sequence).
 
 Token heads: the knot increment is Softplus (so knots never decrease), the control point is predicted from
 [knot, hidden] as an offset to the previous control point, EOS is a logit.
+
+Wire head (`wire_head=True`, the "real" preset): `wire_logits` (B, S/4, S/4), per-cell wire segmentation
+logits from one 3x3 conv on the tip predictor's fused 1/4-resolution features, and `presence_logit` (B,),
+"is there a guidewire in this frame at all", from a small MLP on the encoder output pooled over the patches
+(mean and max concatenated: the mean sees the whole frame, the max a few patches on a short wire). Both are
+logits (float32), in `forward`'s dict and on `Generation`; without the head they are absent (None there).
 
 Generation is batched and greedy with a key/value cache (the encoder output's cross-attention keys/values
 are computed once, self-attention keys/values grow by one row a step); `generate_uncached` recomputes the
@@ -23,6 +30,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from model.shape.layers import (
+    ConvStem,
     DecoderLayer,
     EncoderLayer,
     HeadWeights,
@@ -33,6 +41,7 @@ from model.shape.layers import (
 from model.shape.tip_predictor import TipPredictor
 
 TOKEN_DIM = 3  # (t, x, y)
+STEMS = ("patch", "conv")
 MIN_TOKENS = 4  # a cubic B-spline needs at least 4 control points
 
 
@@ -52,6 +61,9 @@ class SplineFormerConfig:
     tip_channels: int = 32  # width of the CNN tip predictor
     eos_threshold: float = 0.5  # stop when sigmoid(EOS) exceeds this ...
     min_tokens: int = MIN_TOKENS  # ... and at least this many tokens exist (cubic needs 4)
+    stem: str = "patch"  # "patch": linear patch embedding; "conv": strided CNN to the patch grid (layers.ConvStem)
+    stem_channels: int = 8  # conv stem width: stages of 2, 4, 8, 8, ... times this (layers.ConvStem); unused by "patch"
+    wire_head: bool = False  # also predict wire_logits (B, S/4, S/4) and presence_logit (B,)
 
     def __post_init__(self) -> None:
         if self.image_size_px % self.patch_size_px:
@@ -62,8 +74,14 @@ class SplineFormerConfig:
             raise ValueError(f"d_model {self.d_model} is not divisible by num_heads {self.num_heads}")
         if self.d_model % 4:
             raise ValueError(f"d_model {self.d_model} must be a multiple of 4 (2-D sinusoidal positions)")
-        if min(self.encoder_layers, self.decoder_layers, self.ffn_dim, self.tip_channels) < 1:
-            raise ValueError("layers, ffn_dim and tip_channels must be positive")
+        if min(self.encoder_layers, self.decoder_layers, self.ffn_dim, self.tip_channels, self.stem_channels) < 1:
+            raise ValueError("layers, ffn_dim, tip_channels and stem_channels must be positive")
+        if self.stem not in STEMS:
+            raise ValueError(f"stem must be one of {STEMS}, got {self.stem!r}")
+        if self.stem == "conv" and (self.patch_size_px < 2 or self.patch_size_px & (self.patch_size_px - 1)):
+            raise ValueError(f"stem 'conv' needs a power-of-2 patch_size_px (stride-2 stages), got {self.patch_size_px}")
+        if not isinstance(self.wire_head, bool):
+            raise ValueError(f"wire_head must be true or false, got {self.wire_head!r}")
         if not 0.0 <= self.dropout < 1.0:
             raise ValueError(f"dropout must be in [0, 1), got {self.dropout}")
         if self.min_tokens < MIN_TOKENS or self.max_tokens < self.min_tokens:
@@ -80,6 +98,8 @@ class SplineFormerConfig:
 
     @classmethod
     def from_dict(cls, data: dict) -> SplineFormerConfig:
+        """Fields missing from `data` (JSON written before they existed) take their defaults, which rebuild the
+        network of that time: stem "patch", no wire head."""
         known = {f.name for f in fields(cls)}
         unknown = sorted(set(data) - known)
         if unknown:
@@ -100,7 +120,17 @@ def paper_config() -> SplineFormerConfig:
     )
 
 
-CONFIGS = {"small": small_config, "paper": paper_config}
+def real_config() -> SplineFormerConfig:
+    """Real X-ray frames: 512 px (a 2-4 px wire of a 1024 px frame keeps 1-2 px), patch 32 (16 x 16 = 256
+    tokens, as small), conv stem (16, 32, 64, 64 channels, layers.ConvStem), d 128, 4 heads, 3 + 3 layers,
+    FFN 256, tip CNN 16 wide, wire head. About 1.3 times the small model's encoder + tip CPU time (same decoder)."""
+    return SplineFormerConfig(
+        image_size_px=512, patch_size_px=32, d_model=128, num_heads=4, encoder_layers=3, decoder_layers=3,
+        ffn_dim=256, tip_channels=16, stem="conv", stem_channels=8, wire_head=True,
+    )
+
+
+CONFIGS = {"small": small_config, "paper": paper_config, "real": real_config}
 
 
 @dataclass
@@ -114,6 +144,8 @@ class Generation:
     memory: torch.Tensor  # (B, N, d) encoder output
     cross_attention: torch.Tensor | None = None  # (B, L, h, N) final-layer cross-attention per token (row 0 unused)
     encoder_attention: torch.Tensor | None = None  # (B, h, N, N) final encoder layer self-attention
+    presence_logit: torch.Tensor | None = None  # (B,) float32 logit "a guidewire is in the frame" (wire head only)
+    wire_logits: torch.Tensor | None = None  # (B, S/4, S/4) float32 per-cell wire logits (wire head only)
 
 
 class SplineFormer(nn.Module):
@@ -124,10 +156,13 @@ class SplineFormer(nn.Module):
         self.config = config = config or small_config()
         d = config.d_model
         p = config.patch_size_px
-        self.patch_embed = nn.Linear(p * p, d)
+        if config.stem == "conv":
+            self.conv_stem = ConvStem(p, d, config.stem_channels)
+        else:
+            self.patch_embed = nn.Linear(p * p, d)
         self.register_buffer("encoder_pos", sinusoid_2d(config.grid_size, d), persistent=False)
         self.encoder = nn.ModuleList([EncoderLayer(config) for _ in range(config.encoder_layers)])
-        self.tip = TipPredictor(config.tip_channels)
+        self.tip = TipPredictor(config.tip_channels, wire_head=config.wire_head)
         self.token_embed = nn.Linear(TOKEN_DIM, d)
         self.register_buffer("decoder_pos", sinusoid_1d(config.max_tokens, d), persistent=False)
         self.decoder = nn.ModuleList([DecoderLayer(config) for _ in range(config.decoder_layers)])
@@ -138,6 +173,8 @@ class SplineFormer(nn.Module):
         # Small start for the offset heads: the first steps begin near "no move" instead of random jumps.
         nn.init.normal_(self.point_head[-1].weight, std=1e-3)
         nn.init.zeros_(self.point_head[-1].bias)
+        if config.wire_head:  # created last, so a config without the head initialises as it always did
+            self.presence_head = nn.Sequential(nn.Linear(2 * d, d // 2), nn.GELU(), nn.Linear(d // 2, 1))
 
     # -------------------------------------------------------------- encoder
 
@@ -148,10 +185,16 @@ class SplineFormer(nn.Module):
         patches = image.reshape(batch, height // p, p, width // p, p).permute(0, 1, 3, 2, 4)
         return patches.reshape(batch, (height // p) * (width // p), p * p)
 
+    def embed_patches(self, image: torch.Tensor) -> torch.Tensor:
+        """(B, 1, S, S) -> (B, N, d) patch tokens before positions: linear patch embedding or the conv stem."""
+        if self.config.stem == "conv":
+            return self.conv_stem(image)
+        return self.patch_embed(self.patchify(image))
+
     def encode(self, image: torch.Tensor, need_weights: bool = False) -> tuple[torch.Tensor, torch.Tensor | None]:
         """image (B, 1, S, S) -> memory (B, N, d) and the final layer's attention (B, h, N, N) if asked."""
         self._check_image(image)
-        x = self.embed_dropout(self.patch_embed(self.patchify(image)) + self.encoder_pos)
+        x = self.embed_dropout(self.embed_patches(image) + self.encoder_pos)
         weights = None
         for index, layer in enumerate(self.encoder):  # chained: each layer reads the previous one's output
             x, weights = layer(x, need_weights=need_weights and index == len(self.encoder) - 1)
@@ -211,16 +254,26 @@ class SplineFormer(nn.Module):
         next_tokens, eos_logits = self.heads(x, tokens)
         return next_tokens, eos_logits, weights
 
+    def presence_logits(self, memory: torch.Tensor) -> torch.Tensor:
+        """(B, N, d) encoder output -> (B,) float32 logit that a guidewire is in the frame (wire head only)."""
+        pooled = torch.cat([memory.mean(dim=1), memory.amax(dim=1)], dim=-1)
+        return self.presence_head(pooled)[:, 0].float()
+
     def forward(self, image: torch.Tensor, tokens: torch.Tensor) -> dict[str, torch.Tensor]:
         """Training pass with teacher forcing on ground-truth tokens (B, L, 3).
 
         Returns `first` (B, 3) from the tip predictor, `next` (B, L, 3) where row i predicts token i+1,
-        `eos_logits` (B, L) where row i says whether token i is the last, `tip_heatmap` (B, S/4, S/4).
+        `eos_logits` (B, L) where row i says whether token i is the last, `tip_heatmap` (B, S/4, S/4); with the
+        wire head also `presence_logit` (B,) and `wire_logits` (B, S/4, S/4), float32 logits.
         """
         memory, _ = self.encode(image)
-        first, heatmap = self.tip(image)
+        first, heatmap, wire = self.tip.predict(image)
         next_tokens, eos_logits, _ = self.decode(tokens, memory)
-        return {"first": first, "next": next_tokens, "eos_logits": eos_logits, "tip_heatmap": heatmap}
+        out = {"first": first, "next": next_tokens, "eos_logits": eos_logits, "tip_heatmap": heatmap}
+        if self.config.wire_head:
+            out["presence_logit"] = self.presence_logits(memory)
+            out["wire_logits"] = wire
+        return out
 
     # -------------------------------------------------------------- generation
 
@@ -228,13 +281,14 @@ class SplineFormer(nn.Module):
     def generate(self, image: torch.Tensor, need_weights: bool = False, use_cache: bool = True) -> Generation:
         """Greedy batched decoding, stopping per sample at EOS (after at least `min_tokens` tokens)."""
         memory, encoder_weights = self.encode(image, need_weights=need_weights)
-        first, heatmap = self.tip(image)
+        first, heatmap, wire = self.tip.predict(image)
         if use_cache:
             result = self._generate_cached(first.to(memory.dtype), memory, need_weights)
         else:
             result = self._generate_uncached(first.to(memory.dtype), memory, need_weights)
         tokens, lengths, eos_prob, cross = result
-        return Generation(tokens, lengths, eos_prob, heatmap, memory, cross, encoder_weights)
+        presence = self.presence_logits(memory) if self.config.wire_head else None
+        return Generation(tokens, lengths, eos_prob, heatmap, memory, cross, encoder_weights, presence, wire)
 
     @torch.no_grad()
     def decode_greedy(self, first: torch.Tensor, memory: torch.Tensor, use_cache: bool = True, ignore_eos: bool = False):

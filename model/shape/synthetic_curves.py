@@ -2,7 +2,8 @@
 
 Not the simulator: no anatomy, no physics. A curve starts at a random tip inside the frame and runs with a
 slowly turning heading until it leaves the frame; it is drawn dark and anti-aliased on a smooth noisy
-background. Written as DIR/annotations.xml (CVAT 1.1) + DIR/images/*.png, like `splineformer simulate`.
+background. Written as DIR/annotations.xml (CVAT 1.1) + DIR/images/*.png, like `splineformer simulate`;
+optionally with frames that show no wire (CVAT images without a polyline).
 """
 
 from __future__ import annotations
@@ -50,8 +51,19 @@ def render_frame(rng: np.random.Generator, points_px: np.ndarray, size_px: int) 
     return np.clip(image, 0, 255).astype(np.uint8)
 
 
-def write_dataset(folder: Path | str, frames: int, size_px: int = 64, seed: int = 0, videos: int = 4) -> Path:
-    """Write `frames` synthetic frames (spread over `videos` tasks, two views each) and their CVAT XML."""
+def render_empty_frame(rng: np.random.Generator, size_px: int) -> np.ndarray:
+    """(S, S) uint8 frame like render_frame's without a wire: smooth background + noise."""
+    background = cv2.GaussianBlur(rng.normal(0, 1, (size_px, size_px)).astype(np.float32), (0, 0), size_px / 10)
+    image = 170 + 25 * background / (np.abs(background).max() + 1e-6)
+    image = image + rng.normal(0, rng.uniform(2, 8), image.shape)
+    return np.clip(image, 0, 255).astype(np.uint8)
+
+
+def write_dataset(
+    folder: Path | str, frames: int, size_px: int = 64, seed: int = 0, videos: int = 4, no_wire: int = 0
+) -> Path:
+    """Write `frames` synthetic frames (spread over `videos` tasks, two views each) and their CVAT XML, then
+    `no_wire` frames without a wire (images without a polyline), spread over the same tasks."""
     folder = Path(folder)
     (folder / "images").mkdir(parents=True, exist_ok=True)
     rng = np.random.default_rng(seed)
@@ -66,5 +78,12 @@ def write_dataset(folder: Path | str, frames: int, size_px: int = 64, seed: int 
         view = "ap" if (index // videos) % 2 == 0 else "lat"
         task = f"{video % 2}-bca-j-{video}-{view}"
         annotations.append(Annotation(name=name, width=size_px, height=size_px, points_px=points, task=task))
+    for index in range(frames, frames + no_wire):
+        name = f"images/{index:05d}.png"
+        cv2.imwrite(str(folder / name), render_empty_frame(rng, size_px))
+        video = index % videos
+        view = "ap" if (index // videos) % 2 == 0 else "lat"
+        task = f"{video % 2}-bca-j-{video}-{view}"
+        annotations.append(Annotation(name=name, width=size_px, height=size_px, points_px=np.zeros((0, 2)), task=task))
     write_cvat(folder / "annotations.xml", annotations)
     return folder

@@ -8,6 +8,13 @@ interrupted run loses at most that much; `--resume` continues from the exact bat
 
 DDP: launched by `torchrun` (WORLD_SIZE > 1), each rank takes every WORLD_SIZE-th frame of the epoch's
 permutation; only rank 0 validates, logs and saves.
+
+A model with a wire head (the "real" preset) also trains on the frames without a guidewire (CVAT images
+without a polyline: presence and wire-map terms only, model/shape/loss.py) and is validated on the frames
+with one, plus the presence accuracy and the wire maps' Dice over all validation frames. Augmentation
+(`augment`): "photometric" (gain, offset, noise: today's `True`), "real" (also gamma, blur and the 8
+rotations by multiples of 90 degrees and flips, applied to the frame, its tokens and its polyline alike),
+"none"; "auto" is "real" for a model with a wire head and "photometric" otherwise.
 """
 
 from __future__ import annotations
@@ -28,7 +35,7 @@ from torch import nn
 from model.checkpoint import load_checkpoint, save_checkpoint
 from model.shape.evaluate import evaluate_model
 from model.shape.frame_cache import FrameCache, load_frame_cache, split_videos
-from model.shape.loss import spline_loss
+from model.shape.loss import LossWeights, spline_loss, wire_target_maps
 from model.shape.network import CONFIGS, SplineFormer
 from model.shape.unet import UNet, UNetConfig, segmentation_loss, target_masks
 
@@ -38,7 +45,7 @@ class TrainConfig:
     data_dirs: tuple[str, ...]  # dataset folders (annotations.xml + images)
     out_dir: str  # run folder
     model: str = "splineformer"  # "splineformer" or "unet"
-    preset: str = "small"  # SplineFormer size: "small" or "paper"
+    preset: str = "small"  # SplineFormer size: "small", "paper" or "real" (model/shape/network.py CONFIGS)
     epochs: int = 8  # passes over the training frames
     batch_size: int = 32  # frames per step (per rank under DDP)
     lr: float = 5e-4  # AdamW peak learning rate
@@ -50,7 +57,7 @@ class TrainConfig:
     val_frames: int = 256  # at most this many validation frames per epoch
     save_every_min: float = 3.0  # checkpoint interval inside an epoch
     num_threads: int = 2  # torch CPU threads
-    augment: bool = True  # random gain/offset/noise on the frames
+    augment: bool | str = "auto"  # AUGMENT_MODES or True (= "photometric") / False (= "none"); see the module doc
     token_noise_px: float = 0.0  # random-walk noise on the teacher-forced input tokens (px at the model's size)
     control_spacing_px: float | None = None  # spline targets: one control point per this much arc length
     overrides: dict = field(default_factory=dict)  # SplineFormerConfig / UNetConfig fields to change
@@ -66,6 +73,23 @@ class TrainConfig:
             raise ValueError(f"token_noise_px must be >= 0, got {self.token_noise_px}")
         if not 0 < self.val_fraction < 1:
             raise ValueError(f"val_fraction must be in (0, 1), got {self.val_fraction}")
+        if not isinstance(self.augment, bool) and self.augment not in AUGMENT_MODES:
+            raise ValueError(f"augment must be one of {AUGMENT_MODES} (or true/false), got {self.augment!r}")
+
+
+AUGMENT_MODES = ("auto", "none", "photometric", "real")
+
+
+def augment_mode(augment: bool | str, model_config) -> str:
+    """"none", "photometric" or "real" for TrainConfig.augment and the network's config ("auto": "real" with a
+    wire head, else "photometric")."""
+    if augment is True:
+        return "photometric"
+    if augment is False:
+        return "none"
+    if augment == "auto":
+        return "real" if getattr(model_config, "wire_head", False) else "photometric"
+    return augment
 
 
 def build_model(config: TrainConfig) -> nn.Module:
@@ -115,6 +139,86 @@ def augment_images(images: torch.Tensor, generator: torch.Generator) -> torch.Te
     return (images * gain + offset + noise).clamp_(-1.5, 1.5)
 
 
+def dihedral_codes(batch: int, generator: torch.Generator) -> torch.Tensor:
+    """(B,) int64 in 0..7: one of the 4 rotations by multiples of 90 degrees, each with or without a flip."""
+    return torch.randint(0, 8, (batch,), generator=generator)
+
+
+def dihedral_image(images: torch.Tensor, code: int) -> torch.Tensor:
+    """(..., S, S) images under transform `code`: bit 2 transposes (x <-> y), then bit 0 flips x, bit 1 flips y.
+
+    Pixel (col i, row j) covers [i, i+1) x [j, j+1) in an S x S frame, so in normalised coordinates the
+    transforms are exact: x -> y (transpose), x -> 1 - x (flip), the same maps `dihedral_points` applies."""
+    if code & 4:
+        images = images.transpose(-1, -2)
+    if code & 1:
+        images = images.flip(-1)
+    if code & 2:
+        images = images.flip(-2)
+    return images
+
+
+def dihedral_points(xy, code: int):
+    """(..., 2) normalised (x, y) points (torch or numpy) under transform `code` (see dihedral_image)."""
+    if code & 4:
+        xy = xy[..., [1, 0]]
+    else:
+        xy = xy * 1  # a copy
+    if code & 1:
+        xy[..., 0] = 1 - xy[..., 0]
+    if code & 2:
+        xy[..., 1] = 1 - xy[..., 1]
+    return xy
+
+
+def augment_geometry(
+    images: torch.Tensor, tokens: torch.Tensor, mask: torch.Tensor, polylines: list[np.ndarray], codes: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor, list[np.ndarray]]:
+    """Per-sample rotation by a multiple of 90 degrees and/or flip (codes (B,), see dihedral_image) of images
+    (B, 1, S, S), tokens (B, L, 3) (knots unchanged, the tip stays the first token; padding stays zero) and
+    normalised polylines (K_i, 2). Only transforms that map the pixel grid onto itself: targets stay exact."""
+    images, tokens = images.clone(), tokens.clone()
+    polylines = list(polylines)
+    for code in sorted(set(codes.tolist())):
+        rows = torch.nonzero(codes == code)[:, 0]
+        images[rows] = dihedral_image(images[rows], code)
+        tokens[rows, :, 1:] = dihedral_points(tokens[rows, :, 1:], code) * mask[rows][..., None].to(tokens.dtype)
+        for row in rows.tolist():
+            polylines[row] = dihedral_points(np.asarray(polylines[row], np.float64), code)
+    return images, tokens, polylines
+
+
+def gaussian_blur(images: torch.Tensor, sigma_px: torch.Tensor) -> torch.Tensor:
+    """(B, 1, S, S) images blurred by a Gaussian of sigma_px (B,) each (0: unchanged)."""
+    batch = images.shape[0]
+    radius = max(1, int(math.ceil(3 * float(sigma_px.max()))))
+    offsets = torch.arange(-radius, radius + 1, dtype=images.dtype)
+    kernel = torch.exp(-0.5 * (offsets[None] / sigma_px[:, None].clamp(min=1e-3).to(images.dtype)) ** 2)
+    kernel = kernel / kernel.sum(dim=1, keepdim=True)  # (B, k); sigma 0 -> a delta
+    x = images.reshape(1, batch, *images.shape[-2:])
+    x = torch.nn.functional.pad(x, (radius, radius, radius, radius), mode="replicate")
+    x = torch.nn.functional.conv2d(x, kernel[:, None, None, :], groups=batch)
+    x = torch.nn.functional.conv2d(x, kernel[:, None, :, None], groups=batch)
+    return x.reshape(images.shape)
+
+
+def augment_real(
+    images: torch.Tensor, tokens: torch.Tensor, mask: torch.Tensor, polylines: list[np.ndarray], generator: torch.Generator
+) -> tuple[torch.Tensor, torch.Tensor, list[np.ndarray]]:
+    """The "real" augmentation: a random rotation by a multiple of 90 degrees and/or flip (frame, tokens and
+    polyline alike), then gamma (exp(U(-0.4, 0.4))), a Gaussian blur on half the frames (sigma U(0.3, 1.0) px)
+    and augment_images' gain, offset and noise. Images (B, 1, S, S) in [-1, 1]."""
+    batch = images.shape[0]
+    images, tokens, polylines = augment_geometry(images, tokens, mask, polylines, dihedral_codes(batch, generator))
+    gamma = torch.exp(torch.empty(batch, 1, 1, 1).uniform_(-0.4, 0.4, generator=generator))
+    images = ((images.clamp(-1, 1) + 1) / 2).pow(gamma) * 2 - 1
+    blurred = torch.rand(batch, generator=generator) < 0.5
+    sigma = torch.empty(batch).uniform_(0.3, 1.0, generator=generator) * blurred
+    if bool(blurred.any()):
+        images = gaussian_blur(images, sigma)
+    return augment_images(images, generator), tokens, polylines
+
+
 def noisy_tokens(tokens: torch.Tensor, mask: torch.Tensor, noise_px: float, size_px: int, generator) -> torch.Tensor:
     """Teacher-forcing inputs (B, L, 3) with a random walk of about `noise_px` added to the points.
 
@@ -132,29 +236,40 @@ def noisy_tokens(tokens: torch.Tensor, mask: torch.Tensor, noise_px: float, size
 
 
 def batch_loss(
-    model: nn.Module, cache: FrameCache, index: np.ndarray, device, generator, augment: bool, kind: str,
+    model: nn.Module, cache: FrameCache, index: np.ndarray, device, generator, augment: bool | str, kind: str,
     token_noise_px: float = 0.0,
 ):
+    """Loss and its parts for the frames `index`; `augment`: "none", "photometric", "real" (or True / False)."""
+    mode = augment_mode(augment, model_config(model))
     tindex = torch.from_numpy(index)
     images = cache.normalised_images(tindex)
-    if augment:
+    tokens, eos, mask = (t[tindex] for t in (cache.tokens, cache.eos, cache.mask))
+    polylines = [cache.points[i] / cache.frame_size_px[i].astype(np.float64) for i in index]  # normalised
+    if mode == "real":
+        images, tokens, polylines = augment_real(images, tokens, mask, polylines, generator)
+    elif mode == "photometric":
         images = augment_images(images, generator)
     images = images.to(device, non_blocking=True)
     amp = torch.autocast("cuda", dtype=torch.bfloat16) if device.type == "cuda" else nullcontext()
+    size = cache.image_size_px
     if kind == "unet":
-        size = cache.image_size_px
-        target = target_masks([cache.model_points(i) for i in index], size, model_config(model).mask_thickness_px)
+        points = [p * size for p in polylines] if mode == "real" else [cache.model_points(i) for i in index]
+        target = target_masks(points, size, model_config(model).mask_thickness_px)
         with amp:
             logits = model(images)
         loss = segmentation_loss(logits.float(), target.to(device))
         return loss, {"loss": float(loss.detach())}
-    tokens, eos, mask = (t[tindex].to(device, non_blocking=True) for t in (cache.tokens, cache.eos, cache.mask))
+    tokens, eos, mask = (t.to(device, non_blocking=True) for t in (tokens, eos, mask))
     inputs = tokens
     if token_noise_px > 0:
-        inputs = noisy_tokens(tokens, mask, token_noise_px, cache.image_size_px, generator)
+        inputs = noisy_tokens(tokens, mask, token_noise_px, size, generator)
     with amp:
         outputs = model(images, inputs)
-    return spline_loss(outputs, tokens, eos, mask)
+    if "wire_logits" not in outputs:
+        return spline_loss(outputs, tokens, eos, mask)
+    cells = outputs["wire_logits"].shape[-1]
+    target = wire_target_maps(polylines, cells, LossWeights().wire_width_cells).to(device, non_blocking=True)
+    return spline_loss(outputs, tokens, eos, mask, has_wire=cache.has_wire[tindex].to(device), wire_target=target)
 
 
 def model_config(model: nn.Module):
@@ -172,10 +287,40 @@ def learning_rate(step: int, total: int, config: TrainConfig) -> float:
 
 
 def validate(model: nn.Module, cache: FrameCache, device) -> dict:
+    """Shape metrics on the validation frames with a wire; with a wire head also `presence_accuracy`,
+    `wire_dice` and `no_wire_frames` over all of them."""
     net = getattr(model, "module", model)
-    summary = evaluate_model(net, cache, device=device)
+    wire = np.flatnonzero(cache.has_wire.numpy())
+    if not len(wire):
+        raise ValueError("no validation frame holds a wire: raise --val-fraction or add annotated frames")
+    summary = evaluate_model(net, cache if len(wire) == len(cache) else cache.subset(wire), device=device)
+    if getattr(net.config, "wire_head", False):
+        summary.update(wire_head_metrics(net, cache, device))
     net.train()
     return summary
+
+
+@torch.no_grad()
+def wire_head_metrics(net: nn.Module, cache: FrameCache, device, batch_size: int = 64) -> dict:
+    """Presence accuracy (logit > 0 against has_wire) and the mean Dice of the wire maps (sigmoid > 0.5
+    against the rasterised polyline > 0.5; a frame where both are empty counts 1) over every frame."""
+    net.eval()
+    correct, dice = 0, []
+    for start in range(0, len(cache), batch_size):
+        stop = min(start + batch_size, len(cache))
+        images = cache.normalised_images(slice(start, stop)).to(device)
+        memory, _ = net.encode(images)
+        presence = net.presence_logits(memory).cpu() > 0
+        correct += int((presence == cache.has_wire[start:stop]).sum())
+        _, _, logits = net.tip.predict(images)
+        predicted = logits.cpu() > 0
+        polylines = [cache.points[i] / cache.frame_size_px[i].astype(np.float64) for i in range(start, stop)]
+        truth = wire_target_maps(polylines, logits.shape[-1], LossWeights().wire_width_cells) > 0.5
+        overlap = (predicted & truth).sum(dim=(1, 2)).float()
+        total = (predicted.sum(dim=(1, 2)) + truth.sum(dim=(1, 2))).float()
+        dice += torch.where(total > 0, 2 * overlap / total.clamp(min=1), torch.ones_like(total)).tolist()
+    return {"presence_accuracy": correct / max(1, len(cache)), "wire_dice": float(np.mean(dice)) if dice else 0.0,
+            "no_wire_frames": int((~cache.has_wire).sum())}
 
 
 def score(summary: dict) -> float:
@@ -206,17 +351,21 @@ def train(config: TrainConfig, resume: bool = False, progress: bool = True, init
     else:
         model = build_model(config)
     mcfg = model.config
+    wire_head = bool(getattr(mcfg, "wire_head", False))
     cache = load_frame_cache(
         list(config.data_dirs), mcfg.image_size_px, getattr(mcfg, "max_tokens", 23),
-        control_spacing_px=config.control_spacing_px,
+        control_spacing_px=config.control_spacing_px, include_empty=wire_head,
     )
+    augment = augment_mode(config.augment, mcfg)
     train_idx, val_idx = split_videos(cache, config.val_fraction, config.seed)
     rng = np.random.default_rng(config.seed)
     if len(val_idx) > config.val_frames:
         val_idx = np.sort(rng.choice(val_idx, config.val_frames, replace=False))
     val_cache = cache.subset(val_idx)
     if env.main:
-        print(f"frames: {len(train_idx)} train, {len(val_idx)} validation, {cache.skipped} skipped (fit failed)", flush=True)
+        empty = f", {int((~cache.has_wire).sum())} of them without a wire" if wire_head else ""
+        print(f"frames: {len(train_idx)} train, {len(val_idx)} validation{empty}, {cache.skipped} skipped (fit failed); "
+              f"augmentation {augment}", flush=True)
 
     model.to(env.device).train()
     if env.world > 1:
@@ -261,7 +410,7 @@ def train(config: TrainConfig, resume: bool = False, progress: bool = True, init
             for group in optimizer.param_groups:
                 group["lr"] = learning_rate(state["step"], total_steps, config)
             loss, parts = batch_loss(
-                model, cache, index, env.device, generator, config.augment, config.model, config.token_noise_px
+                model, cache, index, env.device, generator, augment, config.model, config.token_noise_px
             )
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
@@ -287,7 +436,9 @@ def train(config: TrainConfig, resume: bool = False, progress: bool = True, init
             print(
                 f"epoch {epoch + 1}: tip median {summary['tip_error_px']['median']:.2f} px, "
                 f"curve median {summary['curve_distance_px']['median']:.2f} px, "
-                f"hausdorff median {summary['hausdorff_px']['median']:.2f} px",
+                f"hausdorff median {summary['hausdorff_px']['median']:.2f} px"
+                + (f", presence accuracy {summary['presence_accuracy']:.3f}, wire Dice {summary['wire_dice']:.3f}"
+                   if "presence_accuracy" in summary else ""),
                 flush=True,
             )
             if score(summary) < state["best"]:

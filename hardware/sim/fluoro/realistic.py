@@ -2,7 +2,7 @@
 imaging chains (`splineformer simulate --realism CONFIG`).
 
 The first renderer (renderer.py) draws every frame the same way: AP or lateral view, the wire entering from
-the bottom, a patient-like background. Real frames differ (docs/design.md, "Real frames"): the wire enters
+the bottom, a patient-like background. Real frames differ (docs/design.md §8, "Real frames"): the wire enters
 from any border, 1-5 px wide at 1024 and often faint, over overlapping silicone tubes in a phantom, inside a
 round detector field, beside other thin dark lines. This renderer draws, per episode and view:
 
