@@ -93,8 +93,9 @@ def _load_one(job: tuple[str, str, int, int, np.ndarray, int, int, float | None]
     return (image, curve_to_tokens(fit.curve, (size, size))), None
 
 
-def _build_folder(folder: Path, size: int, max_tokens: int, workers: int, spacing_px: float | None) -> dict:
-    samples = load_samples([folder], include_empty=True)
+def _build_folder(folder: Path, size: int, max_tokens: int, workers: int, spacing_px: float | None,
+                  tip: str = "first") -> dict:
+    samples = load_samples([folder], include_empty=True, tip=tip)
     jobs = [
         (str(root / a.name), a.name, a.width, a.height, np.asarray(a.points_px, np.float64), size, max_tokens, spacing_px)
         for a, root in samples
@@ -152,19 +153,25 @@ def load_frame_cache(
     use_disk_cache: bool = True,
     control_spacing_px: float | None = None,
     include_empty: bool = False,
+    tip: str = "first",
 ) -> FrameCache:
     """Frames of every folder (DIR/annotations.xml + images), from the on-disk cache when it is current.
 
     `control_spacing_px` is the spline targets' control-point spacing (model.shape.bspline.fit_polyline); None
-    fits by tolerance alone. `include_empty` also returns the frames without a wire (`has_wire` False).
+    fits by tolerance alone. `include_empty` also returns the frames without a wire (`has_wire` False). A
+    folder may also be given as its CVAT file (images named relative to the file's folder); `tip` says which
+    end of each polyline is the tip (common.formats.cvat.read_cvat).
     """
     parts = []
     for folder in map(Path, dirs):
-        xml = folder / ANNOTATION_FILE
+        xml = folder if folder.suffix.lower() == ".xml" else folder / ANNOTATION_FILE
         if not xml.is_file():
-            raise FileNotFoundError(f"dataset folder {folder} has no {ANNOTATION_FILE}")
+            raise FileNotFoundError(f"dataset {folder}: no {xml.name}" if xml == folder
+                                    else f"dataset folder {folder} has no {ANNOTATION_FILE}")
         spacing = "" if control_spacing_px is None else f"_{control_spacing_px:g}sp"
-        cache_file = folder / f".splineformer_cache_{image_size_px}px_{max_tokens}tok{spacing}.pt"
+        tag = "" if xml.name == ANNOTATION_FILE else f"_{xml.stem}"
+        tag += "" if tip == "first" else f"_tip{tip}"
+        cache_file = xml.parent / f".splineformer_cache{tag}_{image_size_px}px_{max_tokens}tok{spacing}.pt"
         data = None
         if use_disk_cache and cache_file.is_file():
             try:
@@ -176,7 +183,7 @@ def load_frame_cache(
             if data is not None and include_empty and "has_wire" not in data:
                 data = None  # written before frames without a wire were kept
         if data is None:
-            data = _build_folder(folder, image_size_px, max_tokens, workers, control_spacing_px)
+            data = _build_folder(folder, image_size_px, max_tokens, workers, control_spacing_px, tip)
             data["stamp"] = _stamp(xml)
             if use_disk_cache:
                 tmp = cache_file.with_name(cache_file.name + ".tmp")

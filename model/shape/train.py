@@ -61,6 +61,7 @@ class TrainConfig:
     token_noise_px: float = 0.0  # random-walk noise on the teacher-forced input tokens (px at the model's size)
     control_spacing_px: float | None = None  # spline targets: one control point per this much arc length
     overrides: dict = field(default_factory=dict)  # SplineFormerConfig / UNetConfig fields to change
+    tip: str = "first"  # which polyline end is the tip in the CVAT files: "first", "last" or "auto"
 
     def __post_init__(self) -> None:
         if not self.data_dirs:
@@ -73,6 +74,8 @@ class TrainConfig:
             raise ValueError(f"token_noise_px must be >= 0, got {self.token_noise_px}")
         if not 0 < self.val_fraction < 1:
             raise ValueError(f"val_fraction must be in (0, 1), got {self.val_fraction}")
+        if self.tip not in ("first", "last", "auto"):
+            raise ValueError(f"tip must be 'first', 'last' or 'auto', got {self.tip!r}")
         if not isinstance(self.augment, bool) and self.augment not in AUGMENT_MODES:
             raise ValueError(f"augment must be one of {AUGMENT_MODES} (or true/false), got {self.augment!r}")
 
@@ -354,7 +357,7 @@ def train(config: TrainConfig, resume: bool = False, progress: bool = True, init
     wire_head = bool(getattr(mcfg, "wire_head", False))
     cache = load_frame_cache(
         list(config.data_dirs), mcfg.image_size_px, getattr(mcfg, "max_tokens", 23),
-        control_spacing_px=config.control_spacing_px, include_empty=wire_head,
+        control_spacing_px=config.control_spacing_px, include_empty=wire_head, tip=config.tip,
     )
     augment = augment_mode(config.augment, mcfg)
     train_idx, val_idx = split_videos(cache, config.val_fraction, config.seed)
