@@ -12,7 +12,18 @@ import os
 import sys
 
 from common.errors import CommandError
-from console.cli import collect, dataset, evaluate, finetune, navigate, predict, robot, simulate, train, train_policy
+from console.cli import (
+    collect,
+    dataset,
+    evaluate,
+    finetune,
+    navigate,
+    predict,
+    robot,
+    simulate,
+    train,
+    train_policy,
+)
 from console.cli import console as console_command
 
 COMMAND_MODULES = [console_command, robot, simulate, navigate, dataset, collect, train_policy, train, finetune, evaluate, predict]

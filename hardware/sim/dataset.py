@@ -111,7 +111,7 @@ class SimulateConfig:
         if self.policy not in POLICIES:
             raise ValueError(f"--policy must be one of {', '.join(POLICIES)}, got {self.policy!r}")
         if self.realism is not None:
-            from hardware.sim.fluoro.realistic import RealismConfig
+            from hardware.sim.fluoro.realism_config import RealismConfig
 
             RealismConfig.load(self.realism)  # a bad file or field fails here, before any episode runs
         if not 0 <= self.png_compression <= 9:
@@ -186,7 +186,8 @@ def run_episode(config: SimulateConfig, spec: EpisodeSpec) -> EpisodeResult:
     if config.realism is None:
         renderer = FluoroRenderer(env.tree, views=config.views, size_px=config.size_px, seed=spec.anatomy_seed)
     else:
-        from hardware.sim.fluoro.realistic import RealismConfig, RealisticRenderer
+        from hardware.sim.fluoro.realism_config import RealismConfig
+        from hardware.sim.fluoro.realistic import RealisticRenderer
 
         renderer = RealisticRenderer(env.tree, views=config.views, size_px=config.size_px, seed=spec.anatomy_seed,
                                      config=RealismConfig.load(config.realism))
@@ -288,7 +289,7 @@ def _realism_settings(config: SimulateConfig) -> dict | None:
     """Every realistic-renderer setting of this run (the file may change later; the dataset keeps them)."""
     if config.realism is None:
         return None
-    from hardware.sim.fluoro.realistic import RealismConfig
+    from hardware.sim.fluoro.realism_config import RealismConfig
 
     return RealismConfig.load(config.realism).to_dict()
 

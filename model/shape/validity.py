@@ -34,6 +34,9 @@ Thresholds were chosen on simulator frames: the shipped model on validation anat
 frames, every 4th step of `splineformer simulate --seed 800000 --episodes 8 --every 4`), the same anatomies
 rendered without a wire (96 frames), random, displaced and half-on-the-wire curves refined on them, and on
 drawn synthetic cases; never on the real frames of shared/data/real/, which only report what the rule does.
+
+The line-response measures (sampling along the curve, support, gaps, competing line) are in
+model/shape/line_support.py; the rules, the refinement safeguard and `judge` are here.
 """
 
 from __future__ import annotations
@@ -42,48 +45,35 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
-from scipy.ndimage import uniform_filter1d
 
 from model.shape.bspline import BSplineCurve, basis_functions_numpy
+from model.shape.line_support import (
+    MIN_SEPARATION_PX,
+    SUPPORT_SAMPLES,
+    SUPPORT_Z,
+    CurveEvidence,
+    LineImage,
+    evenly_spaced_evidence,
+    evenly_spaced_support,
+    inside_frame,
+    resample_by_length,
+)
 from model.shape.refine import RefineConfig, end_on_border, sample_bilinear
 
 # ---------------------------------------------------------------- thresholds (model-frame pixels)
 
-SUPPORT_SAMPLES = 200  # points along the curve: < 1.5 px apart on a full-length wire at 256 px
-SUPPORT_TOLERANCE_PX = 1.0  # the refined curve lies within about 0.5 px of the wire; 1 px leaves slack, no more
-PROFILE_STEP_PX = 0.5  # spacing of the samples along the normal (a 1 px wire blurred at 0.8 px is ~2 px wide)
-SIDE_PX = 2.5  # a line is darker than the image this far to both sides (an edge only than one side)
-SMOOTH_PX = 6.0  # response averaged along the curve over this length: ~1.7x less noise, a wire keeps its height
-SUPPORT_Z = 3.0  # robust sigmas: along sim wires the median is 6-21, under curves on no-wire sim frames about 1
 MIN_SUPPORT = 0.6  # share of the curve on a line: good sim predictions p1 0.75, no-wire sim frames p95 0.42
-SMOOTH_SAMPLES = 7  # majority vote over about 5 px of curve, so one noisy point neither opens nor closes a gap
 MAX_GAP_FRACTION = 0.2  # longest unsupported run, share of the frame side (51 px at 256): good sim curves p99 40 px
 MAX_GAP_SHARE = 0.3  # ... or share of the curve's own length: good sim curves p95 0.26, half-on-the-wire p5 0.30
 MIN_GAP_PX = 12.0  # ... when at least this long (a few px of a short curve's end are not a lost wire)
 LOST_MIN_SUPPORT = 0.3  # a long gap after this much support is a lost wire, not "no wire" (both are invalid)
-MIN_SEPARATION_PX = 3.0  # a second peak nearer than this is the same line (its side lobes lie at ~2.5 px)
-COMPETITOR_RATIO = 0.7  # a second line at least this strong counts as "about as strong"
-MAX_AMBIGUOUS = 0.5  # share of the curve with two such lines beside it: good sim predictions <= 0.09
+MAX_AMBIGUOUS = 0.5  # share of the curve with two such lines (line_support.COMPETITOR_RATIO) beside it: good sim predictions <= 0.09
 MAX_FAR_FRACTION = 0.25  # share moved beyond the refinement's reach (sum of its search widths): sim never > 0
 MAX_SKIPPED_FRACTION = 0.5  # share of the curve where the refinement went past a nearer line: good sim <= 0.28
 SUPPORT_LOSS = 0.15  # refined support this much below the network curve's own: the refinement made it worse
 PRESENCE_MIN = 0.5  # presence probability: below even odds the network itself says there is no wire
 MIN_WIRE_MAP = 0.4  # mean wire probability along the curve: a calibrated head gives ~1 on the wire, ~0 off it;
 #                     0.4 leaves room for the 4x coarser grid at the wire's edges (not tuned: no trained head yet)
-SIGMA_FLOOR = 1e-3  # robust spread never below this (frame in [-1, 1]): flat or quantised regions have MAD 0
-
-
-@dataclass(frozen=True)
-class CurveEvidence:
-    """What the image says about one curve (model-frame pixels)."""
-
-    support: float  # supported share of the in-frame curve length, [0, 1]
-    longest_gap_px: float  # longest unsupported run along the curve
-    ambiguous: float  # share of the curve with two about equally strong lines along its normal, [0, 1]
-    competitor_px: float  # median distance between those two lines (0 when none)
-    length_px: float  # in-frame curve length
-    z: np.ndarray  # (K,) line response (robust sigmas) at each in-frame sample
-    profile: tuple | None = None  # (points (K, 2), normals (K, 2), offsets (D,), z (K, D), inside mask): reused
 
 
 @dataclass(frozen=True)
@@ -91,159 +81,6 @@ class Verdict:
     valid: bool
     reason: str  # "" when valid
     support: float | None = None
-
-
-def resample_by_length(points: np.ndarray, num: int = SUPPORT_SAMPLES) -> np.ndarray:
-    """(M, 2) polyline -> (num, 2) points evenly spaced along its length."""
-    points = np.asarray(points, dtype=np.float64)
-    arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(points, axis=0), axis=1))])
-    if arc[-1] <= 0:
-        return np.repeat(points[:1], num, axis=0)
-    s = np.linspace(0.0, arc[-1], num)
-    return np.stack([np.interp(s, arc, points[:, 0]), np.interp(s, arc, points[:, 1])], axis=1)
-
-
-def _normals(points: np.ndarray) -> np.ndarray:
-    tangent = np.gradient(points, axis=0)
-    tangent /= np.linalg.norm(tangent, axis=1, keepdims=True) + 1e-9
-    return np.stack([-tangent[:, 1], tangent[:, 0]], axis=1)
-
-
-def _robust(values: np.ndarray) -> tuple[float, float]:
-    """(median, 1.4826 x median absolute deviation) of the values."""
-    median = float(np.median(values))
-    return median, 1.4826 * float(np.median(np.abs(values - median)))
-
-
-@dataclass(frozen=True)
-class LineImage:
-    """The model frame prepared for the checks: blurred at the wire's own scale (the refinement's narrow
-    Gaussian), and the median and robust spread of the line response over the whole frame (`profile_z`)."""
-
-    blurred: np.ndarray  # (S, S) float32
-    median: float
-    sigma: float
-
-    @classmethod
-    def of(cls, gray: np.ndarray, config: RefineConfig) -> LineImage:
-        """The background statistics: the line response across the columns, averaged over SMOOTH_PX down
-        them, and the same across the rows, on every 4th line and every 2nd pixel (8,000 samples each way);
-        exactly flat pixels (a saturated or masked area, e.g. outside a round detector field) are left out:
-        they are no evidence of the noise."""
-        blurred = cv2.GaussianBlur(np.asarray(gray, dtype=np.float32), (0, 0), config.narrow_sigma_px)
-        box = (1, max(1, int(round(SMOOTH_PX / 2))))  # along every second line: SMOOTH_PX
-        samples = []
-        for image in (blurred[::2], np.ascontiguousarray(blurred.T[::2])):  # across columns, then across rows
-            left = 0.5 * (image[:, 0:-5] + image[:, 1:-4])  # SIDE_PX (2.5 px) to one side, from two pixels
-            right = 0.5 * (image[:, 5:] + image[:, 4:-1])
-            response = np.minimum(left, right) - 0.5 * (image[:, 2:-3] + image[:, 3:-2])
-            smooth = cv2.blur(response, box)[::2, ::2]  # every 4th line, every 2nd pixel: 8k samples
-            flat = cv2.blur(np.abs(response), box)[::2, ::2] <= 1e-7
-            samples.append(smooth[~flat])
-        values = np.concatenate(samples)
-        median, sigma = _robust(values) if values.size else (0.0, 0.0)
-        return cls(blurred, median, max(sigma, SIGMA_FLOOR))
-
-    @property
-    def shape(self) -> tuple[int, int]:
-        return self.blurred.shape
-
-
-def profile_z(image: LineImage, points: np.ndarray, normal: np.ndarray, offsets: np.ndarray) -> np.ndarray:
-    """(K, D) line response along the normals of a curve's points (K, 2) at `offsets` (spaced PROFILE_STEP_PX),
-    in robust sigmas of the frame's.
-
-    The response at an offset is how much darker the image is there than SIDE_PX to either side, the smaller
-    of the two: a thin dark line is darker than both sides, a dark-to-bright edge than one side only. It is
-    averaged along the curve over about SMOOTH_PX (a line is coherent along its length, noise is not), as the
-    frame's statistics were (LineImage.of), so the two compare."""
-    side = int(round(SIDE_PX / PROFILE_STEP_PX))
-    wide = np.concatenate([offsets[0] - PROFILE_STEP_PX * np.arange(side, 0, -1), offsets,
-                           offsets[-1] + PROFILE_STEP_PX * np.arange(1, side + 1)])
-    values = sample_bilinear(image.blurred, points[:, None, :] + wide[None, :, None] * normal[:, None, :])
-    count = len(offsets)
-    profile = np.minimum(values[:, :count], values[:, 2 * side:]) - values[:, side:side + count]  # (K, D)
-    spacing = float(np.linalg.norm(np.diff(points, axis=0), axis=1).mean()) if len(points) > 1 else 1.0
-    window = int(np.clip(round(SMOOTH_PX / max(spacing, 1e-6)), 1, len(points)))
-    if window > 1:
-        profile = uniform_filter1d(profile, window, axis=0, mode="nearest")
-    return (profile - image.median) / image.sigma
-
-
-def _runs(flags: np.ndarray) -> int:
-    """Length of the longest run of True."""
-    best = run = 0
-    for flag in flags:
-        run = run + 1 if flag else 0
-        best = max(best, run)
-    return best
-
-
-def _majority(flags: np.ndarray, window: int) -> np.ndarray:
-    if window <= 1 or len(flags) < window:
-        return flags
-    kernel = np.ones(window) / window
-    return np.convolve(flags.astype(np.float64), kernel, mode="same") >= 0.5
-
-
-def curve_evidence(image: LineImage, curve_px: np.ndarray, search_px: float) -> CurveEvidence:
-    """Support, longest gap and competing lines of a curve (any (M, 2) polyline in the model frame's pixels);
-    `search_px`: how far along the normals to look for competing lines (the refinement's widest search)."""
-    return _evidence(image, resample_by_length(curve_px), search_px)
-
-
-def _inside(points: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
-    height, width = shape
-    return (points[:, 0] >= 0) & (points[:, 0] <= width) & (points[:, 1] >= 0) & (points[:, 1] <= height)
-
-
-def _evidence(image: LineImage, points: np.ndarray, search_px: float) -> CurveEvidence:
-    """curve_evidence of points (K, 2) already spaced evenly along the curve."""
-    spacing = float(np.linalg.norm(points[1] - points[0])) if len(points) > 1 else 0.0
-    inside = _inside(points, image.shape)
-    points = points[inside]
-    if len(points) < 2 or spacing <= 0:
-        return CurveEvidence(0.0, 0.0, 0.0, 0.0, 0.0, np.zeros(0))
-    offsets = np.arange(-search_px, search_px + 1e-9, PROFILE_STEP_PX)
-    normal = _normals(points)
-    z = profile_z(image, points, normal, offsets)
-    near = np.abs(offsets) <= SUPPORT_TOLERANCE_PX + 1e-9
-    own = z[:, near].max(axis=1)
-    supported = own > SUPPORT_Z
-    gap_samples = _runs(~_majority(supported, SMOOTH_SAMPLES))
-    # Competing lines: the two strongest local maxima of each normal profile, at least MIN_SEPARATION_PX apart.
-    # Where the curve lies on one of two equal lines, or between them (where the refinement ends when both pull
-    # equally), both count; the curve's own position does not matter.
-    peak = np.full_like(z, -np.inf)
-    inner = (z[:, 1:-1] >= z[:, :-2]) & (z[:, 1:-1] >= z[:, 2:])
-    peak[:, 1:-1] = np.where(inner, z[:, 1:-1], -np.inf)
-    rows = np.arange(len(points))
-    first = peak.argmax(axis=1)
-    first_z = peak[rows, first]
-    others = np.where(np.abs(offsets[None, :] - offsets[first][:, None]) >= MIN_SEPARATION_PX, peak, -np.inf)
-    second = others.argmax(axis=1)
-    second_z = others[rows, second]
-    competing = (second_z > SUPPORT_Z) & (second_z >= COMPETITOR_RATIO * first_z)
-    separation = np.abs(offsets[first] - offsets[second])
-    return CurveEvidence(
-        support=float(supported.mean()),
-        longest_gap_px=gap_samples * spacing,
-        ambiguous=float(competing.mean()),
-        competitor_px=float(np.median(separation[competing])) if competing.any() else 0.0,
-        length_px=spacing * (len(points) - 1),
-        z=own,
-        profile=(points, normal, offsets, z, inside),
-    )
-
-
-def _support(image: LineImage, points: np.ndarray) -> float:
-    """Only the support share of points (K, 2) spaced evenly along a curve (a narrow profile: cheap)."""
-    inside = _inside(points, image.shape)
-    if inside.sum() < 2:
-        return 0.0
-    points = points[inside]
-    offsets = np.arange(-SUPPORT_TOLERANCE_PX, SUPPORT_TOLERANCE_PX + 1e-9, PROFILE_STEP_PX)
-    return float(np.mean(profile_z(image, points, _normals(points), offsets).max(axis=1) > SUPPORT_Z))
 
 
 @dataclass(frozen=True)
@@ -260,7 +97,7 @@ def refinement_verdict(image: LineImage, network: BSplineCurve, refined: BSpline
                        config: RefineConfig) -> RefinementCheck:
     """Whether the refinement of `network` into `refined` (the same knots) may be trusted (module docstring, 3)."""
     sampled = _Sampled.of(network, refined, config, image.shape)
-    return _refinement_check(image, sampled, _evidence(image, sampled.refined, max(config.search_px)), config)
+    return _refinement_check(image, sampled, evenly_spaced_evidence(image, sampled.refined, max(config.search_px)), config)
 
 
 @dataclass(frozen=True)
@@ -305,7 +142,7 @@ def _refinement_check(image: LineImage, sampled: _Sampled, refined_evidence: Cur
                       config: RefineConfig) -> RefinementCheck:
     # The network curve's own support matters only where the refined one could lie SUPPORT_LOSS below it.
     could_lose = refined_evidence.support < 1.0 - SUPPORT_LOSS
-    network_support = _support(image, sampled.network) if could_lose else float("nan")
+    network_support = evenly_spaced_support(image, sampled.network) if could_lose else float("nan")
     lost = could_lose and refined_evidence.support < network_support - SUPPORT_LOSS
     if refined_evidence.profile is None:
         return RefinementCheck(not lost, False, 0.0, 0.0, 0.0, network_support)
@@ -328,7 +165,7 @@ def wire_map_support(wire_probability: np.ndarray, curve_px: np.ndarray, frame_s
     """Mean wire probability (a (h, w) grid over the whole model frame) along the curve (model-frame pixels)."""
     grid_h, grid_w = wire_probability.shape
     points = resample_by_length(curve_px)
-    inside = _inside(points, (frame_size_px, frame_size_px))
+    inside = inside_frame(points, (frame_size_px, frame_size_px))
     if not inside.any():
         return 0.0
     scaled = points[inside] * np.array([grid_w / frame_size_px, grid_h / frame_size_px])
@@ -384,14 +221,14 @@ def judge(gray: np.ndarray, network: BSplineCurve, refined: BSplineCurve | None,
     sampled = _Sampled.of(network, refined, refine_config, image.shape)
     final, check = network, None
     if refined is not None:
-        evidence = lines = _evidence(image, sampled.refined, search)
+        evidence = lines = evenly_spaced_evidence(image, sampled.refined, search)
         check = _refinement_check(image, sampled, evidence, refine_config)
         if check.accepted:
             final = refined
         else:
-            evidence = _evidence(image, sampled.network, search)
+            evidence = evenly_spaced_evidence(image, sampled.network, search)
     else:
-        evidence = lines = _evidence(image, sampled.network, search)
+        evidence = lines = evenly_spaced_evidence(image, sampled.network, search)
     wire_support = None if wire_probability is None else wire_map_support(wire_probability, final.sample(200), size)
 
     def result(valid: bool, reason: str) -> Judgement:

@@ -1,4 +1,4 @@
-"""model/shape/real_eval.py on masks drawn in the test: skeleton ends, tip, gap bridging, metrics in px of 1024."""
+"""model/shape/real_eval.py and real_truth.py on masks drawn in the test: skeleton ends, tip, gap bridging, metrics in px of 1024."""
 
 import json
 
@@ -14,9 +14,8 @@ from model.shape.real_eval import (
     resample_polyline,
     score_frame,
     summarize_real,
-    wire_truth,
-    zhang_suen,
 )
+from model.shape.real_truth import wire_truth, zhang_suen
 
 
 def _wire(width: int) -> np.ndarray:

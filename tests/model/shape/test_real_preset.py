@@ -10,12 +10,12 @@ import torch
 
 from common.formats.cvat import Annotation, read_cvat, write_cvat
 from model.checkpoint import load_checkpoint, save_checkpoint
+from model.shape.augment import augment_geometry, augment_real, dihedral_image, dihedral_points
 from model.shape.dataset import SplineDataset, collate_samples, load_samples
 from model.shape.frame_cache import load_frame_cache
 from model.shape.loss import spline_loss, wire_target_maps
 from model.shape.network import CONFIGS, SplineFormer, SplineFormerConfig, real_config
 from model.shape.synthetic_curves import write_dataset
-from model.shape.train import augment_geometry, augment_real, dihedral_image, dihedral_points
 
 torch.set_num_threads(1)
 

@@ -1,8 +1,8 @@
-"""Teacher forcing with drifted inputs (model.shape.train.noisy_tokens)."""
+"""Teacher forcing with drifted inputs (model.shape.augment.noisy_tokens)."""
 
 import torch
 
-from model.shape.train import noisy_tokens
+from model.shape.augment import noisy_tokens
 
 
 def _tokens(batch=64, length=9, real=7):

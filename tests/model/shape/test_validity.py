@@ -11,7 +11,7 @@ import pytest
 import torch
 from scipy.spatial import cKDTree
 
-from model.shape import validity
+from model.shape import line_support, validity
 from model.shape.bspline import BSplineCurve, basis_functions_numpy, curve_to_tokens, fit_polyline
 from model.shape.network import SplineFormer, SplineFormerConfig
 from model.shape.predictor import ShapePrediction, ShapePredictor
@@ -168,7 +168,7 @@ def test_refinement_moving_most_of_the_curve_beyond_its_search_range_is_not_acce
     gray = _frame([_wire(35.0)], [60], seed=3)
     network = _curve(_wire())
     refined = _with_knots(network, _wire(35.0))  # as if the refinement had carried the curve 35 px onto that line
-    check = validity.refinement_verdict(validity.LineImage.of(gray, REFINE), network, refined, REFINE)
+    check = validity.refinement_verdict(line_support.LineImage.of(gray, REFINE), network, refined, REFINE)
     assert check.far_fraction > validity.MAX_FAR_FRACTION and check.jumped and not check.accepted
     judgement = validity.judge(gray, network, refined, REFINE)
     assert not judgement.valid and judgement.reason.startswith("refinement moved onto another line")

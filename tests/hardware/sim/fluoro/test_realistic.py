@@ -6,7 +6,8 @@ import pytest
 
 from common.formats.cvat import read_cvat
 from hardware.sim.anatomy.fixtures import simple_arch_tree, wire_along
-from hardware.sim.fluoro.realistic import RealismConfig, RealisticRenderer
+from hardware.sim.fluoro.realism_config import RealismConfig
+from hardware.sim.fluoro.realistic import RealisticRenderer
 
 cv2.setNumThreads(1)
 
