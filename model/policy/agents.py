@@ -106,7 +106,9 @@ class SplineAgent:
         if state == "predicted":
             from model.shape.predictor import ShapePredictor  # torch, cv2 and scipy
 
-            predictor = ShapePredictor.load(shape_checkpoint)
+            # The policy was trained on states from the curve-only rule: its own predictor keeps that rule, so the
+            # state matches its training. The image check (validity.py) gates autonomy in the console instead.
+            predictor = ShapePredictor.load(shape_checkpoint, image_check=False)
             _warn_if_other_shape_model(policy, predictor, shape_checkpoint)
         return SplineAgent(policy, predictor, state=state)
 

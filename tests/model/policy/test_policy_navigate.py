@@ -32,7 +32,8 @@ def test_navigate_splineformer_runs_the_shape_model_and_records(tmp_path, monkey
 
     seen = []
     monkeypatch.setattr(model.shape.predictor.ShapePredictor, "load",
-                        classmethod(lambda cls, path=None, device="cpu": seen.append(path) or DarkestPixelPredictor(pooled_dim=4)))
+                        classmethod(lambda cls, path=None, device="cpu", image_check=True:
+                                    seen.append((path, image_check)) or DarkestPixelPredictor(pooled_dim=4)))
     cfg = PolicyConfig(hidden=16, layers=1)
     net = build_network(cfg)
     net.eval()
@@ -43,7 +44,8 @@ def test_navigate_splineformer_runs_the_shape_model_and_records(tmp_path, monkey
     assert code == 0
     summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert summary["trials"] == 1 and "success_rate" in summary and "safe_steps" in summary
-    assert [str(p) for p in seen] == [str(tmp_path / "shape.safetensors")]
+    # The policy's own predictor keeps the curve-only validity rule its training states came from.
+    assert [(str(p), check) for p, check in seen] == [(str(tmp_path / "shape.safetensors"), False)]
     (rrd,) = sorted((tmp_path / "rec").glob("*.rrd"))
     assert rrd.name == "trial_000_splineformer_lcca.rrd"
     entities = _entities(rrd)
