@@ -61,13 +61,25 @@ def _default(path: Path | None, shipped: Path) -> Path:
     return shipped if path is None else path
 
 
+def _load_unet(path: Path | None):
+    """The U-Net baseline checkpoint (default: the shipped one) -> (path, network); another kind is refused."""
+    from model.checkpoint import load_checkpoint
+    from model.defaults import UNET_CHECKPOINT
+
+    path = _default(path, UNET_CHECKPOINT)
+    unet, doc = load_checkpoint(path)
+    if doc["model"] != "unet":
+        raise ValueError(f"{path} holds a {doc['model']!r} model, not a U-Net")
+    return path, unet
+
+
 def run_evaluate(args: argparse.Namespace) -> int:
     if args.real is not None:
         return run_evaluate_real(args)
     import torch
 
     from model.checkpoint import load_checkpoint
-    from model.defaults import SHAPE_CHECKPOINT, UNET_CHECKPOINT
+    from model.defaults import SHAPE_CHECKPOINT
     from model.shape.evaluate import evaluate_model
     from model.shape.frame_cache import load_frame_cache
     from model.shape.metrics import SIM_FIELD_OF_VIEW_MM
@@ -92,10 +104,7 @@ def run_evaluate(args: argparse.Namespace) -> int:
     if cache.skipped:
         result["skipped_frames"] = cache.skipped
     if args.baseline:
-        baseline_path = _default(args.baseline_checkpoint, UNET_CHECKPOINT)
-        unet, doc = load_checkpoint(baseline_path)
-        if doc["model"] != "unet":
-            raise ValueError(f"{baseline_path} holds a {doc['model']!r} model, not a U-Net")
+        baseline_path, unet = _load_unet(args.baseline_checkpoint)
         if unet.config.image_size_px != cache.image_size_px:
             from model.shape.frame_cache import load_frame_cache as load
 
@@ -148,8 +157,7 @@ def run_evaluate_real(args: argparse.Namespace) -> int:
 
     import torch
 
-    from model.checkpoint import load_checkpoint
-    from model.defaults import SHAPE_CHECKPOINT, UNET_CHECKPOINT
+    from model.defaults import SHAPE_CHECKPOINT
     from model.shape.predictor import DEFAULT_REFINE, ShapePredictor
 
     torch.set_num_threads(2)
@@ -160,10 +168,7 @@ def run_evaluate_real(args: argparse.Namespace) -> int:
     if real.skipped:
         result["skipped_frames"] = real.skipped
     if args.baseline:
-        baseline_path = _default(args.baseline_checkpoint, UNET_CHECKPOINT)
-        unet, doc = load_checkpoint(baseline_path)
-        if doc["model"] != "unet":
-            raise ValueError(f"{baseline_path} holds a {doc['model']!r} model, not a U-Net")
+        baseline_path, unet = _load_unet(args.baseline_checkpoint)
         result["baseline"] = {"model": "unet", "checkpoint": str(baseline_path),
                               "real": evaluate_real(real, unet_predict(unet), warn=warn)}
     if args.json:

@@ -3,8 +3,9 @@
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
+
+from console.cli.train import print_summary
 
 FINETUNE_DEFAULTS = {"epochs": 4, "batch_size": 8, "lr": 1e-4, "warmup_steps": 20, "val_fraction": 0.2}
 
@@ -57,7 +58,5 @@ def run(args: argparse.Namespace) -> int:
         save_every_min=3.0,
     )
     summary = train(config, progress=not args.no_progress, init=str(checkpoint))
-    if summary:
-        keys = ("frames", "tip_error_px", "curve_distance_px", "hausdorff_px", "presence_accuracy", "wire_dice")
-        print(json.dumps({k: summary[k] for k in keys if k in summary}))
+    print_summary(summary)
     return 0

@@ -94,7 +94,12 @@ def run(args: argparse.Namespace) -> int:
     if args.init and args.resume:
         raise ValueError("--init and --resume exclude each other")
     summary = train(TrainConfig(**values), resume=args.resume, progress=not args.no_progress, init=args.init)
+    print_summary(summary)
+    return 0
+
+
+def print_summary(summary: dict | None) -> None:
+    """The final validation of a training run, one JSON line (train and finetune)."""
     if summary:
         keys = ("frames", "tip_error_px", "curve_distance_px", "hausdorff_px", "presence_accuracy", "wire_dice")
         print(json.dumps({k: summary[k] for k in keys if k in summary}))
-    return 0

@@ -35,7 +35,13 @@ from hardware.sim.fluoro import layers2d
 from hardware.sim.fluoro.background import background_attenuation
 from hardware.sim.fluoro.projection import VIEW_NAMES, ViewGeometry, arch_isocentre_mm
 from hardware.sim.fluoro.realism_config import RealismConfig
-from hardware.sim.fluoro.realistic_scene import distractors, phantom_layers, posed_view, uniform
+from hardware.sim.fluoro.realistic_scene import (
+    distractors,
+    phantom_layers,
+    posed_view,
+    projected_vessels,
+    uniform,
+)
 from hardware.sim.fluoro.renderer import RenderedView
 
 
@@ -143,12 +149,8 @@ class RealisticRenderer:
             base = background_attenuation(self.tree, {name: small}, int(rng.integers(2 ** 31)))[name]
             att = cv2.resize(base, (size, size), interpolation=cv2.INTER_LINEAR)
             lumen = np.zeros_like(att)
-            for vessel in self.tree.vessels.values():  # contrast in the lumen: a filled tube per vessel
-                pts = view.project(np.asarray(vessel.centerline_mm, float))
-                if np.isfinite(pts).all() and len(pts) >= 2:
-                    depth = float(np.mean(view.depth_mm(np.asarray(vessel.centerline_mm, float))))
-                    r = float(np.median(vessel.radius_mm)) * view.mm_to_px_at(depth)
-                    layers2d.add_shell_tube(lumen, pts, r, r, 0.0, lumen_density=1.0)
+            for pts, r in projected_vessels(self.tree, view):  # contrast in the lumen: a filled tube per vessel
+                layers2d.add_shell_tube(lumen, pts, r, r, 0.0, lumen_density=1.0)
         distractors(att, scene, rng, cfg)
         circle = None
         if rng.random() < cfg.circle_probability:

@@ -48,6 +48,19 @@ def posed_view(name: str, isocentre_mm: np.ndarray, size_px: int, rng: np.random
                         base.detector_fov_mm / uniform(rng, config.zoom))
 
 
+def projected_vessels(tree: VesselTree, view: ViewGeometry) -> list[tuple[np.ndarray, float]]:
+    """Each vessel of the tree in `view`: its projected centreline (N, 2) px and its median lumen radius in px
+    (at the vessel's mean depth); vessels that do not project to a finite polyline are left out."""
+    out = []
+    for vessel in tree.vessels.values():
+        centreline = np.asarray(vessel.centerline_mm, float)
+        pts = view.project(centreline)
+        if np.isfinite(pts).all() and len(pts) >= 2:
+            depth = float(np.mean(view.depth_mm(centreline)))
+            out.append((pts, float(np.median(vessel.radius_mm)) * view.mm_to_px_at(depth)))
+    return out
+
+
 def phantom_layers(att: np.ndarray, tree: VesselTree, view: ViewGeometry, rng: np.random.Generator,
                     config: RealismConfig) -> np.ndarray:
     """Silicone phantom: the vessel tree as hollow tubes, more tubes, tank edges, screws, a ruler.
@@ -56,12 +69,7 @@ def phantom_layers(att: np.ndarray, tree: VesselTree, view: ViewGeometry, rng: n
     lumen = np.zeros_like(att)
     wall = uniform(rng, config.phantom_wall_fraction)
     density = uniform(rng, config.phantom_density)
-    for vessel in tree.vessels.values():
-        pts = view.project(np.asarray(vessel.centerline_mm, float))
-        if not np.isfinite(pts).all() or len(pts) < 2:
-            continue
-        depth = float(np.mean(view.depth_mm(np.asarray(vessel.centerline_mm, float))))
-        radius_px = float(np.median(vessel.radius_mm)) * view.mm_to_px_at(depth)
+    for pts, radius_px in projected_vessels(tree, view):
         # The wall outside the lumen: outer radius = lumen radius / (1 - wall fraction).
         outer = radius_px / max(0.5, 1.0 - wall)
         layers2d.add_shell_tube(att, pts, outer, outer - radius_px, density)
