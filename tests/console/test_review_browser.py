@@ -189,13 +189,15 @@ def test_console_past_runs_link_opens_the_run_live(tmp_path, browser):
         assert link.inner_text() == "open live" and link.get_attribute("target") == "_blank"
         page.screenshot(path=str(SHOTS / "review_web_console_past_runs.png"))
         frames_before = app.recorder.frames_recorded
-        with browser.expect_page(timeout=30000) as opened:
+        # Listen on the whole context before the click: the new tab's first responses may come back before
+        # the tab's own listeners could be set.
+        with browser.expect_event("response", lambda r: "/rrd/" in r.url, timeout=VIEWER_LOAD_S * 1000) as rrd, \
+                browser.expect_event("response", lambda r: r.url.endswith("/re_viewer_bg.wasm"),
+                                     timeout=VIEWER_LOAD_S * 1000) as wasm, \
+                browser.expect_page(timeout=30000) as opened:
             link.click()
         viewer = opened.value
-        with viewer.expect_response(lambda r: "/rrd/" in r.url, timeout=VIEWER_LOAD_S * 1000) as rrd, \
-                viewer.expect_response(lambda r: r.url.endswith("/re_viewer_bg.wasm"),
-                                       timeout=VIEWER_LOAD_S * 1000) as wasm:
-            viewer.wait_for_load_state("domcontentloaded", timeout=60000)
+        viewer.wait_for_load_state("domcontentloaded", timeout=60000)
         assert viewer.title() == "Rerun Viewer" and wasm.value.status == 200
         assert rrd.value.status == 200 and f"/rrd/{app.run_path.name}?t=" in rrd.value.url
         assert rrd.value.headers.get("transfer-encoding") == "chunked"  # live: the response follows the file
