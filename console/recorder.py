@@ -28,16 +28,28 @@ Timelines: "frame" (the console's processed-frame counter, from 0) and "time" (w
 The file also holds the viewer's layout (console/blueprint.py), sent with the first frame, for its planes.
 A thread flushes the file every `flush_every_s`, so a crash loses at most about that much; Rerun's batcher
 collects each entity's rows for that long too (one chunk per entity per second: little per-chunk overhead).
+Segments: a new file every `segment_s` (runs/<timestamp>.part001.rrd ..., console/run_segments.py), the same
+recording id, each with the config and the layout, so damage to one file costs at most that segment.
+Faults never reach the caller: `record_*` only enqueue into a bounded queue (full: the item is dropped, counted
+and reported), and a write that fails is reported through `on_warning`; a full disk stops the recording. Rerun
+writes each segment through a pipe that console/segment_file.py drains onto the disk, so a write error arrives
+here with its errno and Rerun's stream can always be closed (its own file sink hangs after a full disk).
 Size, policy driving on the simulator: about 21 kB per frame (19 MB per minute at 15 frames/s), 80 % JPEGs.
 """
 
 from __future__ import annotations
 
 import contextlib
+import errno
 import json
+import os
 import queue
+import shutil
+import tempfile
 import threading
 import time
+from collections import Counter
+from collections.abc import Callable
 from dataclasses import dataclass
 from datetime import datetime, timezone
 from pathlib import Path
@@ -46,8 +58,15 @@ import numpy as np
 
 from console.blueprint import DEFAULT_PLANES, review_blueprint
 from console.messages import InferenceResult
+from console.run_segments import segment_path
+from console.segment_file import SegmentFile
 
 APPLICATION_ID = "splineformer-console"
+DROP_WARN_EVERY_S = 10.0  # a recorder falling behind is reported at once, then at most this often
+FLUSH_WAIT_S = 5.0  # a flush waiting longer than this: the disk is slow (reported; the queue drops meanwhile)
+CLOSE_WAIT_S = 5.0
+PROBE_BYTES = 64 << 10  # the probe that tells a full disk from another write failure
+LOW_SPACE_BYTES = 1 << 20
 
 
 @dataclass(frozen=True)
@@ -80,33 +99,57 @@ def run_path(runs_dir: Path, now: datetime | None = None) -> Path:
 
 
 class RunRecorder:
-    """Writes one .rrd file from a background thread; `record_*` calls only enqueue."""
+    """Writes one run as .rrd segment files from a background thread; `record_*` calls only enqueue, never block
+    and never raise. Problems are counted and reported through `on_warning` (the console shows them)."""
 
     def __init__(self, path: Path, config: dict, *, jpeg_quality: int = 80, attention_every_s: float = 1.0,
-                 attention_size_px: int = 32, flush_every_s: float = 1.0) -> None:
+                 attention_size_px: int = 32, flush_every_s: float = 1.0, segment_s: float | None = 60.0,
+                 queue_size: int = 256, flush_wait_s: float = FLUSH_WAIT_S,
+                 on_warning: Callable[[str], None] | None = None) -> None:
         import rerun as rr
 
         self.rr = rr
-        self.path = Path(path)
-        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self.path = Path(path)  # the run: its first segment
+        self.config = config
         self.jpeg_quality = int(jpeg_quality)
         self.attention_every_s = float(attention_every_s)
         self.attention_size_px = int(attention_size_px)
         self._attention_logged_s = -1e18  # wall time of the last frame whose attention maps were recorded
         self.flush_every_s = float(flush_every_s)
+        self.flush_wait_s = float(flush_wait_s)  # a flush waiting longer: the disk is slow
+        self.segment_s = float(segment_s) if segment_s and segment_s > 0 else None  # None: one file
+        self.on_warning = on_warning
         self.frames_recorded = 0
         self.warnings_recorded = 0
-        self.error: str | None = None
-        self.finished = False  # close() has written and flushed everything: the file is complete
-        batcher = rr.ChunkBatcherConfig(flush_tick=self.flush_every_s, flush_num_bytes=4 << 20)
-        self.rec = rr.RecordingStream(APPLICATION_ID, recording_id=self.path.stem, batcher_config=batcher)
-        self.rec.save(str(self.path))
+        self.items_dropped: Counter = Counter()  # kind ("frame", "tick", ...) -> items dropped (the queue was full)
+        self.errors = 0  # items that failed to log, and writes that failed
+        self.error: str | None = None  # the newest problem, in words
+        self.stopped: str | None = None  # why recording stopped early (disk full ...); None while it records
+        self.finished = False  # nothing more will be written: close() flushed the last segment, or it stopped
+        self.segments: list[Path] = []
+        self.rec = None  # the current segment's rerun.RecordingStream
+        self._file: SegmentFile | None = None  # the current segment on disk (Rerun writes it through a pipe)
+        self._segment_started_s = 0.0
+        self._sink_failures = 0
         self._planes: tuple[str, ...] | None = None  # the planes the blueprint laid out (sent with the first frame)
-        self.rec.log("config", rr.TextDocument(json.dumps(config, indent=2, default=str)), static=True)
-        self._queue: queue.Queue = queue.Queue(maxsize=256)
+        self._drop_warned_s = -1e18
+        self._queue: queue.Queue = queue.Queue(maxsize=int(queue_size))
         self._closed = threading.Event()
+        try:
+            self._open_segment()
+        except Exception as error:  # noqa: BLE001 - an unwritable runs folder must not stop the console
+            self._sink_failed(error)
         self._thread = threading.Thread(target=self._run, name="recorder", daemon=True)
         self._thread.start()
+
+    @property
+    def frames_dropped(self) -> int:
+        return self.items_dropped["frame"]
+
+    @property
+    def segment_path(self) -> Path:
+        """The segment being written (the run's first segment before any)."""
+        return self.segments[-1] if self.segments else self.path
 
     # --- enqueue (any thread) ------------------------------------------------------------------------
     def record_frame(self, record: FrameRecord) -> None:
@@ -123,12 +166,24 @@ class RunRecorder:
         self._put(("warning", frame_index, time.time(), text))
 
     def _put(self, item) -> None:
-        if self._closed.is_set():
+        if self._closed.is_set() or self.stopped:
             return
         try:
-            self._queue.put(item, timeout=0.5)  # only blocks if the disk stalls; frames are never dropped silently
+            self._queue.put_nowait(item)  # never waits: the GUI and the frame path must not stall on the disk
         except queue.Full:
-            self.error = "recorder queue full: the disk is too slow, items dropped"
+            self.items_dropped[item[0]] += 1
+            now = time.monotonic()
+            if now - self._drop_warned_s >= DROP_WARN_EVERY_S:
+                self._drop_warned_s = now
+                dropped = sum(self.items_dropped.values())
+                self._report(f"recorder falling behind (slow disk?): {self.frames_dropped} frames "
+                             f"({dropped} items) not recorded so far ({self.segment_path})")
+
+    def _report(self, text: str) -> None:
+        self.error = text
+        if self.on_warning is not None:
+            with contextlib.suppress(Exception):
+                self.on_warning(text)
 
     # --- the writer thread ---------------------------------------------------------------------------
     def _run(self) -> None:
@@ -140,17 +195,109 @@ class RunRecorder:
                 item = None
             if item is None and self._closed.is_set():
                 break
+            if self.stopped:
+                continue  # nothing more is written; the queue is drained so close() does not wait
             if item is not None:
+                due = self.segment_s is not None and time.monotonic() - self._segment_started_s >= self.segment_s
+                if self.rec is None or due:
+                    self._next_segment()
+                if self.stopped:
+                    continue
                 try:
                     self._write(item)
                 except Exception as error:  # noqa: BLE001 - a bad item must not end the recording
-                    self.error = f"recorder: {error}"
+                    self.errors += 1
+                    self._report(f"recorder: {item[0]} not recorded: {error}")
             if time.monotonic() - last_flush >= self.flush_every_s:
-                with contextlib.suppress(Exception):
-                    self.rec.flush(timeout_sec=2.0)
+                self._flush(self.flush_wait_s)
                 last_flush = time.monotonic()
-        with contextlib.suppress(Exception):
-            self.rec.flush(timeout_sec=5.0)
+        self._finish_segment()
+
+    def _open_segment(self) -> None:
+        """Start the next segment file: a stream of the same recording with the config (and the layout)."""
+        rr = self.rr
+        path = segment_path(self.path, len(self.segments))
+        self.segments.append(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        self._segment_started_s = time.monotonic()
+        self._file = SegmentFile(path)
+        batcher = rr.ChunkBatcherConfig(flush_tick=self.flush_every_s, flush_num_bytes=4 << 20)
+        try:
+            self.rec = rr.RecordingStream(APPLICATION_ID, recording_id=self.path.stem, batcher_config=batcher)
+            self.rec.save(str(self._file.pipe_path))
+        except Exception:
+            self._drop_stream()
+            raise
+        self.rec.log("config", rr.TextDocument(json.dumps(self.config, indent=2, default=str)), static=True)
+        if self._planes is not None:
+            self.rec.send_blueprint(review_blueprint(self._planes))
+
+    def _finish_segment(self) -> None:
+        """Flush and close the current segment file (its footer is written)."""
+        if self.rec is None:
+            return
+        self._flush(CLOSE_WAIT_S)  # a dead sink: _sink_failed drops the stream
+        if self.rec is None:
+            return
+        file = self._file
+        self._drop_stream()
+        if file is not None and file.error is not None:
+            self._sink_failed(file.error)
+
+    def _drop_stream(self) -> None:
+        """End the current stream (Rerun writes its end into the pipe, which is always drained) and its file."""
+        rec, file, self.rec, self._file = self.rec, self._file, None, None
+        if rec is not None:
+            with contextlib.suppress(Exception):
+                rec.disconnect()
+        if file is not None and not file.finish(CLOSE_WAIT_S):
+            self._report(f"recorder: {file.path} is still being written after {CLOSE_WAIT_S:g} s (a stalled disk?)")
+
+    def _next_segment(self) -> None:
+        self._finish_segment()
+        if self.stopped:
+            return
+        try:
+            self._open_segment()
+        except Exception as error:  # noqa: BLE001
+            self._sink_failed(error)
+
+    def _flush(self, timeout_s: float) -> None:
+        if self.rec is None:
+            return
+        try:
+            self.rec.flush(timeout_sec=timeout_s)
+        except Exception as error:  # noqa: BLE001
+            if self._file is not None and self._file.error is not None:
+                pass  # reported below, with its errno
+            elif "timed out" in str(error).lower():  # a slow disk: the queue fills and drops meanwhile
+                self._report(f"recorder: the disk is slow: {self.segment_path} is behind by more than {timeout_s:g} s")
+            else:  # Rerun's writer has stopped
+                self._sink_failed(error)
+        if self._file is not None and self._file.error is not None:
+            self._sink_failed(self._file.error)
+
+    def _sink_failed(self, error: Exception) -> None:
+        """Rerun's file writer stopped (or a file could not be opened): a full disk stops the recording; any
+        other failure gets one new segment (opened with the next item), and stops the recording if that fails."""
+        self.errors += 1
+        self._sink_failures += 1
+        path = self.segment_path
+        disk_full, why = write_failure(path.parent, error)
+        if disk_full:
+            return self._stop(f"recording stopped: disk full ({path})")
+        if self._sink_failures > 1:
+            return self._stop(f"recording stopped: cannot write {path} ({why})")
+        self._report(f"recorder: writing {path} failed ({why}); going on in a new segment")
+        self._drop_stream()
+
+    def _stop(self, text: str) -> None:
+        if self.stopped:
+            return
+        self.stopped = text
+        self._drop_stream()
+        self.finished = True  # nothing more will be written: a browser following the file gets its end
+        self._report(text)
 
     def _times(self, index: int, wall_s: float) -> None:
         self.rec.set_time("frame", sequence=int(index))
@@ -239,14 +386,40 @@ class RunRecorder:
         self.frames_recorded += 1
 
     def close(self) -> None:
-        """Write what is queued, flush and close the file."""
+        """Write what is queued, flush and close the last segment (errors are reported, never raised)."""
         self._closed.set()
-        self._thread.join(timeout=10.0)
-        with contextlib.suppress(Exception):
-            self.rec.flush(timeout_sec=5.0)
-        with contextlib.suppress(Exception):
-            self.rec.disconnect()
+        self._thread.join(timeout=CLOSE_WAIT_S * 2)
+        if self._thread.is_alive():
+            self._report(f"recorder: {self.segment_path} was still being written at close; its end may be missing")
         self.finished = True
+
+
+def write_failure(directory: Path, error: Exception) -> tuple[bool, str]:
+    """(disk full?, why in words) for a failed write: from the errno of an OSError (console/segment_file.py);
+    for an error without one (Rerun's writer stopped: it logs its reason only) a small probe file in the same
+    folder finds out, and "disk full" also when almost no space is left."""
+    errno_code = getattr(error, "errno", None)
+    if errno_code in (errno.ENOSPC, errno.EDQUOT):
+        return True, "no space left on device"
+    if isinstance(error, OSError) and errno_code is not None:
+        return False, error.strerror or str(error)
+    try:
+        handle, probe = tempfile.mkstemp(dir=directory, prefix=".write-probe-")
+    except OSError as probe_error:
+        return probe_error.errno in (errno.ENOSPC, errno.EDQUOT), probe_error.strerror or str(probe_error)
+    try:
+        os.write(handle, b"\0" * PROBE_BYTES)
+        os.fsync(handle)
+    except OSError as probe_error:
+        return probe_error.errno in (errno.ENOSPC, errno.EDQUOT), probe_error.strerror or str(probe_error)
+    finally:
+        os.close(handle)
+        with contextlib.suppress(OSError):
+            os.unlink(probe)
+    with contextlib.suppress(OSError):
+        if shutil.disk_usage(directory).free < LOW_SPACE_BYTES:
+            return True, "no space left on device"
+    return False, str(error).splitlines()[0] if str(error) else type(error).__name__
 
 
 def jpeg_bytes(image: np.ndarray, quality: int) -> bytes:

@@ -166,12 +166,14 @@ class ReviewRequestHandler(BaseHTTPRequestHandler):
         self._send(401 if wrong else 200, page.encode(), "text/html; charset=utf-8")
 
     def _view(self, name: str, set_cookie: bool) -> None:
-        names = [name] if name else self.review.source.default_names()
-        if not names:
+        runs = [name] if name else self.review.source.default_names()
+        if not runs:
             return self._plain(404, "no recording yet")
-        if any(self.review.source.path(n) is None for n in names):
+        segments = [self.review.source.segment_names(run) for run in runs]
+        names = [segment for run_segments in segments for segment in run_segments]
+        if not all(segments) or any(self.review.source.path(n) is None for n in names):
             return self._plain(404, f"{name}: no such recording")
-        origin = self._origin()
+        origin = self._origin()  # one URL per segment file: the viewer merges a run's segments (one recording id)
         query = [("url", f"{origin}{self.review.recording_path(n)}") for n in names]
         query += [("persist", "0"), ("hide_welcome_screen", "1")]  # open with the recording's own layout
         self._redirect("/?" + urllib.parse.urlencode(query), set_cookie=set_cookie)

@@ -5,10 +5,12 @@
                         /                   the viewer's page, re_viewer.js, re_viewer_bg.wasm ... : proxied
                                             from a `rerun --serve-web` child bound to 127.0.0.1 (the web viewer
                                             from the rerun-sdk wheel, nothing downloaded)
-                        /view/NAME          opens NAME in the viewer (a redirect to /?url=.../rrd/NAME)
+                        /view/NAME          opens the run NAME in the viewer (a redirect to /?url=.../rrd/NAME
+                                            &url=.../rrd/NAME.part001.rrd ...: every segment of the run)
                         /rrd/NAME           the .rrd file itself; the run still being recorded is sent as it grows
                                             (the response stays open and follows the file until it is closed), so
-                                            the viewer shows the run in progress live
+                                            the viewer shows the run in progress live (its segment then: a later
+                                            segment shows when the run is opened again)
                         /unlock             the passcode form (only with a passcode)
 
 Everything comes from one origin, so one cookie guards it: with a passcode every request needs the cookie that
@@ -44,32 +46,43 @@ from pathlib import Path
 
 from console.rerun_web_viewer import RerunWebViewerProcess
 from console.review_requests import ReviewRequestHandler
+from console.run_segments import is_part, list_runs, run_of, run_segments
 
 WRONG_PASSCODE_DELAY_S = 0.5  # as the console's (console/sessions.py): slows guessing down
 NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.\-]*\.rrd$")  # what /view/ and /rrd/ accept as a recording name
 
 
 # ---------------------------------------------------------------------------------------- what is served
+# A run is one or more segment files (console/run_segments.py): /view/RUN opens every segment (the viewer merges
+# them: one recording id), /rrd/ serves each segment file by its name.
 @dataclass
 class RecordingFiles:
-    """Recordings named on the command line (`review A.rrd B.rrd --web`): served by file name."""
+    """Recordings named on the command line (`review A.rrd B.rrd --web`): each run with all its segments, served
+    by file name (a later segment named alone is served alone)."""
 
     paths: list[Path]
     files: dict[str, Path] = field(init=False)
+    runs: dict[str, list[str]] = field(init=False)  # run name -> its segments' names, in order
 
     def __post_init__(self) -> None:
-        self.files = {}
+        self.files, self.runs = {}, {}
         for i, path in enumerate(self.paths):
             name = path.name if NAME_RE.match(path.name) else f"run{i}.rrd"
             if name in self.files:
                 name = f"{i}-{name}"
-            self.files[name] = Path(path)
+            segments = [Path(path)] if is_part(path) else run_segments(path) or [Path(path)]
+            names = [name] + [f"{name.removesuffix('.rrd')}.part{n:03d}.rrd" for n in range(1, len(segments))]
+            self.runs[name] = names
+            self.files.update(zip(names, segments, strict=True))
 
     def path(self, name: str) -> Path | None:
         return self.files.get(name)
 
+    def segment_names(self, name: str) -> list[str]:
+        return self.runs.get(name, [name] if name in self.files else [])
+
     def default_names(self) -> list[str]:
-        return list(self.files)
+        return list(self.runs)
 
     def is_live(self, _path: Path) -> bool:
         return False
@@ -77,8 +90,8 @@ class RecordingFiles:
 
 @dataclass
 class RunsFolder:
-    """The console's runs folder: every runs/*.rrd by name; `live()` lists the recordings still being written
-    (the current one first)."""
+    """The console's runs folder: every run in runs/ by name; `live()` lists the runs still being recorded (the
+    current one first): of those, the newest segment is the one still growing."""
 
     runs_dir: Path
     live: Callable[[], list[Path]] = list
@@ -89,17 +102,26 @@ class RunsFolder:
         path = Path(self.runs_dir) / name
         return path if path.is_file() else None
 
+    def segment_names(self, name: str) -> list[str]:
+        path = self.path(name)
+        if path is None:
+            return []
+        return [name] if is_part(path) else [p.name for p in run_segments(path)]
+
     def default_names(self) -> list[str]:
         live = self.live()
         if live:
             return [Path(live[0]).name]
-        runs = Path(self.runs_dir)
-        files = sorted(runs.glob("*.rrd"), key=lambda p: p.stat().st_mtime) if runs.is_dir() else []
-        return [files[-1].name] if files else []
+        runs = list_runs(self.runs_dir)
+        return [runs[0].name] if runs else []
 
     def is_live(self, path: Path) -> bool:
         resolved = Path(path).resolve()
-        return any(Path(p).resolve() == resolved for p in self.live())
+        run = run_of(resolved)
+        if not any(Path(p).resolve() == run for p in self.live()):
+            return False
+        segments = run_segments(run)
+        return bool(segments) and segments[-1] == resolved
 
 
 # ------------------------------------------------------------------------------------------ the server

@@ -1,23 +1,55 @@
 """Reading a console recording (runs/*.rrd, console/recorder.py) back: per-entity columns, by frame.
 
-Rerun's own reader does the reading; a file cut off mid-write gives what came before the cut (with a
-warning, console/rrd_prefix.py), and a file that is not a recording says so in one line.
+A run is one or more segment files (console/run_segments.py), read in order as one. Rerun's own reader does the
+reading; a file damaged in the middle or cut off mid-write gives what can still be read (console/rrd_salvage.py),
+with a warning naming the file and the damaged bytes, and a file that is not a recording says so in one line.
 """
 
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 
 import numpy as np
 
-from console.rrd_prefix import complete_prefix_bytes
+from console.rrd_salvage import framing_broken, salvage
+from console.run_segments import is_part, run_segments
 
 RRD_MAGIC = b"RRF2"  # the first four bytes of every .rrd file Rerun writes
 
 
-def _read_chunks(path: Path, limit: int | None = None) -> list:
-    """The chunks of a .rrd (the first `limit` of them); a file that is not one raises ValueError saying so.
-    A file cut off mid-write gives the chunks before the cut, with a warning (`_read_complete_prefix`)."""
+def read_run_chunks(path: Path, problems: list[str] | None = None) -> list:
+    """The chunks of every segment of the run `path` (its first segment; a later segment alone is read alone),
+    in recording order. A damaged segment gives what can be read of it; one that gives nothing is skipped, unless
+    no segment gives anything (ValueError, the first one's reason). Each problem is printed to stderr as a
+    warning line and appended to `problems`."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: recording not found")
+    segments = [path] if is_part(path) else run_segments(path)
+    chunks: list = []
+    first_error: ValueError | None = None
+    for segment in segments:
+        try:
+            chunks.extend(_read_chunks(segment, problems=problems))
+        except ValueError as error:
+            first_error = first_error or error
+            if len(segments) > 1:
+                _warn(f"{error}; the run's other segments are read", problems)
+    if not chunks and first_error is not None:
+        raise first_error
+    return chunks
+
+
+def _warn(text: str, problems: list[str] | None) -> None:
+    print(f"warning: {text}", file=sys.stderr)
+    if problems is not None:
+        problems.append(text)
+
+
+def _read_chunks(path: Path, limit: int | None = None, problems: list[str] | None = None) -> list:
+    """The chunks of one .rrd file (the first `limit` of them); a file that is not one raises ValueError saying
+    so. A damaged file gives what can still be read of it (console/rrd_salvage.py), with a warning."""
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"{path}: recording not found")
@@ -26,13 +58,18 @@ def _read_chunks(path: Path, limit: int | None = None) -> list:
     if head != RRD_MAGIC:
         raise ValueError(f"{path}: not a Rerun recording (the file does not start with {RRD_MAGIC.decode()})")
     try:
-        return _stream_chunks(path, limit)
-    except RuntimeError as error:
-        reason = str(error).splitlines()[0]
-    chunks = _read_complete_prefix(path, limit)
-    if not chunks:
+        chunks = _stream_chunks(path, limit)
+    except Exception as error:  # noqa: BLE001 - Rerun refuses a damaged file with RuntimeError, ValueError ...
+        reason = str(error).splitlines()[0] if str(error) else type(error).__name__
+    else:
+        if limit is not None or not framing_broken(path):
+            return chunks
+        reason = "a message frame is damaged"  # Rerun's reader stops there without saying so
+    rescued = salvage(path, lambda candidate: _stream_chunks(candidate, limit))
+    if not rescued.chunks:
         raise ValueError(f"{path}: unreadable Rerun recording ({reason})")
-    return chunks
+    _warn(rescued.describe(path), problems)
+    return rescued.chunks
 
 
 def _stream_chunks(path: Path, limit: int | None) -> list:
@@ -47,37 +84,11 @@ def _stream_chunks(path: Path, limit: int | None) -> list:
         return list(itertools.islice(RrdReader(path).stream(), limit))
 
 
-def _read_complete_prefix(path: Path, limit: int | None) -> list:
-    """The chunks before the point where a file was cut off mid-message (console/rrd_prefix.py), with a warning
-    naming the file and how much was kept; [] when nothing before the cut can be read either."""
-    import os
-    import shutil
-    import sys
-    import tempfile
-
-    size = path.stat().st_size
-    with path.open("rb") as file:
-        keep = complete_prefix_bytes(file)
-    if not 0 < keep < size:
-        return []
-    with tempfile.TemporaryDirectory() as tmp:
-        prefix = Path(tmp) / "complete_prefix.rrd"
-        shutil.copyfile(path, prefix)
-        os.truncate(prefix, keep)
-        try:
-            chunks = _stream_chunks(prefix, limit)
-        except RuntimeError:
-            return []
-    print(f"warning: {path}: cut off mid-write; read the first {keep:,} of {size:,} bytes "
-          f"({len(chunks)} chunks), the rest is lost", file=sys.stderr)
-    return chunks
-
-
 def check_recording(path: Path) -> None:
     """Raise FileNotFoundError / ValueError (one clear line) unless `path` starts like a .rrd file.
 
     Only the header is checked: the viewer also shows a run cut off mid-write, which Rerun's Python reader
-    refuses as a whole (the export reads what came before the cut: `_read_complete_prefix`).
+    refuses as a whole (the export reads what can be read: console/rrd_salvage.py).
     """
     path = Path(path)
     if not path.is_file():
@@ -90,12 +101,13 @@ def check_recording(path: Path) -> None:
         raise ValueError(f"{path}: empty Rerun recording ({len(head)} bytes: nothing was logged)")
 
 
-def read_columns(path: Path) -> dict[str, dict[str, list]]:
-    """entity path -> {"frame": [...], component column: [...]} for every temporal chunk of a .rrd file.
+def read_columns(path: Path, problems: list[str] | None = None) -> dict[str, dict[str, list]]:
+    """entity path -> {"frame": [...], component column: [...]} for every temporal chunk of a run (all its
+    segments: read_run_chunks, which reports damage into `problems`).
 
-    Static entities (the config) are returned with an empty "frame" list.
+    Static entities (the config, once per segment) are returned with an empty "frame" list.
     """
-    chunks = _read_chunks(path)
+    chunks = read_run_chunks(path, problems)
     out: dict[str, dict[str, list]] = {}
     for chunk in chunks:
         batch = chunk.to_record_batch()
@@ -132,15 +144,24 @@ def read_blueprint(path: Path) -> dict | None:
 
     A tree from the viewport's root container: a container is {"kind": "Horizontal" | "Vertical" | "Tabs" |
     "Grid", "name", "contents": [...]}, a view {"kind": Rerun's view class ("2D", "TimeSeries", "TextLog",
-    "Tensor", ...), "name", "origin", "query": its entity queries}. The newest blueprint in the file wins."""
+    "Tensor", ...), "name", "origin", "query": its entity queries}. The newest blueprint wins: each segment of a run
+    holds the layout of its time, so the last segment that can be read and has one is read."""
     import uuid
     import warnings
 
     from rerun.chunk import RrdReader
 
-    reader = RrdReader(Path(path))
-    stores = reader.blueprints()
-    if not stores:
+    path = Path(path)
+    segments = [path] if is_part(path) else run_segments(path)
+    for segment in reversed(segments or [path]):
+        try:
+            reader = RrdReader(segment)
+            stores = reader.blueprints()
+        except RuntimeError:
+            continue
+        if stores:
+            break
+    else:
         return None
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")

@@ -168,8 +168,9 @@ def test_review_web_serves_the_viewer_on_loopback_and_stops_on_ctrl_c(tmp_path, 
 def test_console_past_runs_link_opens_the_run_live(tmp_path, browser):
     """The console (stand-in plant and model, a passcode): a locked page holds no link; once unlocked, the Past
     runs entry of the run in progress opens it in the viewer in a new tab, and the file keeps coming as it grows."""
+    # One segment for the whole test: a tab follows the segment being written (a later one needs the link again).
     config = ConsoleConfig(http_port=free_local_port(), passcode="open-sesame", runs_dir=tmp_path / "runs",
-                           control_factories=TOY_FACTORIES)
+                           control_factories=TOY_FACTORIES, segment_s=3600.0)
     app = ConsoleApp(config)
     app.start()
     try:

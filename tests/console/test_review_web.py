@@ -250,3 +250,40 @@ def test_run_in_progress_is_sent_as_it_grows(tmp_path, served):
     connection.close()
     assert bytes(received) == path.read_bytes()
     assert read_columns(path)["/ap/image"]["frame"] == list(range(12))
+
+
+def _segmented(runs: Path, segments: int = 3) -> RunRecorder:
+    """A run of `segments` segment files (a short segment length), still being recorded."""
+    recorder = RunRecorder(runs / "20260101-120000.rrd", {"robot": "sim"}, flush_every_s=0.1, segment_s=0.3)
+    i = 0
+    while len(recorder.segments) < segments:
+        recorder.record_frame(_frame_record(i))
+        i += 1
+        time.sleep(0.05)
+    time.sleep(0.3)
+    return recorder
+
+
+def test_a_run_in_segments_opens_as_one_run(tmp_path, served):
+    """/view/RUN gives the viewer every segment of the run (it merges them: one recording id); each is served;
+    while recording, only the newest segment is followed as it grows; `review` natively opens every segment."""
+    from console.cli.console import viewer_command
+
+    runs = tmp_path / "runs"
+    recorder = _segmented(runs)
+    names = [p.name for p in recorder.segments]
+    server = served(RunsFolder(runs, live=lambda: [] if recorder.finished else [recorder.path]))
+    assert server.source.default_names() == [names[0]]
+    assert [server.source.is_live(p) for p in recorder.segments] == [False] * (len(names) - 1) + [True]
+    response, _ = _request(server.port, f"/view/{names[0]}")
+    urls = urllib.parse.parse_qs(urllib.parse.urlsplit(response.getheader("Location")).query)["url"]
+    assert response.status == 303 and urls == [f"http://127.0.0.1:{server.port}/rrd/{name}" for name in names]
+    recorder.close()
+    for name, path in zip(names, recorder.segments, strict=True):
+        response, data = _request(server.port, f"/rrd/{name}")
+        assert response.status == 200 and data == path.read_bytes()
+    assert viewer_command([recorder.path])[1:] == [str(p) for p in recorder.segments]
+    files = RecordingFiles([recorder.path])
+    assert files.default_names() == [names[0]] and files.segment_names(names[0]) == names
+    frames = read_columns(recorder.path)["/ap/image"]["frame"]
+    assert frames == list(range(recorder.frames_recorded))
