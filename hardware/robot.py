@@ -25,6 +25,7 @@ class RobotStatus:
     rotate_deg: float | None
     alarm: str | None = None  # e.g. "ALARM:2" or a host-side fault; None when there is none
     position_known: bool = True
+    position_lost: str | None = None  # why the position was lost (reset, jump, lost cable); None once the origin is set
 
 
 @dataclass(frozen=True)

@@ -58,7 +58,8 @@ class SafetyConfig:
 @dataclass(frozen=True)
 class SafetyEvent:
     time_s: float  # clock time of the event
-    kind: str  # clamped, rate_limited, limit, dropped, watchdog, stop, estop, estop_reset, unlock, set_origin
+    kind: str  # clamped, rate_limited, limit, dropped, watchdog, stop, estop, estop_reset, unlock, set_origin,
+    # reconnect
     source: str  # who sent the command ("joystick", "console", "policy", ...)
     detail: str
 
@@ -239,6 +240,14 @@ class SafetyLayer(Robot):
         """Explicit operator action: the robot's current position becomes 0 mm, 0 deg (position known)."""
         self._record("set_origin", source, "origin set")
         self._robot_action("set_origin")
+
+    def reconnect(self, source: str = "operator") -> None:
+        """Explicit operator action: re-open the robot's connection (after a lost cable); the position becomes
+        unknown. The latch here stays."""
+        self._record("reconnect", source, "robot reconnect requested")
+        self._generation += 1  # a move that raced the reconnect is dropped
+        self._armed = False
+        self._robot_action("reconnect")
 
     def _robot_action(self, name: str) -> None:
         action = getattr(self.robot, name, None)

@@ -1,4 +1,11 @@
-"""`splineformer robot status|jog|configure`: check and configure a real GRBL robot on a serial port."""
+"""`splineformer robot status|jog|zero|configure`: check, zero and configure a real GRBL robot on a serial port.
+
+`robot zero` makes the current position the origin ("wire at the access") on the board itself: GRBL's G54 work
+offset, written with `G10 L20 P1 X0 Y0` (kept in the board's EEPROM across resets and power cycles, unlike G92).
+The console still treats the position as unknown after every connect (an Uno resets when its port opens, and
+the robot may have been moved meanwhile): there the operator sets the origin with "Set origin (wire at the
+access)", which writes the same G54 offset.
+"""
 
 from __future__ import annotations
 
@@ -11,7 +18,7 @@ from common.errors import CommandError
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     robot = subparsers.add_parser(
-        "robot", help="check and configure a real GRBL robot (status, jog, configure)"
+        "robot", help="check, zero and configure a real GRBL robot (status, jog, zero, configure)"
     )
     commands = robot.add_subparsers(dest="robot_command", metavar="ACTION")
     commands.required = True
@@ -33,6 +40,16 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     jog.add_argument("--json", action="store_true", help="print the final state as JSON")
     jog.set_defaults(handler=_jog)
+
+    zero = commands.add_parser(
+        "zero", help="set the current position as the origin (wire at the access): G10 L20 P1 X0 Y0 on the board"
+    )
+    _port_argument(zero)
+    zero.add_argument(
+        "--no-check", action="store_true", help="zero even if the $$ settings differ from the config"
+    )
+    zero.add_argument("--json", action="store_true", help="print the final state as JSON")
+    zero.set_defaults(handler=_zero)
 
     configure = commands.add_parser(
         "configure", help="write the recommended GRBL settings for the reference build"
@@ -74,6 +91,10 @@ def _status_record(robot) -> dict:
         "advance_mm": None if position is None else position[0],
         "rotate_deg": None if position is None else position[1],
         "position_known": status.position_known,
+        # Work position: relative to the board's G54 origin (`robot zero`); trustworthy only if the robot was
+        # neither reset nor moved by hand since it was set.
+        "work_advance_mm": None if robot.work_position() is None else robot.work_position()[0],
+        "work_rotate_deg": None if robot.work_position() is None else robot.work_position()[1],
         "alarm": status.alarm,
         "messages": list(robot.messages),
         "settings": {f"${number}": value for number, value in sorted(robot.settings.items())},
@@ -99,6 +120,11 @@ def _status(args: argparse.Namespace) -> int:
     print(
         f"position  X {_fmt(record['advance_mm'])} mm, Y {_fmt(record['rotate_deg'])} deg (machine, not referenced)"
     )
+    if record["work_advance_mm"] is not None:
+        print(
+            f"origin    X {_fmt(record['work_advance_mm'])} mm, Y {_fmt(record['work_rotate_deg'])} deg from the "
+            "board's origin (G54, set by `robot zero`)"
+        )
     for message in record["messages"]:
         print(f"message   {message}")
     print("settings")
@@ -153,15 +179,32 @@ def _jog(args: argparse.Namespace) -> int:
         record["moved_rotate_deg"] = end[1] - start[1]
     finally:
         robot.disconnect()
-    if args.json:
-        print(json.dumps(record))
-    else:
-        print(
-            f"moved X {record['moved_advance_mm']:+.3f} mm, Y {record['moved_rotate_deg']:+.3f} deg; "
-            f"state {record['state']}, machine position X {_fmt(record['advance_mm'])} mm, "
-            f"Y {_fmt(record['rotate_deg'])} deg"
-        )
+    return _report(args, record, f"moved X {record['moved_advance_mm']:+.3f} mm, Y {record['moved_rotate_deg']:+.3f} "
+                   f"deg; state {record['state']}, machine position X {_fmt(record['advance_mm'])} mm, "
+                   f"Y {_fmt(record['rotate_deg'])} deg")
+
+
+def _report(args: argparse.Namespace, record: dict, text: str) -> int:
+    """Print the command's record as one JSON line (--json) or as `text`."""
+    print(json.dumps(record) if args.json else text)
     return 0
+
+
+def _zero(args: argparse.Namespace) -> int:
+    robot = _connect(args, check=not args.no_check)
+    try:
+        alarm = robot.status().alarm
+        if alarm:
+            raise CommandError(
+                f"robot in alarm ({alarm}); check the robot, unlock it (`robot jog --unlock`), then zero it"
+            )
+        robot.set_origin()
+        record = _status_record(robot)
+        record["origin_machine_mm"], record["origin_machine_deg"] = robot.machine_position()
+    finally:
+        robot.disconnect()
+    return _report(args, record, f"origin set (wire at the access): machine X {_fmt(record['origin_machine_mm'])} mm, "
+                   f"Y {_fmt(record['origin_machine_deg'])} deg is now 0 mm, 0 deg (G54 on the board)")
 
 
 def _configure(args: argparse.Namespace) -> int:

@@ -37,6 +37,10 @@ class GrblConfig:
     max_queued_deg: float = 6.0
     max_backlog_mm: float = 4.0  # moves waiting on the host beyond this are cut short (bounded run-on)
     max_backlog_deg: float = 30.0
+    # A reported position outside the commanded path by more than the GRBL queue bound plus this means the
+    # board lost its position (a reset whose banner was lost, lost steps): latched as a position loss.
+    position_jump_mm: float = 0.25
+    position_jump_deg: float = 3.0
     poll_interval_s: float = 0.1  # status polling (`?`) while moving (GRBL: 5-10 Hz at most)
     idle_poll_interval_s: float = 0.25  # status polling while idle
     banner_timeout_s: float = 5.0  # wait for `Grbl 1.1x` after reset (the Uno bootloader takes ~2 s)
@@ -52,7 +56,8 @@ class GrblConfig:
         positive = (
             "steps_per_mm steps_per_deg max_rate_mm_min max_rate_deg_min accel_mm_s2 accel_deg_s2 "
             "max_travel_mm max_travel_deg jog_feed_mm_min jog_feed_deg_min jog_chunk_mm jog_chunk_deg "
-            "max_queued_mm max_queued_deg max_backlog_mm max_backlog_deg poll_interval_s idle_poll_interval_s banner_timeout_s "
+            "max_queued_mm max_queued_deg max_backlog_mm max_backlog_deg position_jump_mm position_jump_deg "
+            "poll_interval_s idle_poll_interval_s banner_timeout_s "
             "reply_timeout_s stop_timeout_s check_tolerance"
         ).split()
         for name in positive:

@@ -5,10 +5,16 @@ thread polls `?` and feeds a move to GRBL as short one-axis jogs (`$J=G91 G21 X.
 distance already queued in GRBL is small, so that a stop (0x85, escalated to 0x18) takes effect within about
 a millimetre.
 
-Safety rules: every (re)connect and every unsolicited banner makes the position unknown; `$X` is sent only
-by `unlock()`; host-side travel limits apply around the origin (or, while the position is unknown, around
-where the robot was when it was last reset); a lost serial line or a silent board becomes a reported
-fault, never a hang.
+Safety rules: every (re)connect and every reset makes the position unknown; `$X` is sent only by `unlock()`;
+host-side travel limits apply around the origin. A reset the host did not ask for (an unsolicited banner: power
+cycle, brown-out, reset button), a position jump the commanded moves do not explain, a lost serial line and a
+reconnect are position losses: `position_lost` says which, and `move()` refuses until `set_origin()`.
+
+The origin lives on the host and on the board: `set_origin()` sends `G10 L20 P1 X0 Y0` (GRBL's G54 work
+offset, kept in EEPROM) so the board's work position agrees, and checks the reported WCO. Across resets and
+reconnects the host keeps the origin where the operator set it, carried by the last known position relative
+to it (a reset puts MPos back at 0 wherever the robot stopped): the travel window never re-centres on the spot
+where the robot stopped. A lost serial line or a silent board becomes a reported fault, never a hang.
 """
 
 from __future__ import annotations
@@ -24,6 +30,7 @@ from hardware.grbl.protocol import (
     JOG_CANCEL,
     MAX_OUTSTANDING_BYTES,
     STATUS_QUERY,
+    GrblCommandError,
     GrblError,
     GrblTimeout,
     jog_line,
@@ -37,12 +44,22 @@ STATUS_TIMEOUT_S = 1.0  # no status report for this long while connected = the b
 class GrblRobot(GrblLink, Robot):
     """A GRBL 1.1 board on a serial port. Thread-safe; `stop()` and `emergency_stop()` never wait on moves."""
 
+    def __init__(self, *args, **kwargs) -> None:
+        # Kept across resets and reconnects (not in _reset_state):
+        self._carry: list[float] | None = None  # machine position minus origin at the last report
+        self.position_lost: str | None = None  # why the position was lost; cleared by set_origin()
+        self.position_losses = 0  # how many times it was lost (a new one: the console latches STOP)
+        self._ever_connected = False
+        self._connecting = False
+        super().__init__(*args, **kwargs)
+
     # ------------------------------------------------------------------ state
     def _reset_state(self) -> None:
         super()._reset_state()
         self._host_queue: collections.deque[tuple[int, float]] = collections.deque()
         self._planned: list[float] | None = None  # where GRBL ends up once everything sent has run
-        self._origin: list[float] | None = None
+        self._origin: list[float] | None = None  # machine position of the origin (travel window centre)
+        self._reported: list[float] | None = None  # the previous machine position report
         self._position_known = False
         self._stop_depth = 0  # stops in progress (the watchdog and the operator may stop at once)
 
@@ -52,8 +69,17 @@ class GrblRobot(GrblLink, Robot):
 
     # ------------------------------------------------------------------ connect / disconnect
     def connect(self) -> None:
-        """Connect the link (hardware/grbl/link.py), then start the control thread."""
-        super().connect()
+        """Connect the link (hardware/grbl/link.py), then start the control thread. A connect after an earlier
+        one is a position loss (an Uno resets when its port opens)."""
+        reconnecting = self._ever_connected
+        self._connecting = True  # banners during connect are ours (or the port opening's reset)
+        try:
+            super().connect()
+        finally:
+            self._connecting = False
+        self._ever_connected = True
+        if reconnecting and self.position_lost is None:
+            self._lose_position("robot reconnected: position unknown")
         control = threading.Thread(target=self._control_loop, name=f"grbl-ctl {self.port}", daemon=True)
         self._threads.append(control)
         control.start()
@@ -80,10 +106,59 @@ class GrblRobot(GrblLink, Robot):
             self._host_queue.clear()  # do not keep pushing into a limit or a locked state
 
     def _on_machine_position(self) -> None:
-        if self._planned is None:
-            self._planned = list(self._mpos)
+        mpos = self._mpos
         if self._origin is None:
-            self._origin = list(self._mpos)  # session reference while the position is unknown
+            # First report after a (re)connect or reset: the origin stays where it was relative to the robot
+            # (the reset moved MPos, not the robot); on the very first connect, the window centres here.
+            carry = self._carry or [0.0, 0.0]
+            self._origin = [m - c for m, c in zip(mpos, carry, strict=True)]
+        elif self._reported is not None and self._planned is not None:
+            jump = self._unexplained_jump(self._reported, mpos)
+            if jump:
+                self._origin = [m - c for m, c in zip(mpos, self._carry, strict=True)]
+                self._planned = list(mpos)
+                self._lose_position(f"robot reset: position unknown (position jumped without a command: {jump})")
+                self._write_realtime(JOG_CANCEL)  # whatever GRBL still runs, stop it
+        if self._planned is None:
+            self._planned = list(mpos)
+        self._reported = list(mpos)
+        self._carry = [m - o for m, o in zip(mpos, self._origin, strict=True)]
+
+    def _unexplained_jump(self, previous: list[float], now: list[float]) -> str:
+        """'' when `now` lies on the commanded path from `previous` (towards where the sent jogs end, give or
+        take what GRBL may still hold queued); else which axis left it, and how far."""
+        slack = (
+            self.config.max_queued_mm + self.config.position_jump_mm,
+            self.config.max_queued_deg + self.config.position_jump_deg,
+        )
+        for axis, unit in enumerate(("mm", "deg")):
+            low = min(previous[axis], self._planned[axis]) - slack[axis]
+            high = max(previous[axis], self._planned[axis]) + slack[axis]
+            if not low <= now[axis] <= high:
+                return f"{AXES[axis]} {previous[axis]:.3f} -> {now[axis]:.3f} {unit}"
+        return ""
+
+    def _lose_position(self, reason: str) -> None:
+        """The position is lost: moves are refused until set_origin(); the console latches STOP on it."""
+        with self._changed:
+            self._host_queue.clear()
+            self._position_known = False
+            self.position_lost = reason
+            self.position_losses += 1
+            self._changed.notify_all()
+        self._notice(reason)
+
+    def _on_serial_lost(self, error: object) -> None:
+        lost = self._fault is None
+        super()._on_serial_lost(error)
+        if lost and self._fault is not None:
+            self._lose_position(f"robot connection lost: position unknown ({self._fault})")
+
+    def _fail_silent(self, reason: str) -> None:
+        lost = self._fault is None
+        super()._fail_silent(reason)
+        if lost and self._fault is not None:
+            self._lose_position(f"robot connection lost: position unknown ({self._fault})")
 
     def _on_board_state(self, state: str) -> None:
         if state not in ("Idle", "Jog", "Run") and self._host_queue:
@@ -91,11 +166,14 @@ class GrblRobot(GrblLink, Robot):
             self._host_queue.clear()
             self._event(f"GRBL in {state}: queued motion dropped")
 
-    def _on_reset(self) -> None:
+    def _on_reset(self, solicited: bool) -> None:
         self._host_queue.clear()
         self._position_known = False
-        self._origin = None  # re-referenced at the next status report
+        self._origin = None  # re-referenced at the next status report (carried: the window stays put)
         self._planned = None
+        self._reported = None
+        if not solicited and not self._connecting:
+            self._lose_position("robot reset: position unknown (GRBL restarted by itself: unsolicited banner)")
 
     def _motion_pending(self) -> bool:
         status = self._grbl_status
@@ -194,12 +272,30 @@ class GrblRobot(GrblLink, Robot):
                 rotate_deg=rotate,
                 alarm=self._fault or self._alarm,
                 position_known=known,
+                position_lost=self.position_lost,
             )
 
     def machine_position(self) -> tuple[float, float] | None:
         """GRBL's machine position (X mm, Y deg), whether or not it is referenced."""
         with self._lock:
             return None if self._mpos is None else (self._mpos[0], self._mpos[1])
+
+    def work_position(self) -> tuple[float, float] | None:
+        """GRBL's work position (MPos - WCO: relative to the board's G54 origin), None before a WCO report."""
+        with self._lock:
+            if self._mpos is None or self._last_wco is None or len(self._last_wco) < 2:
+                return None
+            return (self._mpos[0] - self._last_wco[0], self._mpos[1] - self._last_wco[1])
+
+    def travel_window(self) -> tuple[tuple[float, float], tuple[float, float]] | None:
+        """The host travel window in machine coordinates: ((low, high) mm on X, (low, high) deg on Y)."""
+        with self._lock:
+            if self._origin is None:
+                return None
+            return tuple(
+                (self._origin[axis] + limits[0], self._origin[axis] + limits[1])
+                for axis, limits in enumerate((self.config.advance_limits_mm, self.config.rotate_limits_deg))
+            )
 
     def move(self, advance_mm: float, rotate_deg: float) -> None:
         """Queue a relative move, clamped to the host travel limits; returns at once."""
@@ -211,6 +307,8 @@ class GrblRobot(GrblLink, Robot):
             self._raise_if_dead()
             if self._alarm is not None:
                 raise GrblError(f"{self.port}: robot in alarm: {self._alarm}; check it, then unlock()")
+            if self.position_lost is not None:
+                raise GrblError(f"{self.port}: {self.position_lost}: set the origin before moving")
             if self._stopping:
                 self._event("move dropped: a stop is in progress")
                 return
@@ -344,13 +442,34 @@ class GrblRobot(GrblLink, Robot):
         self._request_status(self.config.reply_timeout_s)
 
     def set_origin(self) -> None:
-        """Declare the current position as the origin (0 mm, 0 deg): the position becomes known."""
+        """Declare the current position the origin (0 mm, 0 deg; the wire at the access): on the board as
+        G54 (`G10 L20 P1 X0 Y0`, checked against the reported WCO) and on the host; the position becomes known
+        and a position loss is acknowledged. Waits for the robot to be Idle; raises in alarm or on a fault."""
         self.wait_idle(timeout=5.0)
-        with self._lock:
+        try:
+            self.send_command("G10 L20 P1 X0 Y0")
+        except GrblCommandError as error:
+            raise GrblError(f"{self.port}: GRBL would not set the origin: {error}") from error
+        self._request_status(self.config.reply_timeout_s)
+        with self._changed:
             self._raise_if_dead()
+            wco = self._last_wco
+            if wco is not None and any(abs(wco[axis] - self._mpos[axis]) > 0.01 for axis in range(2)):
+                raise GrblError(
+                    f"{self.port}: the board's work offset WCO {wco[:2]} does not match the position "
+                    f"{tuple(self._mpos)} after G10 L20 (a G92 offset active? clear it with G92.1)"
+                )
             self._origin = list(self._mpos)
+            self._carry = [0.0, 0.0]
+            self._planned = list(self._mpos)
             self._position_known = True
-            self._event(f"origin set at machine X{self._mpos[0]:.3f} Y{self._mpos[1]:.3f}")
+            self.position_lost = None
+        self._notice(f"origin set (wire at the access) at machine X{self._mpos[0]:.3f} Y{self._mpos[1]:.3f}")
+
+    def reconnect(self) -> None:
+        """Close the port (if open) and open it again (after a lost cable): the position becomes unknown."""
+        self.disconnect()
+        self.connect()
 
     def wait_idle(self, timeout: float) -> RobotStatus:
         """Block until everything queued has run and GRBL reports Idle; raise on timeout, alarm or fault."""

@@ -11,6 +11,7 @@ exactly what the driver sent.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import errno
 import fcntl
 import os
@@ -25,8 +26,9 @@ from hardware.grbl.protocol import REALTIME_BYTES
 
 
 class FakeGrbl(FakeGrblBoard):
-    """GRBL 1.1 on a pty. `port` is the slave path a serial client opens. Use as a context manager.
-    The arguments are the board's (`FakeGrblBoard`)."""
+    """GRBL 1.1 on a pty. `port` is the path a serial client opens: the pty's slave, or `link` (a symlink to
+    it that stays the same across `unplug()` / `replug()`, like /dev/ttyACM0 for a USB board). Use as a
+    context manager. The other arguments are the board's (`FakeGrblBoard`)."""
 
     def __init__(
         self,
@@ -35,24 +37,35 @@ class FakeGrbl(FakeGrblBoard):
         responder: str = "grbl",
         status_mask: int | None = None,
         tick_s: float = 0.004,
+        link: str | os.PathLike | None = None,
     ):
         super().__init__(settings, responder=responder, status_mask=status_mask, tick_s=tick_s)
-        self.master_fd, self._slave_fd = os.openpty()
-        tty.setraw(self._slave_fd)
-        flags = fcntl.fcntl(self.master_fd, fcntl.F_GETFL)
-        fcntl.fcntl(self.master_fd, fcntl.F_SETFL, flags | os.O_NONBLOCK)
-        self.port = os.ttyname(self._slave_fd)
+        self.link = None if link is None else os.fspath(link)
         self.received = bytearray()  # every byte the client sent, in order
         self.sent = bytearray()  # every byte this board sent
         self._wake = threading.Event()
         self._closed = False
+        self._generation = 0  # bumped by every unplug: the reader of an old pty leaves
+        self._open_pty()
+        self._threads = [threading.Thread(target=self._work_loop, name="fake-grbl-cpu", daemon=True)]
+        self._threads[0].start()
+
+    def _open_pty(self) -> None:
+        self.master_fd, self._slave_fd = os.openpty()
+        tty.setraw(self._slave_fd)
+        flags = fcntl.fcntl(self.master_fd, fcntl.F_GETFL)
+        fcntl.fcntl(self.master_fd, fcntl.F_SETFL, flags | os.O_NONBLOCK)
+        self.slave_path = os.ttyname(self._slave_fd)
+        if self.link is not None:
+            if os.path.lexists(self.link):
+                os.remove(self.link)
+            os.symlink(self.slave_path, self.link)
+        self.port = self.link or self.slave_path
         self._connected = True
-        self._threads = [
-            threading.Thread(target=self._read_loop, name="fake-grbl-rx", daemon=True),
-            threading.Thread(target=self._work_loop, name="fake-grbl-cpu", daemon=True),
-        ]
-        for thread in self._threads:
-            thread.start()
+        self._reader = threading.Thread(
+            target=self._read_loop, args=(self.master_fd, self._generation), name="fake-grbl-rx", daemon=True
+        )
+        self._reader.start()
 
     # ----------------------------------------------------------------- test helpers
     def __enter__(self) -> FakeGrbl:
@@ -83,10 +96,31 @@ class FakeGrbl(FakeGrblBoard):
         """The cable is pulled: close the master side; the client sees the port die."""
         with self._lock:
             self._connected = False
+            self._generation += 1
             try:
                 os.close(self.master_fd)
             except OSError:
                 pass
+
+    def unplug(self) -> None:
+        """The USB cable is pulled: the port dies and its device node (`link`, if any) disappears."""
+        self.disconnect()
+        self._reader.join(timeout=2.0)
+        with contextlib.suppress(OSError):
+            os.close(self._slave_fd)
+        if self.link is not None:
+            with contextlib.suppress(FileNotFoundError):
+                os.remove(self.link)
+
+    def replug(self, *, power_cycled: bool = True) -> None:
+        """The cable is plugged back in: a new pty behind the same `link`. A USB-powered board lost power
+        meanwhile (`power_cycled`): it comes back at MPos 0 (Idle, or Alarm with homing), G54 kept."""
+        with self._lock:
+            if self._connected:
+                raise RuntimeError("replug() needs unplug() first")
+            if power_cycled:
+                self._power_up()
+            self._open_pty()
 
     def close(self) -> None:
         if self._closed:
@@ -94,12 +128,16 @@ class FakeGrbl(FakeGrblBoard):
         self._closed = True
         self.disconnect()
         self._wake.set()
-        for thread in self._threads:
+        for thread in [*self._threads, self._reader]:
             thread.join(timeout=2.0)
         try:
             os.close(self._slave_fd)
         except OSError:
             pass
+        if self.link is not None:
+            with contextlib.suppress(FileNotFoundError):
+                if os.path.islink(self.link):
+                    os.remove(self.link)
 
     # ----------------------------------------------------------------- I/O
     def _write(self, data: bytes) -> None:
@@ -114,16 +152,16 @@ class FakeGrbl(FakeGrblBoard):
             except OSError:
                 self._connected = False
 
-    def _read_loop(self) -> None:
-        while not self._closed and self._connected:
+    def _read_loop(self, fd: int, generation: int) -> None:
+        while not self._closed and self._connected and self._generation == generation:
             try:
-                ready, _, _ = select.select([self.master_fd], [], [], 0.05)
+                ready, _, _ = select.select([fd], [], [], 0.05)
             except (OSError, ValueError):
                 return
             if not ready:
                 continue
             try:
-                data = os.read(self.master_fd, 1024)
+                data = os.read(fd, 1024)
             except BlockingIOError:
                 continue
             except OSError as error:
@@ -134,6 +172,8 @@ class FakeGrbl(FakeGrblBoard):
             if not data:
                 continue
             with self._lock:
+                if self._generation != generation:
+                    return
                 self.received.extend(data)
                 self._receive(data)
             self._wake.set()

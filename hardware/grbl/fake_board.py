@@ -4,7 +4,9 @@ It answers like GRBL 1.1h on an Uno: banner on soft reset (0x18), `ok` / `error:
 and `$N=value`, `$X`, `$H`, `$I`, `$G`, `?` status with MPos, jogs (`$J=`) simulated in time with
 acceleration (states Idle/Jog; hardware/grbl/fake_motion.py), error:8 when not Idle/Jog, error:15 past soft
 limits, 0x85 jog cancel (ignored unless in Jog; queued RX lines still run afterwards, as on the real board),
-`!` / `~`, alarms, a 15-block planner and a 128-byte RX buffer (overflow is recorded).
+`!` / `~`, alarms, a 15-block planner and a 128-byte RX buffer (overflow is recorded), and the G54 work
+offset set with `G10 L20 P1` (kept across resets and power cycles, as GRBL keeps it in EEPROM; reported as
+`WCO:` right after it changes and in every tenth report, as GRBL does).
 """
 
 from __future__ import annotations
@@ -87,6 +89,8 @@ class FakeGrblBoard(FakeMotion):
         self._init_motion()
         self._pending_sync = False  # a G4 waits for the planner to empty before its `ok`
         self._critical = False  # critical alarm: lines wait unanswered until a soft reset
+        self.wco = [0.0, 0.0, 0.0]  # G54 work coordinate offset (machine position of work zero)
+        self._wco_reports_due = 0  # status reports until WCO is sent again (0: in the next one)
 
     # ----------------------------------------------------------------- what happens to the board
     def feed_hold(self) -> None:
@@ -105,17 +109,28 @@ class FakeGrblBoard(FakeMotion):
                 self._critical = True
                 self._write_line("[MSG:Reset to continue]")
 
-    def power_cycle(self) -> None:
-        """The board resets by itself (brown-out, DTR): position lost, unsolicited banner."""
+    def _power_up(self) -> None:
+        """The state after power returns (under the lock): nothing moving, MPos 0, Idle (Alarm with homing)."""
+        self._halt()
+        self._rx.clear()
+        self._pending_sync = False
+        self._critical = False
+        self.mpos = [0.0, 0.0, 0.0]
+        self.state = "Alarm" if self.settings.get(22) else "Idle"
+        self.substate = None
+        self.resets += 1
+        self._wco_reports_due = 0
+
+    def power_cycle(self, *, send_banner: bool = True) -> None:
+        """The board resets by itself (brown-out, reset button, DTR): motion halts at once, it comes back Idle
+        (Alarm with homing) at MPos 0 and says its banner unprompted. `send_banner=False`: the banner is lost
+        on the line (only the position jump shows the reset). The G54 offset survives (EEPROM)."""
         with self._lock:
-            self._halt()
-            self._rx.clear()
-            self.mpos = [0.0, 0.0, 0.0]
-            self.state = "Alarm" if self.settings.get(22) else "Idle"
-            self.resets += 1
-            self._write(b"\r\n" + BANNER.encode() + b"\r\n")
-            if self.state == "Alarm":
-                self._write_line("[MSG:'$H'|'$X' to unlock]")
+            self._power_up()
+            if send_banner:
+                self._write(b"\r\n" + BANNER.encode() + b"\r\n")
+                if self.state == "Alarm":
+                    self._write_line("[MSG:'$H'|'$X' to unlock]")
 
     # ----------------------------------------------------------------- what the board reports
     def queued_distance(self, axis: int) -> float:
@@ -134,15 +149,20 @@ class FakeGrblBoard(FakeMotion):
         with self._lock:
             state = self.state if self.substate is None else f"{self.state}:{self.substate}"
             mask = int(self.settings.get(10, 1))
-            position = ",".join(format_number(value) for value in self.mpos)
-            parts = [state, f"MPos:{position}" if mask & 1 else f"WPos:{position}"]
+            if mask & 1:
+                parts = [state, "MPos:" + ",".join(format_number(value) for value in self.mpos)]
+            else:
+                work = [m - o for m, o in zip(self.mpos, self.wco, strict=True)]
+                parts = [state, "WPos:" + ",".join(format_number(value) for value in work)]
             if mask & 2:
                 free_rx = max(0, RX_BUFFER_BYTES - len(self._rx))
                 parts.append(f"Bf:{PLANNER_BLOCKS - len(self._planner)},{free_rx}")
             speed = self._speed * 60.0
             parts.append(f"FS:{speed:.0f},0")
-            if not mask & 1:
-                parts.append("WCO:0.000,0.000,0.000")
+            if not mask & 1 or self._wco_reports_due <= 0:
+                parts.append("WCO:" + ",".join(format_number(value) for value in self.wco))
+                self._wco_reports_due = 10
+            self._wco_reports_due -= 1
             return "<" + "|".join(parts) + ">"
 
     # ----------------------------------------------------------------- bytes in and out
@@ -199,6 +219,7 @@ class FakeGrblBoard(FakeMotion):
         self._pending_sync = False
         self._critical = False
         self.resets += 1
+        self._wco_reports_due = 0
         if in_motion:
             self._write_line("ALARM:3")
             self.state = "Alarm"
@@ -260,7 +281,19 @@ class FakeGrblBoard(FakeMotion):
         words = _WORD_RE.findall(line)
         if words and words[0] == ("G", "4"):
             return "sync"
+        if words[:3] == [("G", "10"), ("L", "20"), ("P", "1")]:
+            return self._set_work_offset(words[3:])
         return "error:20"
+
+    def _set_work_offset(self, words: list[tuple[str, str]]) -> str:
+        """`G10 L20 P1 X.. Y..`: the named axes' current work position becomes the given value (G54)."""
+        if not words or any(letter not in "XYZ" for letter, _ in words):
+            return "error:20"
+        for letter, number in words:
+            axis = "XYZ".index(letter)
+            self.wco[axis] = self.mpos[axis] - float(number)
+        self._wco_reports_due = 0
+        return "ok"
 
     def _system_command(self, line: str) -> str:
         idle_or_alarm = self.state in ("Idle", "Alarm")

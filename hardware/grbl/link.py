@@ -60,6 +60,9 @@ class GrblLink(GrblReceiver):
         self._threads: list[threading.Thread] = []
         self._reset_state()
         self.events: collections.deque[str] = collections.deque(maxlen=200)  # human-readable log
+        # What the operator must be told (GRBL's [MSG:...], resets, lost position), numbered: (seq, text).
+        self.notices: collections.deque[tuple[int, str]] = collections.deque(maxlen=50)
+        self._notice_seq = 0
 
     # ------------------------------------------------------------------ state
     def _reset_state(self) -> None:
@@ -86,6 +89,18 @@ class GrblLink(GrblReceiver):
 
     def _event(self, text: str) -> None:
         self.events.append(f"{time.strftime('%H:%M:%S')} {text}")
+
+    def _notice(self, text: str) -> None:
+        """An event the operator must see (the console shows `notices` as warnings)."""
+        self._event(text)
+        with self._lock:
+            self._notice_seq += 1
+            self.notices.append((self._notice_seq, text))
+
+    def notices_after(self, seq: int) -> list[tuple[int, str]]:
+        """The notices newer than `seq` (0: all kept)."""
+        with self._lock:
+            return [(number, text) for number, text in self.notices if number > seq]
 
     @property
     def grbl_status(self) -> GrblStatus | None:

@@ -86,7 +86,7 @@ class GrblReceiver:
                     self.messages.append(text)
                     if "Reset to continue" in text:
                         self._needs_reset = True
-                    self._event(f"GRBL says {text}")
+                    self._notice(f"GRBL says {text}")
             else:
                 self._garbled += 1
             self._changed.notify_all()
@@ -136,9 +136,9 @@ class GrblReceiver:
         self.banner = text
         self._banner_seq += 1
         self._fail_outstanding("reset")  # a reset discards GRBL's buffers
-        self._on_reset()
         if not solicited:
             self._event("GRBL reset unexpectedly (unsolicited banner): position unknown, motion cleared")
+        self._on_reset(solicited)
 
     def _fail_outstanding(self, reason: str) -> None:
         while self._outstanding:
@@ -160,5 +160,6 @@ class GrblReceiver:
     def _on_board_state(self, state: str) -> None:
         """A status report's state ("Idle", "Jog", "Hold", "Alarm", ...)."""
 
-    def _on_reset(self) -> None:
-        """GRBL reset (a banner): its buffers are gone and the position is unknown."""
+    def _on_reset(self, solicited: bool) -> None:
+        """GRBL reset (a banner): its buffers are gone and the position is unknown. `solicited`: the host
+        asked for it (a 0x18 it sent)."""

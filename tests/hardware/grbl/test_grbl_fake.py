@@ -87,7 +87,7 @@ def test_jog_runs_in_time_and_cancel_only_acts_in_jog(fake_port):
     x = float(final.split("MPos:")[1].split(",")[0])
     assert 0.2 < x < 3.0  # cancelled with a deceleration, not at the end
     time.sleep(0.1)
-    assert status(port) == final
+    assert status(port).split("|")[:2] == final.split("|")[:2]  # same state and MPos (WCO comes every 10th)
 
 
 def test_jog_errors(fake_port):
@@ -129,6 +129,38 @@ def test_reset_in_motion_raises_alarm_3(fake_port):
     lines = read_until(port, lambda lines: any(line.startswith("[MSG") for line in lines))
     assert lines[:2] == ["ALARM:3", BANNER]
     assert status(port).startswith("<Alarm|")
+
+
+def test_work_offset_is_set_with_g10_l20_and_reported_as_wco(fake_port):
+    fake, port = fake_port
+    fake.mpos = [4.0, -9.0, 0.0]
+    port.write(b"G10 L20 P1 X0 Y0\n")
+    assert read_until(port, lambda lines: lines) == ["ok"]
+    assert "|WCO:4.000,-9.000,0.000" in status(port)  # right after the change
+    assert "WCO:" not in status(port)  # then only every tenth report
+    fake.power_cycle()  # G54 lives in EEPROM: kept
+    assert fake.wco == [4.0, -9.0, 0.0]
+
+
+def test_power_cycle_without_banner_and_replug_behind_a_stable_link(tmp_path):
+    with FakeGrbl(link=tmp_path / "ttyACM0") as fake:
+        assert fake.port == str(tmp_path / "ttyACM0")
+        fake.mpos = [3.0, 0.0, 0.0]
+        port = serial.Serial(fake.port, 115200, timeout=0.05)
+        fake.power_cycle(send_banner=False)
+        time.sleep(0.1)
+        assert port.read(256) == b"" and fake.mpos == [0.0, 0.0, 0.0]
+        fake.unplug()
+        assert not (tmp_path / "ttyACM0").exists()
+        with pytest.raises(serial.SerialException):
+            for _ in range(50):
+                port.read(1)
+        port.close()
+        fake.replug()
+        port = serial.Serial(fake.port, 115200, timeout=0.05)
+        port.write(b"\x18")
+        assert BANNER in read_until(port, lambda lines: BANNER in lines)
+        port.close()
 
 
 def test_disconnect_kills_the_port(fake_port):
