@@ -26,7 +26,7 @@ import time
 from collections import Counter, deque
 from pathlib import Path
 
-from console import result_feed, status_feed, supervisor
+from console import result_feed, robot_faults, status_feed, supervisor
 from console.autonomy import AutonomyGuard, PolicyAnswer
 from console.config import TARGETS, ConsoleConfig
 from console.gui.client import build_client_gui
@@ -34,13 +34,24 @@ from console.gui.mode_panel import refresh_mode
 from console.gui.status_panel import refresh_status
 from console.inference_worker import AttentionWanted, PolicyDriving, PolicyPoke, PolicyTarget
 from console.joystick_bridge import start_bridge
-from console.messages import CancelMoves, ControlStatus, InferenceResult, MoveRequest, NewEpisode, ResetStop
+from console.liveness import CONTROL_PROCESS, StaleFrameHold, WorkerWatch, teleop_frame_hold
+from console.messages import (
+    CancelMoves,
+    ControlStatus,
+    HaltRobot,
+    InferenceResult,
+    MoveRequest,
+    NewEpisode,
+    ResetStop,
+    RobotAction,
+)
 from console.modes import Mode, ModeMachine, Transition
 from console.recorder import RunRecorder, run_path
 from console.review_web import ReviewWebServer, RunsFolder
 from console.sessions import BrowserSessions, ClientSession
 from console.status_snapshot import status_snapshot
 from console.timings import FrameTimings
+from console.web_access import AccessPolicy, serving, tls_context
 from console.workers import WorkerProcesses
 
 
@@ -57,8 +68,10 @@ class ConsoleApp:
         self._mode_events: queue.Queue = queue.Queue()  # Transition, shown by the mode-events thread
         self.modes.add_listener(self._on_mode_change)
         self.workers = WorkerProcesses(config)
-        self.browsers = BrowserSessions(config.passcode)
+        self.browsers = BrowserSessions(config.passcode, warn=self._warn)  # refusals and wrong passcodes shown
         self.autonomy = AutonomyGuard(config)
+        self.frame_hold = StaleFrameHold(config.stale_frame_s)  # TELEOP holds still on a stale frame
+        self.worker_watch = WorkerWatch()  # the workers' heartbeats (console.liveness, checked by the supervisor)
         self.timings = FrameTimings()
         self.target = config.target
         self.seed = config.seed  # simulator: the current episode's anatomy
@@ -84,6 +97,7 @@ class ConsoleApp:
         self._old_recorders: list = []  # recorders of earlier episodes, until they are closed
         self.run_path: Path | None = None
         self.server = None  # viser.ViserServer
+        self.access: AccessPolicy | None = None  # who may open the websocket (console.web_access)
         self.review_web = None  # console.review_web.ReviewWebServer: Past runs in Rerun's web viewer
         self.port: int | None = None  # the real HTTP port
         self.joystick = None  # console.joystick_bridge.JoystickBridge with --joystick
@@ -108,7 +122,8 @@ class ConsoleApp:
         self.workers.prepare()
         if cfg.record:
             self.run_path = run_path(cfg.runs_dir)
-            self.recorder = RunRecorder(self.run_path, cfg.summary())
+            self.recorder = RunRecorder(self.run_path, cfg.summary(), segment_s=cfg.segment_s,
+                                        on_warning=self._recorder_warning)  # recorder faults: console warnings
         self.workers.start()
         self._put(self.inference_channels.commands, PolicyTarget(self.target))
         self._start_server()
@@ -131,8 +146,12 @@ class ConsoleApp:
     def _start_server(self) -> None:
         import viser
 
-        self.server = viser.ViserServer(host=self.config.host, port=int(self.config.http_port), verbose=False,
-                                        label="SplineFormer console")
+        cfg = self.config
+        self.access = AccessPolicy(cfg.host, tuple(cfg.allow_origins), tls_context(cfg.certfile, cfg.keyfile),
+                                   on_refused=self._warn)
+        with serving(self.access):  # Origin check, keepalive pings, TLS (console.web_access)
+            self.server = viser.ViserServer(host=cfg.host, port=int(cfg.http_port), verbose=False,
+                                            label="SplineFormer console")
         self.port = int(self.server.get_port())
         self.server.gui.configure_theme(dark_mode=True, show_logo=False, show_share_button=False,
                                         brand_color=(40, 120, 200))
@@ -209,12 +228,22 @@ class ConsoleApp:
         self.modes.stop(reason)
 
     def reset_stop(self) -> Transition:
-        why = self.worker_dead or ("" if self._robot_connected() else "robot not connected")
+        why = (self.worker_dead or ("" if self._robot_connected() else "robot not connected")
+               or robot_faults.origin_needed(self.latest_status))  # after a robot reset: the origin first
         transition = self.modes.reset_stop(allowed=not why, why_not=why)
         if transition.accepted:
             self.channels.stop_event.clear()
             self._put(self.channels.commands, ResetStop())
         return transition
+
+    def robot_action(self, name: str) -> bool:
+        """Set origin / Unlock / Reconnect on the real robot ("set_origin", "unlock", "reconnect"), if
+        console.robot_faults allows it now; the control process carries it out and reports how it went."""
+        why = robot_faults.why_refused(self, name)
+        if why:
+            self._warn(why)
+            return False
+        return self._put(self.channels.commands, RobotAction(name))
 
     def autonomy_ready(self) -> tuple[bool, str]:
         age_s = None if self.last_result_s is None else time.monotonic() - self.last_result_s
@@ -244,6 +273,7 @@ class ConsoleApp:
             return False
         self.modes.operator_input(source)
         with self.modes.holding(Mode.TELEOP) as may_move:
+            may_move = may_move and not teleop_frame_hold(self)  # a stale frame: refused, the robot holds still
             if may_move:
                 self._send_move(action, "operator", None)
         return may_move
@@ -295,7 +325,7 @@ class ConsoleApp:
 
     def _robot_connected(self) -> bool:
         status = self.latest_status
-        return status is not None and status.connected
+        return status is not None and status.connected and self.worker_watch.responding(CONTROL_PROCESS)
 
     def _rotate_recording(self) -> None:
         """One recording per procedure: a new episode starts a new runs/<timestamp>.rrd."""
@@ -303,7 +333,8 @@ class ConsoleApp:
             return
         old = self.recorder
         self.run_path = run_path(self.config.runs_dir)
-        self.recorder = RunRecorder(self.run_path, {**self.config.summary(), "seed": self.seed, "target": self.target})
+        self.recorder = RunRecorder(self.run_path, {**self.config.summary(), "seed": self.seed, "target": self.target},
+                                    segment_s=self.config.segment_s, on_warning=self._recorder_warning)
         self._old_recorders = [r for r in self._old_recorders if not r.finished] + [old]
         closer = threading.Thread(target=old.close, name="recorder-close", daemon=True)
         closer.start()
@@ -315,6 +346,13 @@ class ConsoleApp:
             self.worker_dead = message
         self.press_stop(message)
         self._warn(message)
+
+    def _recorder_warning(self, text: str) -> None:
+        """A recorder's warning (any thread). A recording that stopped stops motion too: the run goes on only
+        once the operator chooses to, unrecorded (the control loop itself never waits on the disk)."""
+        if text.startswith("recording stopped"):
+            self.modes.fault(f"{text}: motion stopped")
+        self._warn(text)
 
     def _warn(self, text: str) -> None:
         stamp = time.strftime("%H:%M:%S")
@@ -371,6 +409,7 @@ class ConsoleApp:
         self.attention_overlay_changed()
         if was_controller:
             self.modes.fault("controlling browser disconnected")
+            self._put(self.channels.commands, HaltRobot("controlling browser disconnected"))  # a real stop
             self._warn("the controlling browser disconnected: motion stopped")
         self.refresh_mode_widgets()
 

@@ -8,6 +8,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import NamedTuple
 
+import numpy as np
+
 from console.config import ConsoleConfig
 from console.messages import ControlStatus, InferenceResult
 
@@ -39,6 +41,11 @@ def unsure_planes(result: InferenceResult, min_confidence: float) -> list[str]:
     return [p for p, pred in result.predictions.items() if not pred.valid or pred.eos_confidence < min_confidence]
 
 
+def _finite(prediction) -> bool:
+    return bool(np.isfinite(prediction.curve_px).all() and np.isfinite(prediction.tip_px).all()
+                and np.isfinite(prediction.control_points_px).all())
+
+
 class AutonomyGuard:
     """Counts bad frames in a row while the policy drives and says when autonomy must stop."""
 
@@ -60,6 +67,8 @@ class AutonomyGuard:
             return "no navigation policy loaded"
         if not robot_connected:
             return "robot not connected"
+        if status is not None and not status.position_known:
+            return "robot position unknown: set the origin"
         if result is None or result_age_s is None or result_age_s > self.stale_frame_s:
             return "no fresh frame"
         if result.error:
@@ -78,6 +87,13 @@ class AutonomyGuard:
         """While the policy drives: check a processed frame (acquired `frame_age_s` ago)."""
         if frame_age_s > self.stale_frame_s:
             return FrameVerdict(fault=f"{STALE_FRAME_STOP} ({frame_age_s * 1e3:.0f} ms old)")
+        # A frame that could not be read or a model that put out NaN is a fault, not a doubt: stop at once.
+        if result.error:
+            return FrameVerdict(fault=f"autonomy stopped: {result.error}")
+        broken = [p for p, pred in result.predictions.items() if not _finite(pred)]
+        if broken:
+            return FrameVerdict(fault="autonomy stopped: prediction not finite (NaN or infinity) on "
+                                      + ", ".join(p.upper() for p in broken))
         # Every frame is checked (not only those the policy answers): the model must keep seeing the wire.
         bad = unsure_planes(result, self.min_confidence)
         if result.error or bad:

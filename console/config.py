@@ -45,10 +45,14 @@ class ConsoleConfig:
     host: str = "127.0.0.1"  # address the web server listens on
     http_port: int = 8080  # web port (viser moves to the next free one if taken; the real one is printed)
     passcode: str | None = None  # required when host is not a loopback address
+    allow_origins: tuple[str, ...] = ()  # --allow-origin: more origins whose pages may open the websocket
+    certfile: str | None = None  # --certfile/--keyfile: serve https/wss (console.web_access.tls_context)
+    keyfile: str | None = None
     runs_dir: Path = Path("runs")  # where runs/<timestamp>.rrd recordings go
     checkpoint: str | None = None  # shape model (None = shipped in static/)
     policy_checkpoint: str | None = None  # navigation policy (None = shipped in static/)
     record: bool = True  # write a Rerun recording of the run
+    segment_s: float = 60.0  # the recording starts a new segment file this often (console/run_segments.py)
     control_rate_hz: float | None = None  # control ticks per second (None: simulator real time / 20 Hz GRBL)
     stale_frame_s: float = 0.5  # AUTONOMOUS stops when the newest processed frame is older than this
     min_confidence: float = 0.5  # AUTONOMOUS holds still below this EOS confidence ...
@@ -72,6 +76,14 @@ class ConsoleConfig:
         why = listen_rule_error(self.host, self.passcode)
         if why:
             raise ValueError(why)
+        from console.web_access import normalise_origin, tls_context
+
+        for origin in self.allow_origins:
+            try:
+                normalise_origin(origin)
+            except ValueError as error:
+                raise ValueError(f"--allow-origin: {error}") from None
+        tls_context(self.certfile, self.keyfile)  # ValueError naming an unreadable --certfile/--keyfile
         if self.target not in TARGETS:
             raise ValueError(f"target must be one of {TARGETS}, got {self.target!r}")
         if not 0.0 <= self.min_confidence <= 1.0:

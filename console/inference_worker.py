@@ -15,13 +15,13 @@ import multiprocessing
 import queue
 import threading
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
 from common.agent import AgentRefusal, Observation
 from console.messages import FrameMsg, InferenceResult, PlanePrediction, WorkerEvent, to_frame_msg
-from console.signals import SharedFlag, run_worker
+from console.signals import Heartbeat, SharedFlag, run_worker
 from hardware.frames import FrameSourceEnded
 from hardware.sources import open_source
 from model.checkpoint import config_path
@@ -78,6 +78,14 @@ class PolicyPoke:
     """GUI -> worker: answer the current step again (autonomy starts while the wire is still)."""
 
 
+@dataclass(frozen=True)
+class InjectFault:
+    """Fault suite -> worker (console.faults): spoil the next frame as a fault would. "corrupt_frame": the
+    frame's images become unreadable bytes; "nan_prediction": the model's answer becomes NaN, still saying valid."""
+
+    kind: str
+
+
 @dataclass
 class InferenceChannels:
     frames: object  # mp.Queue of FrameMsg in (bounded; the worker drains it and keeps the newest)
@@ -87,6 +95,7 @@ class InferenceChannels:
     shutdown: object  # console.signals.SharedFlag
     position: object  # RawArray("d", 3) written by the control process: advance_mm, rotate_deg, known
     frame_request: object = None  # console.signals.WakeFlag: set when the worker wants the next simulator frame
+    heartbeat: object = None  # console.signals.Heartbeat: stamped by the main loop every frame (console.liveness)
 
 
 def make_inference_channels(ctx, frames) -> InferenceChannels:
@@ -97,6 +106,7 @@ def make_inference_channels(ctx, frames) -> InferenceChannels:
         commands=ctx.Queue(maxsize=16),
         shutdown=SharedFlag(ctx),
         position=None,
+        heartbeat=Heartbeat(ctx),
     )
 
 
@@ -127,16 +137,24 @@ def to_plane_prediction(prediction, size_px: int) -> PlanePrediction:
         maps = [_coarse_map(m, size_px) for m in np.asarray(cross)]
         if maps and all(m is not None for m in maps):
             cross_maps = np.stack(maps)  # (n, size, size) uint8
+    curve = np.asarray(prediction.curve_px, np.float32).reshape(-1, 2)
+    points = np.asarray(prediction.control_points_px, np.float32).reshape(-1, 2)
+    tip = np.asarray(prediction.tip_px, np.float32).reshape(2)
+    confidence = float(prediction.eos_confidence)
+    # A model that put out NaN or infinity may still say valid: never pass that on as a valid prediction.
+    finite = bool(np.isfinite(curve).all() and np.isfinite(points).all() and np.isfinite(tip).all()
+                  and np.isfinite(confidence))
+    reason = str(getattr(prediction, "reason", "") or "") if finite else "prediction not finite (NaN or infinity)"
     return PlanePrediction(
-        curve_px=np.asarray(prediction.curve_px, np.float32).reshape(-1, 2),
-        control_points_px=np.asarray(prediction.control_points_px, np.float32).reshape(-1, 2),
-        tip_px=np.asarray(prediction.tip_px, np.float32).reshape(2),
-        eos_confidence=float(prediction.eos_confidence),
-        valid=bool(prediction.valid),
+        curve_px=curve,
+        control_points_px=points,
+        tip_px=tip,
+        eos_confidence=confidence if np.isfinite(confidence) else 0.0,
+        valid=bool(prediction.valid) and finite,
         encoder_attention=_coarse_map(getattr(prediction, "encoder_attention", None), size_px),
         cross_attention=cross_maps,
         latency_ms=float(getattr(prediction, "latency_ms", 0.0)),
-        reason=str(getattr(prediction, "reason", "") or ""),
+        reason=reason,
     )
 
 
@@ -248,6 +266,7 @@ class InferenceLoop:
         self.attention_wanted = False
         self.attention_made_s = -1e18  # when the worker last made attention maps (monotonic)
         self.frames_seen = 0
+        self.injected: str | None = None  # InjectFault kind to apply to the next frame
 
     def _next_frame(self, reader: _SourceReader | None) -> tuple[FrameMsg | None, int]:
         """The newest frame (waiting up to 0.1 s) and how many older ones were dropped."""
@@ -285,6 +304,12 @@ class InferenceLoop:
                 self.policy_step = None
             elif isinstance(command, AttentionWanted):
                 self.attention_wanted = command.wanted
+            elif isinstance(command, InjectFault):
+                self.injected = command.kind
+
+    def _beat(self) -> None:
+        if self.channels.heartbeat is not None:
+            self.channels.heartbeat.beat()
 
     def run(self) -> None:
         import torch
@@ -296,6 +321,7 @@ class InferenceLoop:
                 self.policy = load_policy(self.config)
             except (FileNotFoundError, ValueError, ImportError) as error:
                 _event(self.channels, "warning", f"no navigation policy, AUTONOMOUS disabled: {error}")
+        self._beat()  # the console holds the worker to its heartbeat from "ready" on
         _event(self.channels, "ready", "shape model loaded" + (" + policy" if self.policy else ""))
         gc.collect()
         gc.freeze()  # the loaded model's objects are never collected again: shorter pauses on every frame
@@ -305,6 +331,7 @@ class InferenceLoop:
             reader.start()
         parent = multiprocessing.parent_process()
         while not self.channels.shutdown.is_set():
+            self._beat()  # here, not in a side thread: a model call that hangs shows as a missed beat
             if parent is not None and not parent.is_alive():
                 return
             self._drain_commands()
@@ -325,6 +352,9 @@ class InferenceLoop:
         if attention:
             self.attention_made_s = now
         self.frames_seen += 1
+        injected, self.injected = self.injected, None
+        if injected == "corrupt_frame":
+            frame = replace(frame, images={p: np.frombuffer(b"\x89PNG broken", np.uint8) for p in planes})
         try:
             batch = getattr(self.predictor, "predict_batch", None)
             if batch is not None:  # all planes in one batch: one encoder pass, one decoding loop
@@ -332,6 +362,8 @@ class InferenceLoop:
             else:
                 answers = [self.predictor.predict(frame.images[p]) for p in planes]
             for plane, answer in zip(planes, answers, strict=True):
+                if injected == "nan_prediction":
+                    answer = _nan_answer(answer)
                 raw[plane] = answer
                 predictions[plane] = to_plane_prediction(answer, self.config.attention_size_px)
         except Exception as failure:  # noqa: BLE001 - one bad frame is reported; the worker keeps running
@@ -369,6 +401,16 @@ class InferenceLoop:
             policy_latency_ms=policy_ms, done_s=time.monotonic(), dropped_frames=dropped, error=error,
             policy_note=policy_note, policy_ran=policy_ran, policy_rule=policy_rule,
         )
+
+
+def _nan_answer(answer):
+    """The model's answer with every coordinate NaN (its own `valid` left as it was)."""
+    import copy
+
+    spoiled = copy.copy(answer)
+    for name in ("curve_px", "control_points_px", "tip_px"):
+        setattr(spoiled, name, np.full(np.shape(getattr(answer, name)), np.nan, np.float32))
+    return spoiled
 
 
 def inference_main(config: InferenceConfig, channels: InferenceChannels) -> None:

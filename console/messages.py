@@ -53,6 +53,23 @@ class CancelMoves:
 
 
 @dataclass(frozen=True)
+class HaltRobot:
+    """Stop the robot now (GRBL: jog cancel; simulator: queued motion dropped) and drop pending moves,
+    without latching STOP: the controlling browser was lost. The GUI has already left TELEOP/AUTONOMOUS."""
+
+    reason: str
+
+
+@dataclass(frozen=True)
+class RobotAction:
+    """An operator action on the real robot (only from the controlling browser; GRBL only):
+    "set_origin" (the wire is at the access: position known), "unlock" (GRBL `$X`, after the operator
+    confirmed), "reconnect" (re-open the serial port after a lost cable: position unknown)."""
+
+    name: str
+
+
+@dataclass(frozen=True)
 class Shutdown:
     """Leave the control loop: stop the robot, disconnect, exit."""
 
@@ -85,6 +102,9 @@ class ControlStatus:
     warning: str | None = None
     tick_started_s: float = 0.0  # monotonic time the tick's robot work began (STOP checks: moves after a STOP)
     step_index: int | None = None  # simulator: physics steps done after this tick (frames carry the same count)
+    position_lost: str | None = None  # why the robot's position is unknown until the origin is set (reset, cable)
+    halts: int = 0  # HaltRobot messages the loop has carried out since it started
+    halted_s: float = 0.0  # monotonic time the last one had stopped the robot
 
 
 @dataclass(frozen=True)

@@ -1,23 +1,31 @@
 """The connected browsers: which may see anything (the passcode), and which one holds control.
 
 One browser holds control, the others watch; with a passcode, a browser must enter it before it can see
-or control anything. Thread-safe: viser's callbacks and the console's threads call in at once.
+or control anything (console.passcode_guard limits the attempts). A command from a browser that may not give
+it is refused by console.gui.callbacks and logged here (`refused`). Thread-safe: viser's callbacks and the
+console's threads call in at once.
 """
 
 from __future__ import annotations
 
-import hmac
+import contextlib
+import logging
 import threading
 import time
+from collections import Counter
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
 from console.overlay import OverlayOptions
+from console.passcode_guard import Attempt, PasscodeGuard
 
 if TYPE_CHECKING:
     from console.gui.widgets import ClientWidgets
 
-WRONG_PASSCODE_DELAY_S = 0.5  # slows guessing down
+log = logging.getLogger(__name__)
+
+REFUSAL_LOG_PERIOD_S = 1.0  # the same refused command from the same browser is logged at most this often
 
 
 @dataclass
@@ -34,8 +42,12 @@ class ClientSession:
 class BrowserSessions:
     """Every connected browser by viser client id, and the id of the one that holds control."""
 
-    def __init__(self, passcode: str | None) -> None:
+    def __init__(self, passcode: str | None, warn: Callable[[str], None] | None = None) -> None:
         self.passcode = passcode
+        self.warn = warn  # the console's warnings (ConsoleApp._warn)
+        self.guard = None if passcode is None else PasscodeGuard(passcode, warn=warn)
+        self.refused_commands: Counter = Counter()  # (client id, what) -> commands refused
+        self._refusal_logged_s: dict[tuple[int, str], float] = {}
         self.lock = threading.RLock()
         self.sessions: dict[int, ClientSession] = {}
         self.controller_id: int | None = None
@@ -63,13 +75,31 @@ class BrowserSessions:
         """The browsers that may see frames (authenticated)."""
         return [s for s in list(self.sessions.values()) if s.authenticated]
 
-    def unlock(self, session: ClientSession, typed: str) -> bool:
-        """Authenticate `session` if `typed` is the passcode; a wrong one costs WRONG_PASSCODE_DELAY_S."""
-        if hmac.compare_digest(str(typed).encode(), self.passcode.encode()):
+    def unlock(self, session: ClientSession, typed: str) -> Attempt:
+        """Authenticate `session` if `typed` is the passcode and console.passcode_guard lets it be checked."""
+        if self.guard is None or session.authenticated:
+            return Attempt(True, "Unlocked.")
+        client_id = session.client.client_id
+        attempt = self.guard.attempt(client_id, typed, who=describe(session))
+        if attempt.ok:
             session.authenticated = True
-            return True
-        time.sleep(WRONG_PASSCODE_DELAY_S)
-        return False
+        return attempt
+
+    def refused(self, session: ClientSession, what: str) -> None:
+        """Record a command refused to `session` (no control, or not unlocked): logged, and shown as a warning."""
+        client_id = session.client.client_id
+        now = time.monotonic()
+        with self.lock:
+            self.refused_commands[(client_id, what)] += 1
+            if now - self._refusal_logged_s.get((client_id, what), -1e9) < REFUSAL_LOG_PERIOD_S:
+                return
+            self._refusal_logged_s[(client_id, what)] = now
+        role = "holds no control" if session.authenticated else "is not unlocked"
+        text = f"refused {what!r} from {describe(session)}: it {role}"
+        log.warning(text)
+        if self.warn is not None:
+            with contextlib.suppress(Exception):
+                self.warn(text)
 
     def grant_if_free(self, session: ClientSession) -> None:
         with self.lock:
@@ -78,9 +108,10 @@ class BrowserSessions:
 
     def take(self, session: ClientSession) -> bool:
         """Give `session` control unless it is locked or a connected browser holds it; True when given now."""
+        if not session.authenticated:
+            self.refused(session, "Take control")
+            return False
         with self.lock:
-            if not session.authenticated:
-                return False
             if self.controller_id is not None and self.controller_id in self.sessions:
                 return False
             self.controller_id = session.client.client_id
@@ -109,3 +140,13 @@ class BrowserSessions:
             return None
         self._attention_wanted = wanted
         return wanted
+
+
+def describe(session: ClientSession) -> str:
+    """`browser <id> (<address>)` for the logs; the address from viser's live connection when it is known."""
+    client = session.client
+    address = None
+    with contextlib.suppress(Exception):  # viser internals: the address is only a nicety
+        connection = client._viser_server._websock_server._live_connections[client.client_id]  # noqa: SLF001
+        address = connection.remote_address[0]
+    return f"browser {client.client_id}" + (f" ({address})" if address else "")

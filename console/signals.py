@@ -4,7 +4,7 @@
 condition variable counts the dead sleeper), which would freeze the STOP button. These flags are plain
 shared memory (no locks): setting one is a single store, reading one is a single load. A WakeFlag (the
 STOP flag, the inference worker's frame request) also writes a byte into a pipe so the one waiting thread
-wakes at once instead of polling.
+wakes at once instead of polling. A Heartbeat is a worker's "still running" time stamp (console.liveness).
 """
 
 from __future__ import annotations
@@ -95,6 +95,41 @@ class StopSignal(WakeFlag):
     def set(self) -> None:
         self.set_time.value = time.monotonic()
         super().set()
+
+
+class Heartbeat:
+    """A monotonic time stamp in shared memory (no lock: one store, one load).
+
+    Written by ONE worker's main loop on every iteration, never by a side thread, so that a loop that hangs
+    (stuck in a call, or the process frozen) shows as an ageing stamp. Also keeps the longest gap seen
+    between two beats (the number the limits are chosen from)."""
+
+    def __init__(self, ctx) -> None:
+        self._stamp_s = ctx.RawValue("d", 0.0)
+        self._longest_gap_s = ctx.RawValue("d", 0.0)
+
+    def beat(self) -> None:
+        now = time.monotonic()
+        last = self._stamp_s.value
+        if 0.0 < last < now and now - last > self._longest_gap_s.value:
+            self._longest_gap_s.value = now - last
+        self._stamp_s.value = now
+
+    def pause(self, seconds: float) -> None:
+        """Before a step known to block the loop (a new simulator episode): the beat counts as fresh for
+        `seconds` more. The next beat() ends the pause."""
+        self._stamp_s.value = time.monotonic() + seconds
+
+    def age_s(self, now: float | None = None) -> float | None:
+        """Seconds since the last beat (0 during a pause), None before the first one."""
+        stamp = self._stamp_s.value
+        if stamp <= 0.0:
+            return None
+        return max(0.0, (time.monotonic() if now is None else now) - stamp)
+
+    @property
+    def longest_gap_s(self) -> float:
+        return float(self._longest_gap_s.value)
 
 
 def leave_on_signals(shutdown: SharedFlag) -> None:

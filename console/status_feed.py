@@ -65,7 +65,7 @@ def apply_status(app: ConsoleApp, status: ControlStatus) -> None:
 
 
 def apply_event(app: ConsoleApp, event) -> None:
-    """A StopAck from the control process, or a WorkerEvent (ready, error, source_ended, warning, info)."""
+    """A StopAck from the control process, or a WorkerEvent (ready, error, stop, source_ended, warning, info)."""
     if isinstance(event, StopAck):
         app.timings.stop_acknowledged(event)
         return
@@ -77,6 +77,9 @@ def apply_event(app: ConsoleApp, event) -> None:
             app.policy_available = "policy" in event.message
     elif event.kind == "error":
         app._worker_failed(event.message)
+    elif event.kind == "stop":  # the control process latched STOP itself (robot reset, lost cable)
+        app.press_stop(event.message)
+        app._warn(event.message)
     elif event.kind == "source_ended":
         app.source_note = event.message
         app.modes.fault(event.message)

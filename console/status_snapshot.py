@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from typing import TYPE_CHECKING
 
+from console.liveness import CONTROL_PROCESS, INFERENCE_WORKER
+
 if TYPE_CHECKING:
     from console.app import ConsoleApp
 
@@ -15,10 +17,16 @@ def status_snapshot(app: ConsoleApp) -> dict:
     return {
         "mode": app.modes.mode.value,
         "mode_reason": app.modes.reason,
-        "robot_connected": bool(status and status.connected),
+        "robot_connected": app._robot_connected(),  # False too while the control process does not respond
+        "control_responding": app.worker_watch.responding(CONTROL_PROCESS),
+        "inference_responding": app.worker_watch.responding(INFERENCE_WORKER),
+        "frame_hold": app.frame_hold.note,  # TELEOP on a stale frame: "frame stale (X.X s): holding still"
+        "robot_halts": status.halts if status else 0,
         "robot_state": status.state if status else "Unknown",
         "advance_mm": status.advance_mm if status else None,
         "rotate_deg": status.rotate_deg if status else None,
+        "position_known": bool(status and status.position_known),
+        "position_lost": status.position_lost if status else None,  # why the origin must be set again
         "control_rate_hz": status.rate_hz if status else 0.0,
         "stopped_latch": bool(status and status.stopped),
         "fps": app.timings.fps,

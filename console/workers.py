@@ -15,8 +15,9 @@ from console.control.channels import ControlChannels, make_channels
 from console.control.config import ControlConfig
 from console.control.loop import control_main
 from console.inference_worker import InferenceConfig, inference_main, make_inference_channels
+from console.liveness import CONTROL_PROCESS, INFERENCE_WORKER
 from console.messages import Shutdown
-from hardware.sources import parse_source
+from hardware.sources import check_source
 
 
 class WorkerProcesses:
@@ -45,7 +46,7 @@ class WorkerProcesses:
             env_options=env_options, plant_factory=factories.get("plant"),
         )
         if cfg.source != "sim":
-            parse_source(cfg.source)  # a bad --source fails here, before anything starts
+            check_source(cfg.source)  # a bad --source or absent capture device fails here, before anything starts
         self.inference_channels = make_inference_channels(self.ctx, self.channels.frames)
         self.inference_channels.position = self.channels.position
         if cfg.source == "sim":
@@ -64,11 +65,22 @@ class WorkerProcesses:
         self.control_proc.start()
         self.inference_proc.start()
 
+    def _procs(self) -> tuple:
+        return (CONTROL_PROCESS, self.control_proc), (INFERENCE_WORKER, self.inference_proc)
+
     def deaths(self) -> list[str]:
         """'<worker> died (exit code N)' for each started worker that is no longer alive."""
-        return [f"{name} died (exit code {proc.exitcode})"
-                for name, proc in (("control process", self.control_proc), ("inference worker", self.inference_proc))
+        return [f"{name} died (exit code {proc.exitcode})" for name, proc in self._procs()
                 if proc is not None and not proc.is_alive()]
+
+    def alive(self) -> dict[str, bool]:
+        """Worker name -> whether its process was started and is alive."""
+        return {name: proc is not None and proc.is_alive() for name, proc in self._procs()}
+
+    def heartbeats(self) -> dict:
+        """Worker name -> its console.liveness.Heartbeat (stamped by the worker's main loop)."""
+        return {CONTROL_PROCESS: getattr(self.channels, "heartbeat", None),
+                INFERENCE_WORKER: getattr(self.inference_channels, "heartbeat", None)}
 
     def stop(self) -> None:
         """Ask both workers to leave (the control process stops the robot first) and wait for them."""

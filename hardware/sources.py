@@ -229,6 +229,37 @@ def parse_source(spec: str) -> tuple[str, object]:
     raise ValueError(f"--source {spec}: not a video ({', '.join(VIDEO_SUFFIXES)}) nor an image folder")
 
 
+def capture_device_error(device: int | str) -> str | None:
+    """Why capture `device` cannot be used (None: it opened). On Linux a missing /dev/video node is named
+    without touching OpenCV; otherwise the device is opened once and released."""
+    import sys
+
+    node = Path(f"/dev/video{device}") if isinstance(device, int) else Path(device)
+    if (sys.platform.startswith("linux") or not isinstance(device, int)) and not node.exists():
+        return f"capture device {device!r}: {node} does not exist (no such device)"
+    import cv2
+
+    capture = cv2.VideoCapture(device)
+    try:
+        if not capture.isOpened():
+            return f"capture device {device!r}: cannot open {node} (is it connected? permissions?)"
+    finally:
+        capture.release()
+    return None
+
+
+def check_source(spec: str) -> tuple[str, object]:
+    """parse_source, and for a capture source also that every device opens (OSError naming the device):
+    the console checks its source this way at start, before anything runs."""
+    kind, value = parse_source(spec)
+    devices = (value,) if kind == "capture" else value if kind == "capture2" else ()
+    for device in devices:
+        why = capture_device_error(device)
+        if why:
+            raise OSError(f"--source {spec}: {why}")
+    return kind, value
+
+
 def open_source(spec: str) -> FrameSource:
     kind, value = parse_source(spec)
     if kind == "video":

@@ -31,7 +31,16 @@ def register(subparsers) -> None:
                    help="teleoperate with a game controller (optionally its name or index)")
     p.add_argument("--host", default="127.0.0.1", help="address to listen on (default 127.0.0.1; others need --passcode)")
     p.add_argument("--http-port", type=int, default=8080, help="web port (default 8080; the next free one if taken)")
-    p.add_argument("--passcode", default=None, help="a browser must enter this before it can view or control")
+    p.add_argument("--passcode", default=None,
+                   help="a browser must enter this before it can view or control (visible in `ps`: prefer "
+                   "--passcode-file or the environment variable SPLINEFORMER_PASSCODE)")
+    p.add_argument("--passcode-file", default=None, metavar="PATH",
+                   help="read the passcode from the first line of PATH (instead of --passcode)")
+    p.add_argument("--allow-origin", action="append", default=[], metavar="ORIGIN",
+                   help="also accept browser pages from ORIGIN (scheme://host:port, e.g. a reverse proxy); "
+                   "repeatable. Without it only the console's own address is accepted")
+    p.add_argument("--certfile", default=None, help="serve https/wss with this PEM certificate (with --keyfile)")
+    p.add_argument("--keyfile", default=None, help="the PEM private key of --certfile")
     p.add_argument("--runs-dir", type=Path, default=Path("runs"), help="where recordings go (default runs/)")
     p.add_argument("--checkpoint", default=None, help="shape model checkpoint (default: the one in static/)")
     p.add_argument("--policy-checkpoint", default=None, help="navigation policy checkpoint (default: the one in static/)")
@@ -66,11 +75,16 @@ def register(subparsers) -> None:
 
 def run_console(args: argparse.Namespace) -> int:
     from console.app import ConsoleApp, ConsoleConfig
+    from console.passcode_source import resolve_passcode
 
     try:
+        passcode, _source, warning = resolve_passcode(args.passcode, args.passcode_file, os.environ)
+        if warning:
+            print(warning, file=sys.stderr, flush=True)
         config = ConsoleConfig(
             source=args.source, robot=args.robot, serial_port=args.serial_port, joystick=args.joystick,
-            host=args.host, http_port=args.http_port, passcode=args.passcode, runs_dir=args.runs_dir,
+            host=args.host, http_port=args.http_port, passcode=passcode, runs_dir=args.runs_dir,
+            allow_origins=tuple(args.allow_origin), certfile=args.certfile, keyfile=args.keyfile,
             checkpoint=args.checkpoint, policy_checkpoint=args.policy_checkpoint, record=not args.no_record,
             control_rate_hz=args.rate_hz, seed=args.seed, target=args.target, wire=args.wire,
         )
@@ -99,7 +113,8 @@ def _on_signals(app) -> dict:
 def _serve(app, config) -> int:
     port = app.start()
     host = "127.0.0.1" if config.host in ("0.0.0.0", "::") else config.host
-    print(f"SplineFormer console: http://{host}:{port}  (Ctrl-C to quit)", flush=True)
+    scheme = "https" if config.certfile else "http"
+    print(f"SplineFormer console: {scheme}://{host}:{port}  (Ctrl-C to quit)", flush=True)
     if app.run_path:
         print(f"recording this run to {app.run_path}", flush=True)
     if app.review_web is not None:
@@ -135,8 +150,12 @@ def rerun_executable() -> str:
 
 
 def viewer_command(paths: list[Path]) -> list[str]:
-    """The command `splineformer review` runs: the Rerun viewer on these recordings."""
-    return [rerun_executable(), *(str(path) for path in paths)]
+    """The command `splineformer review` runs: the Rerun viewer on these recordings, every segment of each run
+    (console/run_segments.py; the viewer merges them: one recording id)."""
+    from console.run_segments import is_part, run_segments
+
+    files = [segment for path in paths for segment in ([path] if is_part(path) else run_segments(path) or [path])]
+    return [rerun_executable(), *(str(path) for path in files)]
 
 
 def has_display() -> bool:

@@ -7,7 +7,7 @@ import multiprocessing as mp
 import queue
 from dataclasses import dataclass
 
-from console.signals import SharedFlag, StopSignal, WakeFlag
+from console.signals import Heartbeat, SharedFlag, StopSignal, WakeFlag
 
 
 @dataclass
@@ -23,6 +23,7 @@ class ControlChannels:
     shutdown: object  # console.signals.SharedFlag: leave the loop
     position: object  # RawArray("d", 3): advance_mm, rotate_deg, known (read by the inference worker)
     frame_request: object = None  # console.signals.WakeFlag: the model wants the next frame (frames_on_demand)
+    heartbeat: object = None  # console.signals.Heartbeat: stamped by the control loop every tick (console.liveness)
 
 
 def make_channels(ctx=None, frame_queue_size: int = 2) -> ControlChannels:
@@ -38,6 +39,7 @@ def make_channels(ctx=None, frame_queue_size: int = 2) -> ControlChannels:
         shutdown=SharedFlag(ctx),
         position=ctx.RawArray("d", 3),
         frame_request=WakeFlag(ctx),
+        heartbeat=Heartbeat(ctx),
     )
 
 

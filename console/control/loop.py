@@ -4,6 +4,10 @@ Each tick applies at most one move: the newest request not older than `max_comma
 when requests stop coming, the robot stops). A move request is used once, and dropped unapplied when a
 CancelMoves for its source comes after it (the mode that allowed it has ended). While the STOP latch is set,
 moves are dropped until the GUI clears the STOP flag and sends ResetStop.
+A plant's `latch` (a robot reset, a position jump, a lost cable) latches STOP the same way, with its message
+(WorkerEvent "stop"); ResetStop is refused while the plant's position is lost. RobotAction goes to the plant.
+A HaltRobot stops the robot without latching (the controlling browser was lost). The main loop stamps the
+channels' heartbeat on every tick, so the console sees a hung loop (console.liveness).
 """
 
 from __future__ import annotations
@@ -20,13 +24,16 @@ from console.control.channels import ControlChannels, put_latest, put_nowait
 from console.control.config import ControlConfig
 from console.control.grbl_plant import GrblPlant
 from console.control.sim_plant import SimPlant
+from console.liveness import NEW_EPISODE_PAUSE_S
 from console.messages import (
     CancelMoves,
     ControlStatus,
     FrameMsg,
+    HaltRobot,
     MoveRequest,
     NewEpisode,
     ResetStop,
+    RobotAction,
     Shutdown,
     StopAck,
     WorkerEvent,
@@ -74,6 +81,9 @@ class ControlLoop:
         self.shutdown_event = channels.shutdown
         self.position = channels.position
         self.frame_request = channels.frame_request if config.frames_on_demand else None
+        self.heartbeat = channels.heartbeat  # stamped by the main loop only (console.liveness)
+        self.halts = 0  # HaltRobot messages carried out
+        self.halted_s = 0.0  # when the last one had stopped the robot
         self.latched = False
         self._latch_lock = threading.Lock()
         self._ack_pending: float | None = None  # seen_s of a STOP the loop still has to acknowledge
@@ -128,8 +138,12 @@ class ControlLoop:
                     self._pending = None
                 if "policy" in command.sources:
                     self._last_policy_s = -1e9  # no policy answer to wait for any more
+            elif isinstance(command, HaltRobot):
+                self._halt()
             elif isinstance(command, NewEpisode):
                 try:
+                    if self.heartbeat is not None:  # seconds of MuJoCo and renderer setup (robot IDLE)
+                        self.heartbeat.pause(NEW_EPISODE_PAUSE_S)
                     self.plant.new_episode(command.seed, command.target, command.wire)
                     self._pending = None
                     put_nowait(self.events_out, WorkerEvent(
@@ -137,11 +151,46 @@ class ControlLoop:
                 except (ValueError, RuntimeError) as error:
                     put_nowait(self.events_out, WorkerEvent("control", "warning", str(error)))
             elif isinstance(command, ResetStop):
+                lost = getattr(self.plant, "position_lost", None)
+                if lost:  # the GUI refuses this too: the origin must be set again first
+                    put_nowait(self.events_out, WorkerEvent("control", "warning", f"reset refused: {lost}"))
+                    continue
                 with self._latch_lock:
                     if not self.stop_event.is_set():
                         self.latched = False
+            elif isinstance(command, RobotAction):
+                action = getattr(self.plant, "robot_action", None)
+                if action is None:
+                    put_nowait(self.events_out, WorkerEvent("control", "warning",
+                                                            f"{command.name.replace('_', ' ')} needs --robot grbl"))
+                else:
+                    action(command.name, lambda kind, text: put_nowait(
+                        self.events_out, WorkerEvent("control", kind, text)))
             elif isinstance(command, Shutdown):
                 self.shutdown_event.set()
+
+    def _halt(self) -> None:
+        """HaltRobot: drop the pending move and stop the robot now (GRBL: jog cancel), without latching."""
+        self._pending = None
+        self._last_policy_s = -1e9
+        try:
+            self.plant.stop_now()
+        except Exception as error:  # noqa: BLE001 - shown; the GUI has already left the moving modes
+            put_nowait(self.events_out, WorkerEvent("control", "warning", f"robot halt failed: {error}"))
+        self.halts += 1
+        self.halted_s = time.monotonic()
+
+    def _latch_fault(self, message: str) -> None:
+        """The plant lost the robot's position (a reset, a lost cable): latch STOP as a STOP press does, stop
+        the robot, and tell the console (WorkerEvent "stop": it shows STOPPED with `message`)."""
+        with self._latch_lock:
+            self.latched = True
+        self._pending = None
+        self._last_policy_s = -1e9
+        self.stop_event.set()  # the GUI's Reset stop clears it, as after a STOP press
+        with contextlib.suppress(Exception):
+            self.plant.stop()
+        put_nowait(self.events_out, WorkerEvent("control", "stop", message))
 
     def _take_move(self, now: float) -> MoveRequest | None:
         """The newest usable move request (used once), or None (hold still)."""
@@ -158,6 +207,7 @@ class ControlLoop:
                 if time.monotonic() >= deadline:
                     break
                 self.stop_event.wait(0.003)
+                self._beat()  # still the main loop: waiting for the policy is not a hang
                 self._check_stop_in_loop()
                 self._drain_commands()
         request, self._pending = self._pending, None
@@ -176,6 +226,7 @@ class ControlLoop:
     def run(self) -> None:
         self.plant = make_plant(self.config)
         rate_hz = self.config.rate_hz or getattr(self.plant, "default_rate_hz", None) or 20.0
+        self._beat()
         put_nowait(self.events_out, WorkerEvent("control", "ready", f"robot {self.config.robot} ready, {rate_hz:.0f} Hz"))
         watcher = threading.Thread(target=self._watch_stop, name="stop-watcher", daemon=True)
         watcher.start()
@@ -190,6 +241,7 @@ class ControlLoop:
             parent = mp.parent_process()
             while not self.shutdown_event.is_set():
                 tick_start_s = time.monotonic()
+                self._beat()
                 if parent is not None and not parent.is_alive():
                     put_nowait(self.events_out, WorkerEvent("control", "error", "the console process died"))
                     break  # the finally block stops the robot
@@ -205,6 +257,10 @@ class ControlLoop:
                 self.plant.stop()
             with contextlib.suppress(Exception):
                 self.plant.close()
+
+    def _beat(self) -> None:
+        if self.heartbeat is not None:
+            self.heartbeat.beat()
 
     def _run_one_tick(self, tick_start_s: float, measured_rate_hz: float) -> None:
         """Take at most one move, tick the plant with it, acknowledge a pending STOP, publish the status."""
@@ -232,6 +288,10 @@ class ControlLoop:
             seen, self._ack_pending = self._ack_pending, None
             self.plant.stop()
             put_nowait(self.events_out, StopAck(float(self.stop_time.value), seen, time.monotonic()))
+        if getattr(result, "latch", None):
+            self._latch_fault(result.latch)
+        for note in getattr(result, "notes", ()):
+            put_nowait(self.events_out, WorkerEvent("control", "warning", note))
         if result.frame is not None:
             put_latest(self.frames_out, result.frame)
         if result.advance_mm is not None and result.rotate_deg is not None:
@@ -249,6 +309,8 @@ class ControlLoop:
             tip_force_n=result.tip_force_n, episode_done=result.episode_done,
             episode_success=result.episode_success, warning=result.warning,
             tick_started_s=work_start_s, step_index=getattr(self.plant, "steps", None),
+            position_lost=getattr(result, "position_lost", None),
+            halts=self.halts, halted_s=self.halted_s,
         ))
 
 

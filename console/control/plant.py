@@ -31,6 +31,9 @@ class TickResult:
     episode_done: bool = False
     episode_success: bool = False
     warning: str | None = None
+    notes: tuple[str, ...] = ()  # more for the operator's warnings (GRBL messages, robot notices)
+    latch: str | None = None  # latch STOP with this message (a robot reset or lost cable: position unknown)
+    position_lost: str | None = None  # why the position is unknown until the origin is set (None: not lost)
 
 
 class SafetyPlant:

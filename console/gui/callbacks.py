@@ -7,6 +7,7 @@ from dataclasses import replace
 from typing import TYPE_CHECKING
 
 from console.gui.mode_panel import set_visible
+from console.gui.robot_panel import connect_robot_callbacks
 
 if TYPE_CHECKING:
     from console.app import ConsoleApp
@@ -27,13 +28,14 @@ def connect_callbacks(app: ConsoleApp, session: ClientSession) -> None:
     if w.unlock is not None:
         @w.unlock.on_click
         def _(_event) -> None:
-            if browsers.unlock(session, w.passcode.value):
+            attempt = browsers.unlock(session, w.passcode.value)  # console.passcode_guard: limits, lockout
+            if attempt:
                 w.unlock_folder.visible = False
                 browsers.grant_if_free(session)
                 set_visible(w, True)
                 app.refresh_mode_widgets()
             else:
-                w.unlock_note.content = "**Wrong passcode.** Nothing is enabled."
+                w.unlock_note.content = f"**{attempt.message}** Nothing is enabled."
                 w.passcode.value = ""
 
     def controlled(callback):
@@ -43,6 +45,7 @@ def connect_callbacks(app: ConsoleApp, session: ClientSession) -> None:
             if browsers.may_control(session):
                 callback(event)
             else:
+                browsers.refused(session, str(getattr(getattr(event, "target", None), "label", "a command")))
                 _note(session, "view only: this browser does not hold control")
 
         return wrapper
@@ -50,9 +53,12 @@ def connect_callbacks(app: ConsoleApp, session: ClientSession) -> None:
     def on_stop(_event) -> None:
         if browsers.may_stop(session):
             app.press_stop("STOP pressed in the browser")
+        else:
+            browsers.refused(session, "STOP")
 
     w.stop.on_click(on_stop)
     w.stop_big.on_click(on_stop)
+    connect_robot_callbacks(app, session, controlled)  # Set origin, Unlock ($X), Reconnect (GRBL only)
     w.reset_stop.on_click(controlled(lambda _event: app.reset_stop()))
     w.take_control.on_click(lambda _event: app.take_control(session))
     w.release_control.on_click(lambda _event: app.release_control(session))
@@ -65,6 +71,7 @@ def connect_callbacks(app: ConsoleApp, session: ClientSession) -> None:
         if browsers.may_control(session):
             app.set_target(w.target.value.lower())
         else:
+            browsers.refused(session, "Target")
             with contextlib.suppress(Exception):
                 w.target.value = app.target.upper()
 
@@ -81,6 +88,7 @@ def connect_callbacks(app: ConsoleApp, session: ClientSession) -> None:
     def jog(direction: tuple[float, float]):
         def on_hold(_event) -> None:
             if not browsers.may_control(session):
+                browsers.refused(session, "jog")
                 return
             speed = float(w.jog_speed.value)
             app.operator_move((direction[0] * speed, direction[1] * speed), "jog button")

@@ -28,14 +28,19 @@ def refresh_status(app: ConsoleApp, session: ClientSession) -> None:
     stop_ms = s["stop_latency_ms"][-1] if s["stop_latency_ms"] else None
     disp = s["display_latency_ms"]
     disp_ms = sorted(disp)[len(disp) // 2] if disp else None
-    robot = "connected" if s["robot_connected"] else "**NOT CONNECTED**"
+    robot = ("connected" if s["robot_connected"] else "**NOT CONNECTED**" if s["control_responding"]
+             else "**CONTROL PROCESS NOT RESPONDING**")
     lines = [
         "| | |\n|---|---|",
         f"| Robot | {app.config.robot} · {robot} · {s['robot_state']}{' · STOP latched' if s['stopped_latch'] else ''} |",
-        f"| Position | {_fmt(s['advance_mm'], '.1f', ' mm')} · {_fmt(s['rotate_deg'], '.1f', '°')} |",
+        f"| Position | {_fmt(s['advance_mm'], '.1f', ' mm')} · {_fmt(s['rotate_deg'], '.1f', '°')}"
+        + ("" if s["position_known"] else " · **unknown: set the origin**")
+        + (f" ({html.escape(s['position_lost'])})" if s["position_lost"] else "") + " |",
         f"| Target | {s['target'].upper()} · distance {_fmt(s['distance_to_target_mm'], '.1f', ' mm')} |",
         f"| Tip force | {_fmt(s['tip_force_n'], '.2f', ' N')} |",
-        f"| Frames | {s['fps']:.1f} /s · {s['frames_processed']} shown · {s['frames_dropped']} stale dropped |",
+        f"| Frames | {s['fps']:.1f} /s · {s['frames_processed']} shown · {s['frames_dropped']} stale dropped"
+        + (f" · **{html.escape(s['frame_hold'])}**" if s["frame_hold"] else "")
+        + ("" if s["inference_responding"] else " · **INFERENCE WORKER NOT RESPONDING**") + " |",
         f"| Control loop | {s['control_rate_hz']:.1f} Hz |",
         f"| Model latency | {_fmt(s['model_latency_ms'], '.1f', ' ms')} (all planes) |",
         f"| Frame → web server | {_fmt(disp_ms, '.0f', ' ms')} (median, acquired → handed to viser) |",
@@ -79,9 +84,9 @@ def runs_html(app: ConsoleApp, session: ClientSession) -> str:
     A locked browser gets no links: with a passcode they carry the review server's key (console/review_web.py),
     and what a page holds reaches the browser even while hidden. A link's host is the one the browser used to
     reach the console (set as it is pressed), so it works from another machine too."""
-    runs_dir = Path(app.config.runs_dir)
-    files = (sorted(runs_dir.glob("*.rrd"), key=lambda p: p.stat().st_mtime, reverse=True)[:RUNS_SHOWN]
-             if runs_dir.is_dir() else [])
+    from console.run_segments import list_runs, run_size_bytes
+
+    files = list_runs(Path(app.config.runs_dir))[:RUNS_SHOWN]  # each run once, by its first segment
     if not files:
         return "<p>no runs yet</p>"
     review = app.review_web
@@ -90,7 +95,7 @@ def runs_html(app: ConsoleApp, session: ClientSession) -> str:
     items = []
     for path in files:
         recording = app.run_path is not None and path.resolve() == Path(app.run_path).resolve()
-        size_mb = path.stat().st_size / 1e6
+        size_mb = run_size_bytes(path) / 1e6
         command = f"<code>splineformer review {html.escape(str(path))}</code>"
         if links:
             view = review.view_path(path.name, with_key=True)

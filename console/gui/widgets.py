@@ -12,6 +12,7 @@ from typing import TYPE_CHECKING
 from console.config import ConsoleConfig
 from console.gui.mode_panel import mode_html
 from console.gui.passcode import passcode_mask_css
+from console.gui.robot_panel import add_robot_widgets
 
 if TYPE_CHECKING:
     from viser import (
@@ -82,6 +83,13 @@ class ClientWidgets:
     warnings: GuiMarkdownHandle
     runs_folder: GuiFolderHandle
     runs: GuiHtmlHandle  # console.gui.status_panel.runs_html
+    # Robot (only with --robot grbl: console.gui.robot_panel)
+    robot_folder: GuiFolderHandle | None = None
+    set_origin: GuiButtonHandle | None = None
+    robot_unlock: GuiButtonHandle | None = None  # GRBL's $X (asks to confirm); not the passcode's Unlock
+    robot_reconnect: GuiButtonHandle | None = None
+    robot_note: GuiMarkdownHandle | None = None
+    robot_unlock_armed_s: float = 0.0  # monotonic time of the first Unlock click (0: not armed)
     # What was last sent (only changes are sent again)
     frame_image: GuiImageHandle | None = None  # made on the first frame, again when its size changes
     frame_shape: tuple | None = None  # (H, W, 3) of frame_image
@@ -95,14 +103,16 @@ class ClientWidgets:
         """The widgets a locked browser must not see."""
         return [w for w in (self.mode, self.role, self.stop, self.reset_stop, self.teleop, self.autonomous,
                             self.idle, self.target, self.new_episode, self.frames_panel, self.jog_folder,
-                            self.overlay_folder, self.status_folder, self.warnings_folder, self.runs_folder)
+                            self.overlay_folder, self.status_folder, self.warnings_folder, self.runs_folder,
+                            self.robot_folder)
                 if w is not None]
 
     def controls(self) -> list:
         """The inputs only the browser that holds control may use."""
         return [w for w in (self.reset_stop, self.teleop, self.autonomous, self.idle, self.target,
                             self.new_episode, self.joystick_reconnect, self.advance, self.retract,
-                            self.rotate_ccw, self.rotate_cw, self.jog_speed)
+                            self.rotate_ccw, self.rotate_cw, self.jog_speed, self.set_origin, self.robot_unlock,
+                            self.robot_reconnect)
                 if w is not None]
 
 
@@ -149,6 +159,7 @@ def add_widgets(gui, config: ConsoleConfig, target: str, runs_html: str) -> Clie
         retract = gui.add_button("Retract")
         rotate_ccw = gui.add_button("Rotate CCW")
         rotate_cw = gui.add_button("Rotate CW")
+    robot = add_robot_widgets(gui, config)
     with gui.add_folder("Overlay", order=30, expand_by_default=False) as overlay_folder:
         show_spline = gui.add_checkbox("Spline, control points, tip", True)
         show_attention = gui.add_checkbox("Attention heatmap", False)
@@ -171,4 +182,5 @@ def add_widgets(gui, config: ConsoleConfig, target: str, runs_html: str) -> Clie
         overlay_folder=overlay_folder, show_spline=show_spline, show_attention=show_attention,
         attention_map=attention_map, attention_opacity=attention_opacity, status_folder=status_folder,
         status=status, warnings_folder=warnings_folder, warnings=warnings, runs_folder=runs_folder, runs=runs,
+        **robot,
     )

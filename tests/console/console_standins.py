@@ -4,6 +4,8 @@
 
 from __future__ import annotations
 
+import contextlib
+import threading
 import time
 from types import SimpleNamespace
 
@@ -13,6 +15,28 @@ from console.control.plant import TickResult
 from console.messages import FrameMsg
 
 SIZE = 128
+
+
+@contextlib.contextmanager
+def grbl_control_loop(board, rate_hz: float = 20.0):
+    """The console's control loop on a thread, driving the fake GRBL `board`: yields (loop, channels) once
+    connected; shuts the loop down after."""
+    from console.control.channels import make_channels
+    from console.control.config import ControlConfig
+    from console.control.loop import ControlLoop
+
+    channels = make_channels()
+    loop = ControlLoop(ControlConfig(robot="grbl", serial_port=board.port, rate_hz=rate_hz), channels)
+    thread = threading.Thread(target=loop.run, daemon=True)
+    thread.start()
+    try:
+        wait_for(lambda: loop.plant is not None, 20, "the GRBL connection")
+        yield loop, channels
+    finally:
+        channels.shutdown.set()
+        thread.join(timeout=5)
+        for q in (channels.commands, channels.status, channels.events, channels.frames):
+            q.cancel_join_thread()
 
 
 def wait_for(predicate, timeout_s=10.0, what="condition"):

@@ -184,6 +184,7 @@ def test_wrong_passcode_controls_nothing(console, pages):
 
 def test_unlocked_browser_holds_control_and_frames_update(console, pages):
     page = pages["a"]
+    page.wait_for_timeout(600)  # after a wrong passcode the next one is checked 0.5 s later (console/passcode_guard.py)
     unlock(page, PASSCODE)
     button(page, "TELEOP").wait_for(timeout=10000)
     page.get_by_text("This browser holds control.").first.wait_for(timeout=10000)
@@ -211,7 +212,9 @@ def test_teleop_hold_to_jog_advances_the_wire(console, pages):
     assert any(s.applied_source == "operator" for s in list(console.status_history))
 
 
-def test_second_browser_is_view_only(console, browser, pages):
+def test_second_browser_watches_with_its_controls_disabled(console, browser, pages):
+    """The page side of view-only: frames, "View only", every control disabled. A disabled button sends nothing,
+    so the server's own refusal is tested with a raw websocket client (test_console_access.py)."""
     viewer = browser()
     pages["b"] = viewer
     viewer.goto(f"http://127.0.0.1:{console.port}")
@@ -219,15 +222,10 @@ def test_second_browser_is_view_only(console, browser, pages):
     unlock(viewer, PASSCODE)
     viewer.get_by_text("View only").first.wait_for(timeout=10000)
     wait_for(lambda: frame_src(viewer) is not None, 20, "frames in the watching browser")
-    assert button(viewer, "AUTONOMOUS").is_disabled()
-    assert button(viewer, "Advance").is_disabled()
-    mode = console.modes.mode
-    position = console.latest_status.advance_mm
-    button(viewer, "AUTONOMOUS").click(force=True)
-    button(viewer, "IDLE (hold still)").click(force=True)
-    viewer.wait_for_timeout(800)
-    assert console.modes.mode is mode
-    assert abs(console.latest_status.advance_mm - position) < 0.5
+    for label in ("TELEOP", "AUTONOMOUS", "IDLE (hold still)", "Reset stop", "Advance", "Retract", "Rotate CCW",
+                  "Rotate CW"):
+        assert button(viewer, label).is_disabled(), label
+    assert button(viewer, "STOP").is_enabled()  # stopping is always allowed
     viewer.screenshot(path=str(SHOTS / "03_viewer.png"))
 
 

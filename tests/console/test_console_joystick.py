@@ -3,8 +3,6 @@ teleop, its e-stop button latches STOP, and unplugging it stops motion."""
 
 from __future__ import annotations
 
-import ctypes
-import glob
 import os
 import time
 
@@ -12,47 +10,12 @@ os.environ["SDL_VIDEODRIVER"] = "dummy"
 os.environ["SDL_AUDIODRIVER"] = "dummy"
 os.environ["PYGAME_HIDE_SUPPORT_PROMPT"] = "1"
 
-import pygame  # noqa: E402
 import pytest  # noqa: E402
 from console_standins import TOY_FACTORIES, wait_for  # noqa: E402
 
 from console.app import ConsoleApp, ConsoleConfig  # noqa: E402
 from console.modes import Mode  # noqa: E402
-
-LEFT_Y, RIGHT_X = 1, 2  # SDL's automatic game-controller mapping of a virtual pad
-BUTTON_B, RIGHT_SHOULDER = 1, 10
-
-
-class Pad:
-    def __init__(self) -> None:
-        pygame.display.init()
-        pygame.joystick.init()
-        libs = glob.glob(os.path.join(os.path.dirname(pygame.__file__), os.pardir, "pygame.libs", "libSDL2-2*"))
-        sdl = ctypes.CDLL(libs[0]) if libs else ctypes.CDLL("libSDL2-2.0.so.0")
-        sdl.SDL_JoystickAttachVirtual.argtypes = [ctypes.c_int] * 4
-        sdl.SDL_JoystickOpen.restype = ctypes.c_void_p
-        sdl.SDL_JoystickOpen.argtypes = [ctypes.c_int]
-        sdl.SDL_JoystickClose.argtypes = [ctypes.c_void_p]
-        sdl.SDL_JoystickDetachVirtual.argtypes = [ctypes.c_int]
-        sdl.SDL_JoystickSetVirtualAxis.argtypes = [ctypes.c_void_p, ctypes.c_int, ctypes.c_int16]
-        sdl.SDL_JoystickSetVirtualButton.argtypes = [ctypes.c_void_p, ctypes.c_int, ctypes.c_uint8]
-        self.sdl = sdl
-        self.index = sdl.SDL_JoystickAttachVirtual(1, 6, 15, 0)  # a game controller: 6 axes, 15 buttons
-        assert self.index >= 0
-        self.handle = sdl.SDL_JoystickOpen(self.index)
-        self.attached = True
-
-    def axis(self, index: int, value: float) -> None:
-        self.sdl.SDL_JoystickSetVirtualAxis(self.handle, index, max(-32768, min(32767, round(value * 32767))))
-
-    def button(self, index: int, pressed: bool = True) -> None:
-        self.sdl.SDL_JoystickSetVirtualButton(self.handle, index, 1 if pressed else 0)
-
-    def unplug(self) -> None:
-        if self.attached:
-            self.attached = False
-            self.sdl.SDL_JoystickClose(self.handle)
-            self.sdl.SDL_JoystickDetachVirtual(self.index)
+from hardware.virtual_joystick import BUTTON_B, LEFT_Y, RIGHT_SHOULDER, VirtualPad  # noqa: E402
 
 
 def test_no_controller_is_a_clear_error(tmp_path):
@@ -63,7 +26,7 @@ def test_no_controller_is_a_clear_error(tmp_path):
 
 
 def test_joystick_overrides_autonomy_drives_and_stops(tmp_path):
-    pad = Pad()
+    pad = VirtualPad()
     app = ConsoleApp(ConsoleConfig(http_port=0, runs_dir=tmp_path, joystick="", record=False,
                                    control_factories=TOY_FACTORIES))
     try:

@@ -13,7 +13,7 @@ import threading
 import time
 
 import pytest
-from console_standins import TOY_FACTORIES, ToyPlant, wait_for
+from console_standins import TOY_FACTORIES, ToyPlant, grbl_control_loop, wait_for
 
 from console.app import ConsoleApp, ConsoleConfig
 from console.autonomy import STALE_FRAME_STOP
@@ -153,8 +153,21 @@ def test_dead_inference_worker_stops_the_robot(toy_console):
 
 
 def test_autonomy_refused_without_fresh_frames_and_overridden_by_jog(toy_console):
+    """The inference worker frozen (SIGSTOP): AUTONOMOUS is refused ("no fresh frame") and the robot never
+    moves; with frames flowing again it is accepted, drives, and an operator jog takes over at once."""
     app = toy_console
-    assert app.request_autonomy().accepted
+    pid = app.workers.inference_proc.pid
+    os.kill(pid, signal.SIGSTOP)
+    try:
+        wait_for(lambda: not app.autonomy_ready()[0], 5, "the newest frame to go stale")
+        refused = app.request_autonomy()
+        assert not refused.accepted and refused.reason == "refused AUTONOMOUS: no fresh frame", refused.reason
+        assert app.modes.mode is Mode.IDLE
+        time.sleep(0.2)
+        assert not any(s.applied_source == "policy" for s in list(app.status_history))
+    finally:
+        os.kill(pid, signal.SIGCONT)
+    wait_for(lambda: app.request_autonomy().accepted, 10, "autonomy accepted on fresh frames")
     wait_for(lambda: app.latest_status.advance_mm > 2.0, 10, "the policy to advance the toy wire")
     assert app.operator_move((0.0, 0.5), "jog button")
     assert app.modes.mode is Mode.TELEOP and "override" in app.modes.reason
@@ -248,12 +261,7 @@ def test_grbl_robot_behind_the_control_loop_jogs_and_stops():
     from hardware.grbl.protocol import JOG_CANCEL
 
     with FakeGrbl() as board:
-        channels = make_channels()
-        loop = ControlLoop(ControlConfig(robot="grbl", serial_port=board.port, rate_hz=20.0), channels)
-        thread = threading.Thread(target=loop.run, daemon=True)
-        thread.start()
-        try:
-            wait_for(lambda: loop.plant is not None, 20, "the GRBL connection")
+        with grbl_control_loop(board) as (loop, channels):
             for _ in range(10):
                 channels.commands.put(MoveRequest((0.5, 0.0), "operator", time.monotonic()))
                 time.sleep(0.05)
@@ -269,11 +277,6 @@ def test_grbl_robot_behind_the_control_loop_jogs_and_stops():
                 time.sleep(0.05)
             time.sleep(0.3)
             assert board.mpos[0] == pytest.approx(held, abs=1e-6)  # latched: nothing reaches the board
-        finally:
-            channels.shutdown.set()
-            thread.join(timeout=5)
-            for q in (channels.commands, channels.status, channels.events, channels.frames):
-                q.cancel_join_thread()
 
 
 def test_a_video_source_that_ends_is_reported_not_fatal(tmp_path):
@@ -298,7 +301,9 @@ def test_a_video_source_that_ends_is_reported_not_fatal(tmp_path):
         assert any("ended" in w for _, w in app.warnings)
         assert app.worker_dead is None and app.workers.inference_proc.is_alive() and app.workers.control_proc.is_alive()
         app.modes.request_teleop()
-        assert app.operator_move((0.5, 0.0))  # the robot still answers the operator
+        # No fresh frame any more: the operator's jog is held (TELEOP's stale-frame rule), the console says why.
+        wait_for(lambda: not app.operator_move((0.5, 0.0)), 5, "jogs held on the ended source's last frame")
+        assert app.modes.mode is Mode.TELEOP and app.status_snapshot()["frame_hold"].startswith("frame stale (")
     finally:
         app.close()
 

@@ -1,5 +1,7 @@
 """Frame sources: video file, image folder (bi-planar names), capture device; ends and failures are reported."""
 
+from pathlib import Path
+
 import cv2
 import numpy as np
 import pytest
@@ -10,6 +12,7 @@ from hardware.sources import (
     CaptureSource,
     ImageFolderSource,
     VideoFileSource,
+    check_source,
     open_source,
     parse_source,
     to_gray,
@@ -95,6 +98,26 @@ def test_missing_capture_device_is_reported():
         CaptureSource("/dev/video-does-not-exist")
     with pytest.raises(OSError, match="capture device"):
         open_source("capture:/dev/video-does-not-exist")
+
+
+def test_check_source_names_an_absent_capture_device():
+    # No /dev/video99 on any test machine (the CI box has no capture device at all).
+    with pytest.raises(OSError, match=r"capture:99: capture device 99: /dev/video99 does not exist"):
+        check_source("capture:99")
+    with pytest.raises(OSError, match="capture device '/dev/video-does-not-exist'"):
+        check_source("capture:0,/dev/video-does-not-exist" if Path("/dev/video0").exists()
+                     else "capture:/dev/video-does-not-exist")
+    assert check_source("sim") == ("sim", "")
+
+
+def test_console_refuses_to_start_on_an_absent_capture_device(tmp_path, capsys):
+    from console.cli import main
+
+    assert main(["console", "--source", "capture:99", "--runs-dir", str(tmp_path), "--no-record",
+                 "--http-port", "0"]) == 2
+    err = capsys.readouterr().err
+    assert "capture device 99" in err and "/dev/video99 does not exist" in err
+    assert not list(tmp_path.iterdir())  # nothing started, nothing written
 
 
 def test_to_gray_handles_depths_and_channels():

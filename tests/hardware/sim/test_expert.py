@@ -26,15 +26,24 @@ def test_expert_reaches_the_bca():
     assert info.time_s < 25.0
 
 
-def test_trial_summary_of_an_expert_trial():
-    env = NavigationEnv(EnvConfig(render=False, max_steps=30))
-    policy = ScriptedExpert(env)
-    result = run_trial(env, policy, seed=5, target="lcca", wire="straight")
-    assert result.steps <= 30 and result.path_length_mm > 10.0
-    assert 0.0 <= result.safe_steps <= 1.0
-    summary = summarize([result], "expert")
-    assert summary["trials"] == 1 and summary["success_rate"] in (0.0, 1.0)
-    assert "success" in format_table(summary)
+def test_trial_summary_counts_one_success_and_one_timeout_of_the_expert():
+    # Anatomy 3, BCA: the expert reaches it (test_expert_reaches_the_bca); within 5 steps it cannot.
+    reached = _expert_trial(max_steps=250)
+    cut_short = _expert_trial(max_steps=5)
+    assert reached.success and reached.reason == "success" and reached.path_length_mm > 10.0
+    assert not cut_short.success and cut_short.steps == 5
+    assert 0.0 <= reached.safe_steps <= 1.0
+    summary = summarize([reached, cut_short], "expert")
+    assert summary["trials"] == 2 and summary["successes"] == 1 and summary["success_rate"] == 0.5
+    assert summary["time_s"]["mean"] == pytest.approx(reached.time_s)  # time to target: successes only
+    assert summary["path_length_mm"]["mean"] == pytest.approx((reached.path_length_mm + cut_short.path_length_mm) / 2)
+    assert summary["end_reasons"]["success"] == 1 and sum(summary["end_reasons"].values()) == 2
+    assert "50.0 % (1/2)" in format_table(summary)
+
+
+def _expert_trial(max_steps: int):
+    env = NavigationEnv(EnvConfig(render=False, max_steps=max_steps))
+    return run_trial(env, ScriptedExpert(env), seed=3, target="bca", wire="angled")
 
 
 def test_navigate_command_json(capsys):
@@ -137,10 +146,12 @@ def _lcca_steps(env, expert, seed: int, max_steps: int) -> tuple[int | None, int
 
 def test_expert_pushes_past_a_rim_its_bend_cannot_turn_away_from():
     # Anatomy 12244: the LSA's junction 9 mm before the LCCA's. Turning the bend in place at the LSA's rim, the
-    # expert stays caught there (the default before avoid_blind_push); pushing on while it turns, it glides past.
+    # expert stays caught there (the default before avoid_blind_push) or frees itself only later (how long it stays
+    # caught varies with the CPU's floating point: 104 steps on one machine, never within 150 on another);
+    # pushing on while it turns, it glides past sooner.
     env = NavigationEnv(EnvConfig(render=False, max_steps=400))
     assert ScriptedExpert(env).config.avoid_blind_push == 1.0
     reached, blind_pushes = _lcca_steps(env, ScriptedExpert(env), 12244, 150)
     assert reached is not None and blind_pushes > 0
     reached_turning_in_place, _ = _lcca_steps(env, ScriptedExpert(env, ExpertConfig(avoid_blind_push=0.0)), 12244, 150)
-    assert reached_turning_in_place is None
+    assert reached_turning_in_place is None or reached_turning_in_place > reached
