@@ -37,6 +37,7 @@ from model.shape.attention import (
     grid_to_frame,
 )
 from model.shape.bspline import tokens_to_curve
+from model.shape.fast_path import fast_model
 from model.shape.refine import RefineConfig, refine_tokens
 from model.shape.validity import judge, sigmoid, to_frame, wire_probability_map
 
@@ -108,8 +109,10 @@ class ShapePredictor:
         checkpoint_path: Path | None = None,
         refine: RefineConfig | None = DEFAULT_REFINE,
         image_check: bool = True,
+        fast: bool = False,
     ):
-        self.model = model.to(device).eval()
+        model = model.to(device).eval()
+        self.model = fast_model(model) if fast else model  # model/shape/fast_path.py: int8 encoder, folded convs
         self.refine = refine  # None: the network's spline as it is (model/shape/refine.py)
         self.image_check = image_check  # False: `valid` from the curve alone, without the image evidence
         self.checkpoint_path = checkpoint_path
@@ -121,15 +124,17 @@ class ShapePredictor:
     @classmethod
     def load(
         cls, path: str | Path | None = None, device: str = "cpu", refine: RefineConfig | None = DEFAULT_REFINE,
-        image_check: bool = True,
+        image_check: bool = True, fast: bool = False,
     ) -> ShapePredictor:
-        """From a checkpoint (default: the shipped static/splineformer_small.safetensors)."""
+        """From a checkpoint (default: the shipped static/splineformer_small.safetensors); `fast`: the CPU fast
+        path of model/shape/fast_path.py (outputs within its tested tolerance of the float model)."""
         if path is None:
             path = SHAPE_CHECKPOINT
         model, document = load_checkpoint(path, device=device)
         if document["model"] != "splineformer":
             raise ValueError(f"checkpoint {path} holds a {document['model']!r} model, not a SplineFormer")
-        return cls(model, document, device, checkpoint_path=Path(path), refine=refine, image_check=image_check)
+        return cls(model, document, device, checkpoint_path=Path(path), refine=refine, image_check=image_check,
+                   fast=fast)
 
     @property
     def image_size_px(self) -> int:

@@ -1,0 +1,79 @@
+"""A faster copy of a SplineFormer for CPU inference, with the same outputs within a tested tolerance.
+
+    fast = fast_model(model)                      # a new module; `model` is left as it is
+    ShapePredictor.load(fast=True)                # the same, inside the predictor
+
+Two changes, each measured against the float model in one run (model/shape/bench.py `stage_timings`):
+1. Convolutions (the tip CNN and, for the "real" preset, the conv stem): every Conv2d + BatchNorm2d pair folded
+   into one Conv2d (eval mode: the batch statistics are constants) and the weights and input in channels-last
+   layout, where oneDNN's CPU kernels are faster; float32 throughout, so the outputs match to rounding.
+2. Encoder: int8 dynamic quantization of its Linear layers (torch.ao.quantization.quantize_dynamic: weights int8,
+   activations quantised per batch). The decoder stays float: its cached step reads the raw weights
+   (layers.StepWeights), and it is the smaller part.
+
+Rejected, measured on this 2-core machine: torch.compile (about 60 s to compile, no faster than 1.), ONNX Runtime
+(not installed; not added as a dependency). tests/model/shape/test_fast_path.py holds the tolerance: on fixed
+simulator frames, tip within 0.5 px and curve within 1 px of the float model.
+"""
+
+from __future__ import annotations
+
+import copy
+import warnings
+
+import torch
+from torch import nn
+from torch.nn.utils.fusion import fuse_conv_bn_eval
+
+
+def fold_batch_norms(module: nn.Module) -> nn.Module:
+    """Every Conv2d directly followed by a BatchNorm2d inside an nn.Sequential -> one Conv2d (in place, eval)."""
+    for child in module.modules():
+        if not isinstance(child, nn.Sequential):
+            continue
+        for i in range(len(child) - 1):
+            if isinstance(child[i], nn.Conv2d) and isinstance(child[i + 1], nn.BatchNorm2d):
+                child[i] = fuse_conv_bn_eval(child[i].eval(), child[i + 1].eval())
+                child[i + 1] = nn.Identity()
+    return module
+
+
+class ChannelsLast(nn.Module):
+    """Runs `inner` (an image module) on its input in channels-last layout; calls through to its methods."""
+
+    def __init__(self, inner: nn.Module) -> None:
+        super().__init__()
+        self.inner = inner.to(memory_format=torch.channels_last)
+
+    def forward(self, image: torch.Tensor, *args, **kwargs):
+        return self.inner(image.contiguous(memory_format=torch.channels_last), *args, **kwargs)
+
+    def predict(self, image: torch.Tensor):
+        """TipPredictor.predict in channels-last layout."""
+        return self.inner.predict(image.contiguous(memory_format=torch.channels_last))
+
+    def __getattr__(self, name: str):
+        try:
+            return super().__getattr__(name)
+        except AttributeError:
+            return getattr(super().__getattr__("inner"), name)
+
+
+def quantize_linears(module: nn.Module) -> nn.Module:
+    """The module with its nn.Linear layers replaced by int8 dynamic-quantized ones (a new module)."""
+    with warnings.catch_warnings():  # torch.ao.quantization announces its move to torchao; it works as it is
+        warnings.simplefilter("ignore")
+        return torch.ao.quantization.quantize_dynamic(module, {nn.Linear}, dtype=torch.qint8)
+
+
+def fast_model(model: nn.Module, quantize_encoder: bool = True) -> nn.Module:
+    """A copy of a SplineFormer in eval mode with folded, channels-last convolutions and (by default) an int8
+    encoder; `generate`, `encode`, `pooled_features` and the rest work as on the original."""
+    fast = copy.deepcopy(model).eval()
+    fast.tip = ChannelsLast(fold_batch_norms(fast.tip))
+    if getattr(fast, "conv_stem", None) is not None:
+        fast.conv_stem = ChannelsLast(fold_batch_norms(fast.conv_stem))
+    if quantize_encoder:
+        fast.encoder = nn.ModuleList(quantize_linears(layer) for layer in fast.encoder)
+    fast.fast_path = {"folded_channels_last": True, "int8_encoder": quantize_encoder}
+    return fast
