@@ -5,15 +5,16 @@
                             |  moves: bounded command queue  (operator jogs, policy actions)
                             v
                   control process (robot + safety; for the simulator also the env, which renders frames)
-                            |  frames: bounded queue, stale ones dropped
-                            v
+                            |  frames: bounded queue, stale ones dropped   (every frame also to the GUI on its
+                            v                                               own latest-only queue: live view)
                   inference worker (shape model on every plane + policy)  --results-->  GUI process
 
 GUI callbacks only enqueue. One browser holds control, the others watch (console.sessions). If a worker
 dies the robot is stopped and the console says so. ConsoleApp puts the parts together and holds what the
 workers last reported; its threads are console.result_feed (inference results), console.status_feed
-(robot status, worker events), console.supervisor (dead workers, autonomy between frames, status widgets)
-and the mode-events thread here.
+(robot status, worker events), console.supervisor (dead workers, autonomy between frames, status widgets),
+console.live_feed (every live frame to the browsers, at the source's rate, apart from the model) and the
+mode-events thread here.
 """
 
 from __future__ import annotations
@@ -34,6 +35,7 @@ from console.gui.mode_panel import refresh_mode
 from console.gui.status_panel import refresh_status
 from console.inference_worker import AttentionWanted, PolicyDriving, PolicyPoke, PolicyTarget
 from console.joystick_bridge import start_bridge
+from console.live_feed import LiveFeed
 from console.liveness import CONTROL_PROCESS, StaleFrameHold, WorkerWatch, teleop_frame_hold
 from console.messages import (
     CancelMoves,
@@ -73,6 +75,7 @@ class ConsoleApp:
         self.frame_hold = StaleFrameHold(config.stale_frame_s)  # TELEOP holds still on a stale frame
         self.worker_watch = WorkerWatch()  # the workers' heartbeats (console.liveness, checked by the supervisor)
         self.timings = FrameTimings()
+        self.live_feed = LiveFeed(self)  # the live frames at the source's rate, apart from the model's path
         self.target = config.target
         self.seed = config.seed  # simulator: the current episode's anatomy
         # What the workers last reported (written by the feed threads, read by everyone).
@@ -131,7 +134,8 @@ class ConsoleApp:
         gc.collect()
         gc.freeze()  # everything loaded so far (viser, rerun, numpy) is never scanned again: short GC pauses
         for target, args, name in ((result_feed.run, (self,), "results"), (status_feed.run, (self,), "status"),
-                                   (supervisor.run, (self,), "supervisor"), (self._mode_event_loop, (), "mode-events")):
+                                   (supervisor.run, (self,), "supervisor"), (self._mode_event_loop, (), "mode-events"),
+                                   (self.live_feed.run, (), "live-frames")):
             thread = threading.Thread(target=target, args=args, name=name, daemon=True)
             thread.start()
             self._threads.append(thread)
@@ -342,9 +346,9 @@ class ConsoleApp:
         self._warn(f"new recording: {self.run_path}")
 
     def _worker_failed(self, message: str) -> None:
+        self.press_stop(message)  # first: whoever sees worker_dead set may rely on the stop
         if self.worker_dead is None:
             self.worker_dead = message
-        self.press_stop(message)
         self._warn(message)
 
     def _recorder_warning(self, text: str) -> None:
@@ -406,6 +410,7 @@ class ConsoleApp:
 
     def _on_disconnect(self, client) -> None:
         was_controller = self.browsers.remove(client)
+        self.live_feed.stats.forget_client(client.client_id)
         self.attention_overlay_changed()
         if was_controller:
             self.modes.fault("controlling browser disconnected")

@@ -3,10 +3,12 @@ each worker's main loop), TELEOP's hold on a stale frame, and the controlling br
 
 Limits, from the longest gaps between beats measured on the shared 2-core development machine (load average
 7-11, real simulator and shipped models; see docs/design.md "Liveness"):
-- control process 0.8 s (longest gap seen 0.47 s; 0.89 s with the console itself under `nice -n 10`): a hung
-  loop is latched within 0.85 s (checked every 50 ms), so the robot is still within 1 s; a loop starved of CPU
-  that long latches a false STOP, which only holds the robot still. A new simulator episode (~4.5 s of MuJoCo
-  and renderer setup in the loop, the robot IDLE) announces itself with `Heartbeat.pause`.
+- control process 1.5 s (longest gap seen 0.47 s; 0.89 s with the console itself under `nice -n 10`, and
+  false latches at 0.8 s once the page drew 20 frames/s on the loaded machine). The latch tells the operator; it
+  cannot reach a robot whose owner hangs, and need not: a hung simulator does not move, and GRBL runs out of what
+  the driver keeps queued (at most 1 mm / 6 deg) within tens of ms (the fault suite measures it). A new simulator
+  episode (~4.5 s of MuJoCo and renderer setup in the loop, the robot IDLE) announces itself with
+  `Heartbeat.pause`.
 - inference worker 3 s (longest gap seen 0.85 s; 1.85 s niced): a hung model already holds the robot still
   through the stale-frame rules (0.5 s, autonomy and TELEOP), so the latch may wait out a slow model forward
   rather than stop a working console.
@@ -29,7 +31,7 @@ if TYPE_CHECKING:
 
 CONTROL_PROCESS = "control process"
 INFERENCE_WORKER = "inference worker"
-WORKER_LIMITS_S = {CONTROL_PROCESS: 0.8, INFERENCE_WORKER: 3.0}
+WORKER_LIMITS_S = {CONTROL_PROCESS: 1.5, INFERENCE_WORKER: 3.0}
 NEW_EPISODE_PAUSE_S = 30.0  # a new simulator episode blocks the control loop this long at most
 _lost_connections: weakref.WeakSet = weakref.WeakSet()  # controllers' connections already handled as lost
 

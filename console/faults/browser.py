@@ -17,6 +17,7 @@ import time
 from console.viser_wire import ViserWireClient
 
 JOG_HZ = 20.0  # as the console's hold-to-jog buttons
+MODE_BUTTONS = {"teleop": "TELEOP", "autonomy": "AUTONOMOUS"}
 FLOOD_LABELS = ("TELEOP", "AUTONOMOUS", "IDLE (hold still)", "Reset stop", "Take control", "Advance")
 
 
@@ -48,10 +49,10 @@ def main(argv: list[str] | None = None) -> int:
     client.uuid("Advance", timeout_s=30.0)  # the page is there
     done = threading.Event()
     if args.drive == "teleop":
-        client.click("TELEOP")
+        client.click(MODE_BUTTONS["teleop"])
         threading.Thread(target=_hold, args=(client, "Advance", JOG_HZ, done), daemon=True).start()
     elif args.drive == "autonomy":
-        client.click("AUTONOMOUS")
+        client.click(MODE_BUTTONS["autonomy"])
     if args.flood > 0:
         threading.Thread(target=_flood, args=(client, args.flood, done), daemon=True).start()
     print("ready", flush=True)
@@ -61,8 +62,8 @@ def main(argv: list[str] | None = None) -> int:
             pressed_s = time.monotonic()  # CLOCK_MONOTONIC: the same clock in every process of this machine
             client.click("STOP")
             print(f"pressed {pressed_s:.6f}", flush=True)
-        elif command in ("autonomy", "teleop"):  # again: the first click may have come before the console could
-            client.click(command.upper())
+        elif command in MODE_BUTTONS:  # again: the first click may have come before the console could take it
+            client.click(MODE_BUTTONS[command])
             print("ok", flush=True)
         elif command == "quit":
             break

@@ -101,8 +101,14 @@ def click_flood(run) -> float:
     return run.operator.press_stop()
 
 
+# The simulator moves in physics steps of 0.1 s of simulated time: STOP latches in the control process at once
+# (no new step starts), and the step under way completes. A STOP on the simulator is still within that step plus
+# the 50 ms a STOP may take; on the robot (the fake GRBL board) within 50 ms.
+SIM_STOP_S = 0.05 + 0.1
+
 FAULTS: tuple[Fault, ...] = (
-    Fault("STOP press", "sim", "autonomy", stop_press, r"STOP pressed", 0.05, "STOP clicked while the policy drives"),
+    Fault("STOP press", "sim", "autonomy", stop_press, r"STOP pressed", SIM_STOP_S,
+          "STOP clicked while the policy drives; the physics step under way completes"),
     Fault("STOP press", "grbl", "teleop", stop_press, r"STOP pressed", 0.05, "STOP clicked mid-jog"),
     Fault("serial unplug mid-jog", "grbl", "teleop", serial_unplug, r"(?i)robot.*(lost|disconnect)|serial",
           description="the pty closes while the operator jogs"),
@@ -127,6 +133,6 @@ FAULTS: tuple[Fault, ...] = (
           description="the model answers NaN and still says valid"),
     Fault("joystick unplugged", "sim", "joystick", joystick_unplugged, r"joystick lost",
           description="the game controller disappears while its dead-man is held"),
-    Fault("150 clicks/s", "sim", "teleop", click_flood, r"STOP pressed", 0.05,
+    Fault("150 clicks/s", "sim", "teleop", click_flood, r"STOP pressed", SIM_STOP_S,
           "a watching browser clicks every control 150 times a second; then the operator presses STOP"),
 )

@@ -178,6 +178,21 @@ def recorded_frames(path: Path | None) -> int | None:
         return None
 
 
+def bring_wire_into_view(app, timeout_s: float = 120.0) -> None:
+    """As an operator does before handing over: jog the wire in (TELEOP) until the shape model sees it on every
+    plane (autonomy refuses while it does not: at the access the wire is not yet in the field of view)."""
+    deadline = time.monotonic() + timeout_s
+    app.modes.request_teleop()
+    while time.monotonic() < deadline:
+        result = app.latest_result
+        if result is not None and result.predictions and all(p.valid for p in result.predictions.values()):
+            app.modes.request_idle("the wire is in view")
+            return
+        app.operator_move((1.0, 0.0), "fault suite: bring the wire into view")
+        time.sleep(0.05)
+    raise TimeoutError(f"the shape model never saw the wire within {timeout_s:.0f} s of jogging")
+
+
 def run_fault(fault: Fault, workdir: Path, factories: dict | None = None) -> FaultRow:
     workdir.mkdir(parents=True, exist_ok=True)
     small_fs = pad = world = operator = proxy = None
@@ -207,6 +222,9 @@ def run_fault(fault: Fault, workdir: Path, factories: dict | None = None) -> Fau
             pad.button(RIGHT_SHOULDER)
             pad.axis(LEFT_Y, -1.0)
         else:
+            if fault.drive == "autonomy":
+                bring_wire_into_view(app)
+                started_s = time.monotonic()
             operator = BrowserProcess(url, world.origin, fault.drive)
         run = Run(world, operator, proxy, pad, small_fs)
         deadline = time.monotonic() + 120.0

@@ -59,8 +59,14 @@ class RawClient(ViserWireClient):
     """console.viser_wire's client on the test console (over TLS unless told otherwise), with the passcode box."""
 
     def __init__(self, port: int, origin: str | None, tls: ssl.SSLContext | None, scheme: str = "wss") -> None:
-        super().__init__(f"{scheme}://127.0.0.1:{port}", origin=origin, ssl_context=tls if scheme == "wss" else None,
-                         open_timeout_s=20.0)
+        url, context = f"{scheme}://127.0.0.1:{port}", tls if scheme == "wss" else None
+        try:
+            super().__init__(url, origin=origin, ssl_context=context, open_timeout_s=20.0)
+        except websockets.exceptions.InvalidMessage:
+            # Under load the server now and then closes a TLS upgrade before answering (about 1 in 100 in this
+            # module on the loaded 2-core machine, never refused, never seen outside pytest); viser's page
+            # reconnects by itself, so this client tries once more as the page would.
+            super().__init__(url, origin=origin, ssl_context=context, open_timeout_s=20.0)
 
     def try_passcode(self, typed: str) -> None:
         self.set_value("Passcode", typed)
