@@ -57,8 +57,9 @@ class ConsoleConfig:
     stale_frame_s: float = 0.5  # AUTONOMOUS stops when the newest processed frame is older than this
     min_confidence: float = 0.5  # AUTONOMOUS holds still below this EOS confidence ...
     max_bad_predictions: int = 3  # ... and stops after this many invalid/low-confidence frames in a row
-    display_size_px: int = 384  # frames are shown at this height in the browser (the simulator renders 256 px;
-    # 384 keeps the overlay lines crisp and cut frame -> browser by ~20 ms against 512 on the loaded 2-core box)
+    display_size_px: int = 256  # live planes travel at most at max(source height, this) per plane (no larger than
+    # the window shows them; the browser scales them up): a 256-px simulator frame at 256 px, not at 384, leaves
+    # Chromium without a GPU the time to show 20 frames/s (console/gui/main_view.py)
     seed: int = 500000  # simulator: first anatomy seed (as `navigate`: anatomies never used in training)
     target: str = "bca"  # first target
     wire: str = "angled"  # simulator wire

@@ -20,6 +20,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from common.agent import AgentRefusal, Observation
+from console.live_frames import screen_copy
 from console.messages import FrameMsg, InferenceResult, PlanePrediction, WorkerEvent, to_frame_msg
 from console.signals import Heartbeat, SharedFlag, run_worker
 from hardware.frames import FrameSourceEnded
@@ -40,7 +41,10 @@ class InferenceConfig:
     source: str = "sim"  # "sim" (frames from the control process) or a source spec (see hardware.sources)
     attention_size_px: int = 64  # attention maps are sent to the GUI at this coarse size (uint8)
     attention_every_s: float = 1.0  # attention maps once per this for the recording (every frame while shown)
-    torch_threads: int = 1  # CPU threads for torch in this worker
+    # CPU threads for torch (and OpenCV) here: on 2 cores the model keeps one, the simulator and web server share
+    # the other (their OpenCV pools are one thread: console.control.loop.set_control_threads); docs/results.md
+    torch_threads: int = 1
+    fast_model: bool = True  # model/shape/fast_path.py (int8 encoder, folded channels-last convs; tested tolerance)
     predictor_factory: object = None  # tests only: picklable callable(InferenceConfig) -> predictor
     policy_factory: object = None  # tests only: picklable callable(InferenceConfig) -> policy runner
 
@@ -96,6 +100,7 @@ class InferenceChannels:
     position: object  # RawArray("d", 3) written by the control process: advance_mm, rotate_deg, known
     frame_request: object = None  # console.signals.WakeFlag: set when the worker wants the next simulator frame
     heartbeat: object = None  # console.signals.Heartbeat: stamped by the main loop every frame (console.liveness)
+    display_frames: object = None  # mp.Queue of LiveFrame to the GUI: a live source's every frame (latest only)
 
 
 def make_inference_channels(ctx, frames) -> InferenceChannels:
@@ -163,7 +168,7 @@ def load_predictor(config: InferenceConfig):
         return config.predictor_factory(config)
     from model.shape.predictor import ShapePredictor  # torch loads in the worker process only
 
-    return ShapePredictor.load(config.checkpoint)
+    return ShapePredictor.load(config.checkpoint, fast=config.fast_model)
 
 
 def observation_of(frame: FrameMsg, raw: dict, position: tuple[float, float] | None) -> Observation:
@@ -224,7 +229,8 @@ def _event(channels: InferenceChannels, kind: str, message: str) -> None:
 
 
 class _SourceReader(threading.Thread):
-    """Reads a video file / image folder / capture device into a one-slot local queue (newest wins)."""
+    """Reads a video file / image folder / capture device into a one-slot local queue (newest wins), and
+    sends every frame to the screen on its own path (channels.display_frames), whether the model is busy or not."""
 
     def __init__(self, spec: str, channels: InferenceChannels) -> None:
         super().__init__(name="frame-source", daemon=True)
@@ -249,7 +255,10 @@ class _SourceReader(threading.Thread):
                 except OSError as error:
                     _event(self.channels, "source_ended", f"source {self.spec} failed: {error}")
                     return
-                _put_latest(self.latest, to_frame_msg(frame))
+                message = to_frame_msg(frame)
+                _put_latest(self.latest, message)
+                if self.channels.display_frames is not None:
+                    _put_latest(self.channels.display_frames, screen_copy(message))
 
     def get(self, timeout: float):
         return self.latest.get(timeout=timeout)
@@ -312,9 +321,11 @@ class InferenceLoop:
             self.channels.heartbeat.beat()
 
     def run(self) -> None:
+        import cv2
         import torch
 
         torch.set_num_threads(self.config.torch_threads)
+        cv2.setNumThreads(self.config.torch_threads)  # the refinement and image check's blurs and resizes
         self.predictor = load_predictor(self.config)
         if self.config.use_policy:
             try:

@@ -147,6 +147,15 @@ class FrameMsg:
 
 
 @dataclass(frozen=True)
+class LiveFrame:
+    """A frame on its way to the screen (console.live_feed), apart from the model's path: every frame the
+    source produces, on a bounded latest-only queue. A large frame travels downscaled (console.live_frames)."""
+
+    frame: FrameMsg  # its target_px / route_px stay in the source's pixels
+    image_scale: float = 1.0  # the images' pixels per source pixel (1.0: as the source made them)
+
+
+@dataclass(frozen=True)
 class PlanePrediction:
     """The shape model's answer for one plane, made small enough to pass between processes."""
 

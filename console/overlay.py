@@ -21,6 +21,7 @@ RED = (40, 40, 255)
 CYAN = (255, 230, 0)
 GREY = (160, 160, 160)
 ROUTE = (140, 120, 0)  # dim cyan: the planned route under the target marker
+DIM_ALPHA = 0.35  # an overlay older than console.live_feed.OVERLAY_DIM_AFTER_S is drawn at this opacity
 
 
 @dataclass(frozen=True)
@@ -83,21 +84,29 @@ def render_plane(
     options: OverlayOptions,
     label: str = "",
     route_px: np.ndarray | None = None,  # (R, 2) planned route to the target
+    *,
+    size_px: int | None = None,  # the output's height (None: options.display_size_px)
+    px_scale: float = 1.0,  # the image's pixels per pixel of the coordinates (a downscaled live frame: < 1)
+    dim: bool = False,  # the prediction is older than the frame by more than the dimming limit: drawn faintly
+    note: str = "",  # a second line under the label (the overlay's age)
 ) -> np.ndarray:
-    """(S, S*W/H, 3) uint8 BGR for the browser, S = options.display_size_px."""
+    """(S, S*W/H, 3) uint8 BGR for the browser, S = size_px. The target and route are the frame's own marks;
+    the prediction (attention, spline, control points, tip) may come from an older frame (`dim`, `note`)."""
     h, w = image.shape[:2]
-    scale = options.display_size_px / float(h)
-    size = (max(1, int(round(w * scale))), options.display_size_px)
+    out_h = int(size_px or options.display_size_px)
+    scale = out_h / float(h)
+    size = (max(1, int(round(w * scale))), out_h)
     bgr = cv2.cvtColor(cv2.resize(image, size, interpolation=cv2.INTER_LINEAR), cv2.COLOR_GRAY2BGR)
+    fade = DIM_ALPHA if dim else 1.0
     if prediction is not None and options.show_attention:
         heat = attention_for(prediction, options.attention_map)
         if heat is not None:
             heat = cv2.resize(heat, size, interpolation=cv2.INTER_LINEAR)
             colour = cv2.applyColorMap(heat, cv2.COLORMAP_JET)
-            alpha = float(np.clip(options.attention_opacity, 0.0, 1.0))
+            alpha = float(np.clip(options.attention_opacity, 0.0, 1.0)) * fade
             bgr = cv2.addWeighted(colour, alpha, bgr, 1.0 - alpha, 0.0)
     shift = 4  # sub-pixel drawing: coordinates in 1/16 px
-    k = scale * (1 << shift)
+    k = scale * px_scale * (1 << shift)
     if route_px is not None and len(route_px) >= 2 and np.all(np.isfinite(route_px)):
         pts = np.round(np.asarray(route_px, float) * k).astype(np.int32).reshape(-1, 1, 2)
         cv2.polylines(bgr, [pts], False, ROUTE, 1, cv2.LINE_AA, shift)
@@ -110,17 +119,27 @@ def render_plane(
         cv2.line(bgr, (c[0], c[1] - 2 * r), (c[0], c[1] - r // 2), CYAN, 1, cv2.LINE_AA, shift)
         cv2.line(bgr, (c[0], c[1] + r // 2), (c[0], c[1] + 2 * r), CYAN, 1, cv2.LINE_AA, shift)
     if prediction is not None and options.show_spline:
-        colour = GREEN if prediction.valid else GREY
-        curve = prediction.curve_px
-        if len(curve) >= 2 and np.all(np.isfinite(curve)):
-            pts = np.round(curve * k).astype(np.int32).reshape(-1, 1, 2)
-            cv2.polylines(bgr, [pts], False, colour, 2, cv2.LINE_AA, shift)
-        for p in prediction.control_points_px:
-            if np.all(np.isfinite(p)):
-                cv2.circle(bgr, tuple(int(v) for v in np.round(p * k)), 3 << shift, YELLOW, 1, cv2.LINE_AA, shift)
-        if np.all(np.isfinite(prediction.tip_px)):
-            cv2.circle(bgr, tuple(int(v) for v in np.round(prediction.tip_px * k)), 5 << shift, RED, -1,
-                       cv2.LINE_AA, shift)
+        marks = bgr.copy() if dim else bgr
+        _draw_prediction(marks, prediction, k, shift)
+        if dim:
+            bgr = cv2.addWeighted(marks, fade, bgr, 1.0 - fade, 0.0)
     if label:
         cv2.putText(bgr, label, (8, 20), cv2.FONT_HERSHEY_SIMPLEX, 0.55, (255, 255, 255), 1, cv2.LINE_AA)
+    if note:
+        cv2.putText(bgr, note, (8, 40), cv2.FONT_HERSHEY_SIMPLEX, 0.5, GREY if dim else YELLOW, 1, cv2.LINE_AA)
     return bgr
+
+
+def _draw_prediction(bgr: np.ndarray, prediction: PlanePrediction, k: float, shift: int) -> None:
+    """Spline, control points and tip onto `bgr` (S, W, 3), coordinates times `k` (1/2**shift px)."""
+    colour = GREEN if prediction.valid else GREY
+    curve = prediction.curve_px
+    if len(curve) >= 2 and np.all(np.isfinite(curve)):
+        pts = np.round(curve * k).astype(np.int32).reshape(-1, 1, 2)
+        cv2.polylines(bgr, [pts], False, colour, 2, cv2.LINE_AA, shift)
+    for p in prediction.control_points_px:
+        if np.all(np.isfinite(p)):
+            cv2.circle(bgr, tuple(int(v) for v in np.round(p * k)), 3 << shift, YELLOW, 1, cv2.LINE_AA, shift)
+    if np.all(np.isfinite(prediction.tip_px)):
+        cv2.circle(bgr, tuple(int(v) for v in np.round(prediction.tip_px * k)), 5 << shift, RED, -1,
+                   cv2.LINE_AA, shift)

@@ -1,7 +1,7 @@
 """The console's results thread: each InferenceResult from the inference worker, in order.
 
-Per result: remember it, time it, let the policy drive (in AUTONOMOUS), show it in every watching browser,
-record it.
+Per result: remember it, time it, let the policy drive (in AUTONOMOUS), hand it to the live view for its
+overlay (console.live_feed: the live frames themselves come apart, at the source's rate), record it.
 """
 
 from __future__ import annotations
@@ -12,7 +12,6 @@ import time
 from typing import TYPE_CHECKING
 
 from console.autonomy import PolicyAnswer
-from console.gui.frame_view import show_result
 from console.inference_worker import PolicyPoke
 from console.messages import InferenceResult
 from console.modes import Mode
@@ -50,9 +49,9 @@ def apply_result(app: ConsoleApp, result: InferenceResult) -> None:
         app.planes = tuple(sorted(result.frame.images, key=lambda p: (p != "ap", p)))
     autonomy_step(app, result, received_s)
     command = app.take_last_command()
-    watching = [s for s in app.browsers.watching() if s.widgets is not None]
-    show_result(watching, result, app.planes, app.target, app.config.jpeg_quality)
-    display_ms = app.timings.frame_shown(result, received_s, time.monotonic()) if watching else None
+    app.live_feed.result_arrived(result, received_s)
+    live = app.timings.live_latency_ms
+    display_ms = live[-1] if live else None  # what the operator sees now: the newest live frame's latency
     if app.recorder is not None:
         status = app.latest_status
         action, source = command if command is not None else ((0.0, 0.0), "none")

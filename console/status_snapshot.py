@@ -42,7 +42,9 @@ def status_snapshot(app: ConsoleApp) -> dict:
         "recording": str(app.run_path) if app.run_path else None,
         "frames_recorded": app.recorder.frames_recorded if app.recorder else 0,
         "stop_latency_ms": list(app.timings.stop_latency_ms),
-        "display_latency_ms": list(app.timings.display_latency_ms),
+        "display_latency_ms": list(app.timings.display_latency_ms),  # overlays: their frame -> handed to viser
+        "live_latency_ms": list(app.timings.live_latency_ms),  # live frames: acquired -> handed to viser
+        **app.live_feed.stats.snapshot(),  # live_fps, overlay_fps, display_bytes_per_s (client id -> B/s), ...
         "warnings": [w for _, w in app.warnings],
         "worker_dead": app.worker_dead,
         "target": app.target,

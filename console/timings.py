@@ -6,7 +6,7 @@ from __future__ import annotations
 import time
 from collections import deque
 
-from console.messages import InferenceResult, StopAck
+from console.messages import FrameMsg, InferenceResult, StopAck
 
 # The parts of frame -> web server, in the order of each FrameTimings.frame_path_ms entry.
 PATH_PARTS = ("wait_for_model", "model", "policy", "to_gui", "gui")
@@ -28,6 +28,11 @@ class FrameTimings:
         self.frame_wall_s: dict[int, float] = {}  # frame_id -> wall-clock acquisition time
         self.frame_shown_wall_s: dict[int, float] = {}  # frame_id -> wall-clock time handed to viser
         self.stop_latency_ms: deque = deque(maxlen=50)  # STOP pressed -> the control process latched it
+        # The live path (console.live_feed), apart from the model's: per live frame handed to viser.
+        self.live_latency_ms: deque = deque(maxlen=400)  # acquired -> handed to viser
+        self.live_frame_wall_s: dict[int, float] = {}  # frame_id -> wall-clock acquisition time
+        self.live_shown_wall_s: dict[int, float] = {}  # frame_id -> wall-clock time handed to viser
+        self._last_live_id: int | None = None
         self.stop_acks: deque = deque(maxlen=100)  # StopAck from the control process
 
     def result_received(self, result: InferenceResult, received_s: float, previous_s: float | None) -> None:
@@ -54,13 +59,26 @@ class FrameTimings:
         _drop_oldest(self.frame_shown_wall_s)
         return display_ms
 
+    def live_shown(self, frame: FrameMsg, shown_s: float) -> None:
+        """A live frame was handed to viser at `shown_s` (console.live_feed)."""
+        if frame.frame_id == self._last_live_id:
+            return  # drawn again with a newer overlay: its latency was counted
+        self._last_live_id = frame.frame_id
+        self.live_latency_ms.append((shown_s - frame.acquired_s) * 1e3)
+        now_wall_s = time.time()
+        self.live_frame_wall_s[frame.frame_id] = now_wall_s - (shown_s - frame.acquired_s)
+        self.live_shown_wall_s[frame.frame_id] = now_wall_s
+        _drop_oldest(self.live_frame_wall_s)
+        _drop_oldest(self.live_shown_wall_s)
+
     def stop_acknowledged(self, ack: StopAck) -> None:
         self.stop_acks.append(ack)
         self.stop_latency_ms.append((ack.seen_s - ack.event_set_s) * 1e3)
 
     def clear_frame_stats(self) -> None:
         """Forget the frame latencies so far (a benchmark starts measuring)."""
-        for values in (self.display_latency_ms, self.model_latency_ms, self.frame_path_ms, self.result_gap_ms):
+        for values in (self.display_latency_ms, self.model_latency_ms, self.frame_path_ms, self.result_gap_ms,
+                       self.live_latency_ms):
             values.clear()
 
 

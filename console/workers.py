@@ -49,6 +49,7 @@ class WorkerProcesses:
             check_source(cfg.source)  # a bad --source or absent capture device fails here, before anything starts
         self.inference_channels = make_inference_channels(self.ctx, self.channels.frames)
         self.inference_channels.position = self.channels.position
+        self.inference_channels.display_frames = self.channels.display_frames  # a live source's frames, too
         if cfg.source == "sim":
             self.inference_channels.frame_request = self.channels.frame_request
         self._inference_config = InferenceConfig(
@@ -102,6 +103,6 @@ class WorkerProcesses:
         """Let the interpreter exit without flushing pipes nobody reads any more."""
         for q in (self.channels.commands, self.inference_channels.commands, self.channels.status,
                   self.channels.events, self.channels.frames, self.inference_channels.results,
-                  self.inference_channels.events):
+                  self.inference_channels.events, self.channels.display_frames):
             with contextlib.suppress(Exception):
                 q.cancel_join_thread()

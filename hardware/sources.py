@@ -8,6 +8,8 @@ Source specs (the console's `--source`):
     DIR                     a folder of images, replayed in name order at `fps`; files named
                             `<plane>_<n>.<ext>` (e.g. the simulator's `ap_0031.png`, `lat_0031.png`)
                             are grouped by n into bi-planar frames
+    DIR with ap.mp4, lat.mp4  a bi-planar video: one video per plane, in step (hardware.plane_videos)
+    loop:SPEC               a video or folder source replayed in a loop (frame numbers keep counting)
     capture:N               an OpenCV capture device by index (e.g. a frame grabber)
     capture:/dev/videoN     an OpenCV capture device by path
     capture:N,M             two devices: a bi-planar system (AP from the first, LAT from the second)
@@ -205,8 +207,14 @@ def _device(text: str, spec: str) -> int | str:
 
 
 def parse_source(spec: str) -> tuple[str, object]:
-    """('sim', '') | ('video', path) | ('folder', path) | ('capture', index or path) | ('capture2', (a, b))."""
+    """('sim', '') | ('video', path) | ('videos', path) | ('folder', path) | ('capture', index or path) |
+    ('capture2', (a, b)); a `loop:` spec gives ('loop', (kind, value)) of the spec after it."""
     spec = str(spec).strip()
+    if spec.startswith("loop:"):
+        kind, value = parse_source(spec[len("loop:"):])
+        if kind not in ("video", "videos", "folder"):
+            raise ValueError(f"--source {spec}: only a video or a folder can be replayed in a loop")
+        return "loop", (kind, value)
     if spec in ("", "sim"):
         return "sim", ""
     if spec.startswith("capture:"):
@@ -219,7 +227,9 @@ def parse_source(spec: str) -> tuple[str, object]:
         return "capture", _device(rest, spec)
     path = Path(spec)
     if path.is_dir():
-        return "folder", str(path)
+        from hardware.plane_videos import plane_videos
+
+        return ("videos" if plane_videos(path, VIDEO_SUFFIXES) else "folder"), str(path)
     if path.suffix.lower() in VIDEO_SUFFIXES:
         if not path.is_file():
             raise FileNotFoundError(f"--source {spec}: video file not found")
@@ -262,10 +272,17 @@ def check_source(spec: str) -> tuple[str, object]:
 
 def open_source(spec: str) -> FrameSource:
     kind, value = parse_source(spec)
+    loop = kind == "loop"
+    if loop:
+        kind, value = value
     if kind == "video":
-        return VideoFileSource(value)
+        return VideoFileSource(value, loop=loop)
+    if kind == "videos":
+        from hardware.plane_videos import PlaneVideosSource, plane_videos
+
+        return PlaneVideosSource(plane_videos(Path(value), VIDEO_SUFFIXES), loop=loop)
     if kind == "folder":
-        return ImageFolderSource(value)
+        return ImageFolderSource(value, loop=loop)
     if kind == "capture":
         return CaptureSource(value)
     if kind == "capture2":

@@ -24,6 +24,7 @@ class ControlChannels:
     position: object  # RawArray("d", 3): advance_mm, rotate_deg, known (read by the inference worker)
     frame_request: object = None  # console.signals.WakeFlag: the model wants the next frame (frames_on_demand)
     heartbeat: object = None  # console.signals.Heartbeat: stamped by the control loop every tick (console.liveness)
+    display_frames: object = None  # mp.Queue of LiveFrame to the GUI: every frame, for the screen (latest only)
 
 
 def make_channels(ctx=None, frame_queue_size: int = 2) -> ControlChannels:
@@ -40,6 +41,7 @@ def make_channels(ctx=None, frame_queue_size: int = 2) -> ControlChannels:
         position=ctx.RawArray("d", 3),
         frame_request=WakeFlag(ctx),
         heartbeat=Heartbeat(ctx),
+        display_frames=ctx.Queue(maxsize=2),
     )
 
 

@@ -16,7 +16,7 @@ class ControlConfig:
     rate_hz: float | None = None  # control ticks per second (None: the simulator's real time, 20 for GRBL)
     max_command_age_s: float = 0.3  # move requests older than this are ignored (watchdog)
     publish_frames: bool = True  # simulator only: render and publish frames (False when another source is used)
-    fluoro_fps: float = 20.0  # simulator only: fluoroscopy frames per second (at most, with frames_on_demand)
+    fluoro_fps: float = 20.0  # simulator only: frames per second to the screen (the model takes the next when free)
     frames_on_demand: bool = False  # simulator only: acquire a frame when the model asks for one (no queue wait)
     settle_ticks: int = 3  # simulator only: physics keeps running this many ticks after the last move
     policy_wait_s: float = 0.3  # simulator autonomy: how long a tick waits for the policy's answer

@@ -30,6 +30,7 @@ from console.messages import (
     ControlStatus,
     FrameMsg,
     HaltRobot,
+    LiveFrame,
     MoveRequest,
     NewEpisode,
     ResetStop,
@@ -76,6 +77,7 @@ class ControlLoop:
         self.status_out = channels.status
         self.events_out = channels.events
         self.frames_out = channels.frames
+        self.display_out = channels.display_frames  # every frame, for the screen (None: nobody shows them)
         self.stop_event = channels.stop_event
         self.stop_time = channels.stop_time
         self.shutdown_event = channels.shutdown
@@ -218,10 +220,18 @@ class ControlLoop:
         return request
 
     def _publish(self, item) -> None:
+        """A plant's frame (FrameMsg: for the model and the screen; LiveFrame: the screen only) or event."""
         if isinstance(item, FrameMsg):
             put_latest(self.frames_out, item)
+            self._show(LiveFrame(item))
+        elif isinstance(item, LiveFrame):
+            self._show(item)
         else:
             put_nowait(self.events_out, item)
+
+    def _show(self, live: LiveFrame) -> None:
+        if self.display_out is not None:
+            put_latest(self.display_out, live)
 
     def run(self) -> None:
         self.plant = make_plant(self.config)
@@ -294,6 +304,7 @@ class ControlLoop:
             put_nowait(self.events_out, WorkerEvent("control", "warning", note))
         if result.frame is not None:
             put_latest(self.frames_out, result.frame)
+            self._show(LiveFrame(result.frame))
         if result.advance_mm is not None and result.rotate_deg is not None:
             self.position[0], self.position[1], self.position[2] = result.advance_mm, result.rotate_deg, 1.0
         else:
@@ -316,4 +327,14 @@ class ControlLoop:
 
 def control_main(config: ControlConfig, channels: ControlChannels) -> None:
     """Process entry point (spawn). Any failure is reported on the events queue before the process exits."""
+    set_control_threads()
     run_worker(lambda: ControlLoop(config, channels).run(), channels, "control", "control process failed")
+
+
+def set_control_threads() -> None:
+    """One OpenCV thread for the simulator's renderer: on a 2-core machine the shape model (the inference
+    worker, InferenceConfig.torch_threads) keeps one core and this process and the web server share the other,
+    instead of OpenCV's pool spreading each render over both (docs/results.md, benchmarks/model_threads.py)."""
+    import cv2
+
+    cv2.setNumThreads(1)

@@ -11,7 +11,7 @@ import numpy as np
 
 from console.control.config import ControlConfig
 from console.control.plant import SafetyPlant, TickResult
-from console.messages import FrameMsg, WorkerEvent
+from console.messages import FrameMsg, LiveFrame, WorkerEvent
 from hardware.robot import MAX_ADVANCE_MM_PER_STEP, MAX_ROTATE_DEG_PER_STEP
 from hardware.safety import SafetyConfig, SafetyLayer
 from hardware.sim.env import EnvConfig, NavigationEnv
@@ -81,7 +81,8 @@ class SimPlant(SafetyPlant):
         self._renderer = None
         self._frame_thread: threading.Thread | None = None
         self._frame_id = 0
-        self._published_step: tuple | None = None  # (episode, step) whose env frame was published
+        self._published_step: tuple | None = None  # (episode, step) whose env frame went to the model
+        self._displayed_step: tuple | None = None  # (episode, step) whose env frame went to the screen
         self._safety_seen_s = -1e18
         self._episode = 0
         self._new_state = threading.Event()
@@ -161,11 +162,15 @@ class SimPlant(SafetyPlant):
         )
 
     # --- fluoroscope (its own thread) ------------------------------------------------------------------
-    def render_frame(self) -> FrameMsg:
+    def render_frame(self, for_model: bool = True) -> FrameMsg:
+        """The next frame: the env's own frame of a new step once for the model (and once for the screen
+        only, `for_model` False), else the same wire state rendered again with fresh noise and dose."""
         snap = self.snapshot
         key = (self._episode, snap.step_index)
-        if key != self._published_step and snap.step_images:
-            self._published_step = key  # the env's own frame of this step, once
+        if key != (self._published_step if for_model else self._displayed_step) and snap.step_images:
+            if for_model:
+                self._published_step = key  # the env's own frame of this step, once
+            self._displayed_step = key
             images, target_px = snap.step_images, snap.step_target_px
         else:
             views = snap.renderer.render(snap.wire_mm, contrast=snap.contrast, rng=snap.rng)
@@ -196,8 +201,9 @@ class SimPlant(SafetyPlant):
         """Acquire frames until `shutdown` is set; `publish(FrameMsg)` must not block.
 
         request None: free-running at `fluoro_fps`. request (a console.signals.WakeFlag the model sets when
-        it wants the next frame): one frame per request, at most `fluoro_fps` a second; a physics step's own
-        frame goes out as soon as it is wanted.
+        it wants the next frame): a frame every 1/`fluoro_fps` s for the screen (LiveFrame) whether or not the
+        model is ready; a requested one (FrameMsg: the model's and the screen's) is the next of these, and a
+        physics step's own frame goes to the model as soon as it is wanted.
         """
         if not self.config.publish_frames:
             return
@@ -220,16 +226,28 @@ class SimPlant(SafetyPlant):
                     next_s = time.monotonic()  # behind, or a physics step just ended: acquire now
 
         def on_demand() -> None:
-            last_s = -1e9
+            next_s = time.monotonic()
             while not shutdown.is_set():
-                if not request.wait(timeout=0.1):
-                    continue  # nobody wants a frame yet
-                delay = last_s + period_s - time.monotonic()
-                if delay > 0 and not self._step_frame_pending():
-                    self._new_state.wait(delay)  # the rate cap; a physics step ending meanwhile is shown at once
+                wanted = request.is_set()
+                wait_s = min(next_s - time.monotonic(), 0.1)
+                if wait_s > 0 and not (wanted and self._step_frame_pending()):
+                    if not wanted:
+                        request.wait(timeout=wait_s)  # the model asking is looked at at once
+                    elif self._new_state.wait(wait_s) and not self._step_frame_pending():
+                        self._new_state.clear()  # a state the screen already showed: no reason to hurry
+                    continue  # the frame rate's tick, or a physics step's frame the model waits for
+                next_s = time.monotonic() + period_s  # the rate cap, from this acquisition on
+                if not wanted:
+                    show_only()
+                    continue
                 request.clear()  # cleared before acquiring: a request made while rendering is not lost
-                last_s = time.monotonic()
                 acquire()
+
+        def show_only() -> None:
+            try:
+                publish(LiveFrame(self.render_frame(for_model=False)))
+            except Exception as error:  # noqa: BLE001 - a failed render is reported, the loop goes on
+                publish(WorkerEvent("control", "warning", f"fluoroscopy render failed: {error}"))
 
         target = free_running if request is None else on_demand
         self._frame_thread = threading.Thread(target=target, name="fluoroscope", daemon=True)

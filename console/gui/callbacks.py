@@ -57,7 +57,6 @@ def connect_callbacks(app: ConsoleApp, session: ClientSession) -> None:
             browsers.refused(session, "STOP")
 
     w.stop.on_click(on_stop)
-    w.stop_big.on_click(on_stop)
     connect_robot_callbacks(app, session, controlled)  # Set origin, Unlock ($X), Reconnect (GRBL only)
     w.reset_stop.on_click(controlled(lambda _event: app.reset_stop()))
     w.take_control.on_click(lambda _event: app.take_control(session))

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 from typing import TYPE_CHECKING
 
 from console.gui.callbacks import connect_callbacks
@@ -20,5 +21,7 @@ def build_client_gui(app: ConsoleApp, session: ClientSession) -> None:
     session.widgets = add_widgets(session.client.gui, app.config, app.target, runs_html(app, session))
     connect_callbacks(app, session)
     session.overlay = OverlayOptions(display_size_px=app.config.display_size_px)
+    with contextlib.suppress(Exception):
+        session.client.scene.set_global_visibility(False)  # the viewport shows the live planes only
     set_visible(session.widgets, session.authenticated)
     refresh_mode(app, session)

@@ -1,78 +1,77 @@
-"""The frames with their overlays, pushed to every watching browser.
+"""One picture of the live planes for the viewport: the newest live frame with the newest result's overlay,
+and the line the page shows with it.
 
-One render and one JPEG per distinct overlay setting: browsers that show the same overlay get the same bytes.
+The overlay is drawn on its own frame when the live frame is that frame; on a newer live frame it is marked
+with its age ("overlay 120 ms old") and, past OVERLAY_DIM_AFTER_S, drawn faintly. No result yet: no overlay.
 """
 
 from __future__ import annotations
 
-import contextlib
-from typing import TYPE_CHECKING
+import html
 
+import cv2
 import numpy as np
 
-from console.messages import InferenceResult
-from console.overlay import EncodedFrame, OverlayOptions, encode_frame, render_plane
+from console.gui.main_view import MARGIN_GREY, Layout
+from console.messages import InferenceResult, LiveFrame
+from console.overlay import OverlayOptions, render_plane
 
-if TYPE_CHECKING:
-    from console.sessions import ClientSession
+OVERLAY_DIM_AFTER_S = 0.25  # an overlay older than its live frame by more than this is dimmed
 
 
-def frame_info(result: InferenceResult, target: str) -> str:
-    """The line under the frames (benchmarks/console.py finds each frame by its leading `frame N ·`)."""
-    frame = result.frame
+def plane_order(images: dict) -> tuple[str, ...]:
+    """The frame's planes, AP first."""
+    return tuple(sorted(images, key=lambda p: (p != "ap", p)))
+
+
+def overlay_age_s(live: LiveFrame, result: InferenceResult | None) -> float | None:
+    """How much older the result's frame is than the live frame (0: its own frame); None without a result."""
+    if result is None:
+        return None
+    return max(0.0, live.frame.acquired_s - result.frame.acquired_s)
+
+
+def compose(live: LiveFrame, result: InferenceResult | None, options: OverlayOptions, layout: Layout,
+            jpeg_quality: int) -> bytes:
+    """The planes side by side as the layout places them, with the result's overlay, as one JPEG."""
+    frame = live.frame
+    age_s = overlay_age_s(live, result)
+    dim = age_s is not None and age_s > OVERLAY_DIM_AFTER_S
+    note = f"overlay {age_s * 1e3:.0f} ms old" if age_s else ""
+    w, h = layout.image_px
+    canvas = np.full((h, w, 3), MARGIN_GREY, np.uint8)  # (H, W, 3) BGR
+    for plane, x in zip(plane_order(frame.images), layout.plane_x_px, strict=False):
+        drawn = render_plane(frame.images[plane], result.predictions.get(plane) if result else None,
+                             frame.target_px.get(plane), options, plane.upper(), route_px=frame.route_px.get(plane),
+                             size_px=layout.plane_h_px, px_scale=live.image_scale, dim=dim, note=note)
+        part = drawn[:h, : max(0, w - x)]
+        canvas[:part.shape[0], x:x + part.shape[1]] = part
+    ok, data = cv2.imencode(".jpg", canvas, [int(cv2.IMWRITE_JPEG_QUALITY), int(jpeg_quality)])
+    if not ok:
+        raise RuntimeError("JPEG encoding of the display frame failed")
+    return data.tobytes()
+
+
+def frame_info_html(live: LiveFrame, result: InferenceResult | None, target: str) -> str:
+    """The line beside the viewport. Its text starts `frame N ·` (benchmarks/console.py and the browser
+    tests find each live frame by it); data-* attributes carry the numbers for the tests."""
+    frame = live.frame
+    age_s = overlay_age_s(live, result)
     parts = [f"frame {frame.frame_id}"]
     if frame.sim_time_s is not None:
         parts.append(f"sim {frame.sim_time_s:.1f} s")
-    parts.append(f"target **{target.upper()}**")
+    parts.append(f"target <b>{html.escape(target.upper())}</b>")
     if frame.distance_to_target_mm is not None:
         parts.append(f"tip → target {frame.distance_to_target_mm:.1f} mm")
-    confidence = " · ".join(f"{p.upper()} {'ok' if pred.valid else 'INVALID'} {pred.eos_confidence:.2f}"
-                            for p, pred in result.predictions.items())
-    if confidence:
-        parts.append(f"prediction {confidence}")
-    if result.error:
-        parts.append(f"**{result.error}**")
-    return " · ".join(parts)
-
-
-def show_result(sessions: list[ClientSession], result: InferenceResult, planes: tuple[str, ...], target: str,
-                jpeg_quality: int) -> None:
-    """Draw the result's planes (in `planes` order, side by side) with each browser's overlay and show them."""
-    info = frame_info(result, target)
-    encoded: dict[OverlayOptions, EncodedFrame] = {}
-    for session in sessions:
-        options = session.overlay
-        if options not in encoded:
-            encoded[options] = encode_frame({
-                plane: render_plane(result.frame.images[plane], result.predictions.get(plane),
-                                    result.frame.target_px.get(plane), options, plane.upper(),
-                                    route_px=result.frame.route_px.get(plane))
-                for plane in planes
-            }, jpeg_quality)
-        show_frames(session, encoded[options], info, jpeg_quality)
-
-
-def show_frames(session: ClientSession, frame: EncodedFrame, info: str, jpeg_quality: int) -> None:
-    """Push this frame (all planes in one JPEG) to the browser at once.
-
-    The JPEG bytes go straight into the image element (viser's `_data` property, the encoded image it would
-    otherwise make itself from an array), so a frame is encoded once however many browsers watch; the
-    element is created on first use and again when the frame size changes.
-    """
-    gui = session.client.gui
-    w = session.widgets
-    with session.lock:
-        handle = w.frame_image
-        if handle is None or w.frame_shape != frame.shape:
-            if handle is not None:
-                handle.remove()
-            with w.frames_tab:
-                handle = gui.add_image(np.zeros(frame.shape, np.uint8), format="jpeg", jpeg_quality=jpeg_quality)
-            w.frame_image = handle
-            w.frame_shape = frame.shape
-        handle._data = frame.jpeg  # noqa: SLF001 - viser's own image prop (GuiImageProps._data), sent as is
-        if info and w.shown_frame_info != info:
-            w.shown_frame_info = info
-            w.frame_info.content = info
-    with contextlib.suppress(Exception):
-        session.client.flush()  # send now instead of at the end of viser's 1/60 s message window
+    if result is None:
+        parts.append("no overlay yet")
+    else:
+        parts.append("overlay on this frame" if not age_s else f"overlay {age_s * 1e3:.0f} ms old")
+        parts.extend(f"{p.upper()} {'ok' if pred.valid else 'INVALID'} {pred.eos_confidence:.2f}"
+                     for p, pred in result.predictions.items())
+        if result.error:
+            parts.append(f"<b>{html.escape(result.error)}</b>")
+    overlay_frame = "" if result is None else str(result.frame.frame_id)
+    age_ms = "" if age_s is None else f"{age_s * 1e3:.0f}"
+    return (f'<div id="sf-frame" data-frame="{frame.frame_id}" data-overlay-frame="{overlay_frame}" '
+            f'data-overlay-age-ms="{age_ms}" style="font-size:0.85em; padding: 0 0.75em">{" · ".join(parts)}</div>')

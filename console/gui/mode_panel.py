@@ -35,7 +35,6 @@ def refresh_mode(app: ConsoleApp, session: ClientSession) -> None:
         return  # the page is still being built
     mode = app.modes.mode
     w.mode.content = mode_html(mode.value, app.modes.reason)
-    w.mode_big.content = mode_html(mode.value, app.modes.reason)
     controls = app.browsers.may_control(session)
     if not session.authenticated:
         role = "Locked: enter the passcode."
@@ -52,4 +51,3 @@ def refresh_mode(app: ConsoleApp, session: ClientSession) -> None:
         widget.disabled = not controls
     w.reset_stop.disabled = not controls or mode is not Mode.STOPPED
     w.stop.disabled = not session.authenticated
-    w.stop_big.disabled = not session.authenticated

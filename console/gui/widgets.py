@@ -1,6 +1,7 @@
 """One browser's widgets (`ClientWidgets`, one field per widget) and where they sit on the page.
 
-The frames get their own large panel docked left; the controls stay in the main panel on the right.
+The live planes take the page's large area, laid over the scene viewport (console.gui.main_view); the controls,
+the frame line and the overlay toggles stay in the main panel docked on the right.
 """
 
 from __future__ import annotations
@@ -9,7 +10,10 @@ import contextlib
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
+import numpy as np
+
 from console.config import ConsoleConfig
+from console.gui import main_view
 from console.gui.mode_panel import mode_html
 from console.gui.passcode import passcode_mask_css
 from console.gui.robot_panel import add_robot_widgets
@@ -24,13 +28,11 @@ if TYPE_CHECKING:
         GuiImageHandle,
         GuiMarkdownHandle,
         GuiSliderHandle,
-        GuiTabHandle,
         GuiTextHandle,
-        PanelHandle,
     )
 
 MAX_TOKENS = 23  # the attention map dropdown offers the encoder and these many decoder tokens
-MAIN_PANEL_WIDTH_PX = 420
+MAIN_PANEL_WIDTH_PX = 400  # a 1400-px window leaves the viewport ~1000 px: two planes of ~495 px side by side
 
 
 @dataclass
@@ -56,12 +58,10 @@ class ClientWidgets:
     idle: GuiButtonHandle
     target: GuiDropdownHandle
     new_episode: GuiButtonHandle | None  # only with the simulated robot
-    # The frames panel
-    frames_panel: PanelHandle
-    frames_tab: GuiTabHandle
-    stop_big: GuiButtonHandle
-    mode_big: GuiHtmlHandle
-    frame_info: GuiMarkdownHandle
+    # The live planes (console.gui.main_view: laid over the scene viewport) and their line
+    live_image: GuiImageHandle
+    live_image_css: GuiHtmlHandle
+    frame_info: GuiHtmlHandle  # console.gui.frame_view.frame_info_html: `frame N · ...`
     # Jog
     jog_folder: GuiFolderHandle
     joystick_reconnect: GuiButtonHandle | None  # only with --joystick
@@ -91,8 +91,6 @@ class ClientWidgets:
     robot_note: GuiMarkdownHandle | None = None
     robot_unlock_armed_s: float = 0.0  # monotonic time of the first Unlock click (0: not armed)
     # What was last sent (only changes are sent again)
-    frame_image: GuiImageHandle | None = None  # made on the first frame, again when its size changes
-    frame_shape: tuple | None = None  # (H, W, 3) of frame_image
     shown_frame_info: str | None = None
     shown_status: str | None = None
     shown_warnings: str | None = None
@@ -102,7 +100,8 @@ class ClientWidgets:
     def shown_when_unlocked(self) -> list:
         """The widgets a locked browser must not see."""
         return [w for w in (self.mode, self.role, self.stop, self.reset_stop, self.teleop, self.autonomous,
-                            self.idle, self.target, self.new_episode, self.frames_panel, self.jog_folder,
+                            self.idle, self.target, self.new_episode, self.live_image, self.frame_info,
+                            self.jog_folder,
                             self.overlay_folder, self.status_folder, self.warnings_folder, self.runs_folder,
                             self.robot_folder)
                 if w is not None]
@@ -140,15 +139,11 @@ def add_widgets(gui, config: ConsoleConfig, target: str, runs_html: str) -> Clie
     new_episode = None
     if config.robot == "sim":
         new_episode = gui.add_button("New episode (simulator)", order=9, color="gray")
-    frames_panel = gui.add_panel()
-    with frames_panel.add_tab("Fluoroscopy") as frames_tab:
-        stop_big = gui.add_button("STOP", color="red", hint="emergency stop: latches until Reset stop")
-        mode_big = gui.add_html(mode_html("IDLE", "starting"))
-        frame_info = gui.add_markdown("waiting for the first frame ...")
+    frame_info = gui.add_html("<div>waiting for the first frame ...</div>", order=9.7)
+    live_image_css = gui.add_html(main_view.live_image_css(MAIN_PANEL_WIDTH_PX), order=9.8)
+    live_image = gui.add_image(np.full((8, 16, 3), main_view.MARGIN_GREY, np.uint8), format="jpeg", order=9.9)
     with contextlib.suppress(Exception):
-        frames_panel.dock_left()
-        frames_panel.set_width(2 * config.display_size_px + 60)  # two planes side by side at their display size
-        gui.main_panel.dock_right()
+        gui.main_panel.dock_right()  # the scene viewport (the live planes) keeps the rest of the window
         gui.main_panel.set_width(MAIN_PANEL_WIDTH_PX)
     with gui.add_folder("Jog (hold)", order=20) as jog_folder:
         joystick_reconnect = None
@@ -160,7 +155,7 @@ def add_widgets(gui, config: ConsoleConfig, target: str, runs_html: str) -> Clie
         rotate_ccw = gui.add_button("Rotate CCW")
         rotate_cw = gui.add_button("Rotate CW")
     robot = add_robot_widgets(gui, config)
-    with gui.add_folder("Overlay", order=30, expand_by_default=False) as overlay_folder:
+    with gui.add_folder("Overlay", order=10) as overlay_folder:  # at hand, above the jog buttons
         show_spline = gui.add_checkbox("Spline, control points, tip", True)
         show_attention = gui.add_checkbox("Attention heatmap", False)
         attention_map = gui.add_dropdown(
@@ -176,8 +171,8 @@ def add_widgets(gui, config: ConsoleConfig, target: str, runs_html: str) -> Clie
         title=title, unlock_folder=unlock_folder, passcode=passcode, passcode_mask=passcode_mask, unlock=unlock,
         unlock_note=unlock_note, mode=mode, role=role, take_control=take_control, release_control=release_control,
         stop=stop, reset_stop=reset_stop, teleop=teleop, autonomous=autonomous, idle=idle, target=target_choice,
-        new_episode=new_episode, frames_panel=frames_panel, frames_tab=frames_tab, stop_big=stop_big,
-        mode_big=mode_big, frame_info=frame_info, jog_folder=jog_folder, joystick_reconnect=joystick_reconnect,
+        new_episode=new_episode, live_image=live_image, live_image_css=live_image_css, frame_info=frame_info,
+        jog_folder=jog_folder, joystick_reconnect=joystick_reconnect,
         jog_speed=jog_speed, advance=advance, retract=retract, rotate_ccw=rotate_ccw, rotate_cw=rotate_cw,
         overlay_folder=overlay_folder, show_spline=show_spline, show_attention=show_attention,
         attention_map=attention_map, attention_opacity=attention_opacity, status_folder=status_folder,

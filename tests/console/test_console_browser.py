@@ -144,8 +144,39 @@ def last_change_to(console, mode, since: int):
 
 
 def frame_src(page):
-    images = page.locator("img[src^='blob:']")
-    return images.first.get_attribute("src") if images.count() else None
+    """The live frame the page shows now (the frame line's `data-frame`), or None before the first one."""
+    line = page.locator("#sf-frame")
+    return line.first.get_attribute("data-frame") if line.count() else None
+
+
+# Every change of the page's frame counter, read on each animation frame (performance.now() ms).
+COUNT_FRAMES_JS = """
+() => {
+  window.__frames = [];
+  let last = null;
+  const tick = () => {
+    const el = document.querySelector('#sf-frame');
+    if (el && el.dataset.frame !== last) { last = el.dataset.frame; window.__frames.push(performance.now()); }
+    requestAnimationFrame(tick);
+  };
+  requestAnimationFrame(tick);
+}
+"""
+VIEWPORT_JS = """() => { const c = [...document.querySelectorAll('canvas')]
+    .map(e => e.getBoundingClientRect()).sort((a, b) => b.width * b.height - a.width * a.height)[0];
+    return {x: c.left, y: c.top, width: c.width, height: c.height}; }"""
+
+
+def plane_widths_px(png: bytes) -> list[int]:
+    """The widths of the bright runs (the planes) across the middle rows of a screenshot of the viewport."""
+    import cv2
+    import numpy as np
+
+    grey = cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_GRAYSCALE)  # (H, W)
+    h = grey.shape[0]
+    lit = grey[int(h * 0.4):int(h * 0.6)].max(axis=0) > 45  # (W,) the margin and the gap are grey 20
+    edges = np.flatnonzero(np.diff(np.concatenate([[0], lit.astype(np.int8), [0]])))
+    return sorted((int(b - a) for a, b in zip(edges[::2], edges[1::2], strict=True)), reverse=True)
 
 
 def test_page_loads_locked(console, browser, pages):
@@ -159,7 +190,7 @@ def test_page_loads_locked(console, browser, pages):
     button(page, "Unlock").wait_for(timeout=30000)
     page.screenshot(path=str(SHOTS / "01_locked.png"))
     # Nothing but the passcode box before unlocking: no frame, no controls.
-    assert page.locator("img[src^='blob:']").count() == 0
+    assert page.locator("#sf-frame").count() == 0 and page.locator("img[src^='blob:']").count() == 0
     assert button(page, "STOP").count() == 0 or not button(page, "STOP").is_visible()
     # The passcode is masked as it is typed (dots), and it is the only masked input.
     passcode_box().fill("typed-secret")
@@ -196,6 +227,25 @@ def test_unlocked_browser_holds_control_and_frames_update(console, pages):
         .map(e => getComputedStyle(e).webkitTextSecurity)""")
     assert len(inputs) > 1 and "disc" not in inputs  # the controls' inputs show what they hold
     page.screenshot(path=str(SHOTS / "02_unlocked.png"))
+
+
+def test_both_planes_fill_the_viewport_at_480_px_or_more_and_keep_updating(console, pages, record_property):
+    """The Done-when check of issue 21 in a 1400x900 window: each plane >= 480 px wide on screen, and the
+    displayed frames per second (reported; asserted only >= 5/s, which a loaded 2-core machine still makes)."""
+    page = pages["a"]
+    wait_for(lambda: len(plane_widths_px(page.screenshot(clip=page.evaluate(VIEWPORT_JS)))) >= 2, 20,
+             "both planes in the viewport")
+    widths = plane_widths_px(page.screenshot(clip=page.evaluate(VIEWPORT_JS)))
+    page.screenshot(path=str(SHOTS / "02b_viewport.png"))
+    assert widths[1] >= 480, widths  # the narrower of the two planes
+    page.evaluate(COUNT_FRAMES_JS)
+    page.wait_for_timeout(5000)
+    times_ms = page.evaluate("() => window.__frames")
+    per_s = (len(times_ms) - 1) / ((times_ms[-1] - times_ms[0]) / 1e3) if len(times_ms) > 2 else 0.0
+    record_property("displayed_frames_per_s", round(per_s, 1))
+    record_property("plane_widths_px", widths[:2])
+    print(f"displayed frames/s in Chromium: {per_s:.1f}; plane widths on screen: {widths[:2]} px")
+    assert per_s >= 5.0, per_s
 
 
 def test_teleop_hold_to_jog_advances_the_wire(console, pages):

@@ -1,8 +1,10 @@
 """The simulated fluoroscope on demand (the console's mode): the real MuJoCo simulator in the control loop,
-one frame per request of the model, never faster than its frame rate, a physics step's own frame first."""
+frames to the screen at its frame rate whether or not the model asks, one frame per request of the model,
+never faster than the frame rate, a physics step's own frame first (to the model as to the screen)."""
 
 from __future__ import annotations
 
+import contextlib
 import queue
 import threading
 import time
@@ -14,7 +16,7 @@ from console_standins import wait_for
 from console.control.channels import make_channels
 from console.control.config import ControlConfig
 from console.control.loop import ControlLoop
-from console.messages import MoveRequest
+from console.messages import LiveFrame, MoveRequest
 
 FPS = 20.0
 
@@ -29,7 +31,7 @@ def sim_loop():
     yield loop, channels
     channels.shutdown.set()
     thread.join(timeout=10)
-    for q in (channels.commands, channels.status, channels.events, channels.frames):
+    for q in (channels.commands, channels.status, channels.events, channels.frames, channels.display_frames):
         q.cancel_join_thread()
 
 
@@ -40,7 +42,7 @@ def _frame(channels, timeout_s=10.0):
 def test_frames_come_on_request_at_most_at_the_frame_rate(sim_loop):
     loop, channels = sim_loop
     with pytest.raises(queue.Empty):
-        channels.frames.get(timeout=0.5)  # nobody asked: nothing is rendered
+        channels.frames.get(timeout=0.5)  # nobody asked: nothing goes to the model
     acquired = []
     for _ in range(4):
         asked = time.monotonic()
@@ -72,3 +74,39 @@ def test_a_physics_step_shows_its_own_frame_next(sim_loop):
     # Exactly the env's own rendering of that step (what `splineformer navigate` gives the policy).
     assert np.array_equal(frame.images["ap"], snapshot.step_images["ap"])
     assert frame.inserted_mm > first.inserted_mm
+
+
+def _drain(q) -> list:
+    items = []
+    while True:
+        try:
+            items.append(q.get_nowait())
+        except queue.Empty:
+            return items
+
+
+def test_the_screen_gets_frames_at_the_frame_rate_while_the_model_asks_for_none(sim_loop):
+    loop, channels = sim_loop
+    _drain(channels.display_frames)
+    shown = []
+    deadline = time.monotonic() + 2.0
+    while time.monotonic() < deadline:
+        with contextlib.suppress(queue.Empty):
+            shown.append(channels.display_frames.get(timeout=0.2))
+    assert all(isinstance(item, LiveFrame) and set(item.frame.images) == {"ap", "lat"} for item in shown)
+    assert len(shown) >= 5, len(shown)  # frames keep coming for the screen (20/s here; >= 5 on a loaded machine)
+    acquired = [item.frame.acquired_s for item in shown]
+    gaps = np.diff(acquired)  # paced from each acquisition's start: a slow render delays one stamp, not the rate
+    assert np.mean(gaps) >= 1.0 / FPS - 0.002 and np.all(gaps >= 0.5 / FPS), gaps  # never faster than the imager
+    assert len({item.frame.frame_id for item in shown}) == len(shown)  # each a new acquisition
+    with pytest.raises(queue.Empty):
+        channels.frames.get_nowait()  # and none went to the model, which did not ask
+
+
+def test_a_requested_frame_goes_to_the_model_and_to_the_screen(sim_loop):
+    loop, channels = sim_loop
+    channels.frame_request.set()
+    frame = _frame(channels)
+    seen: list = []
+    wait_for(lambda: seen.extend(_drain(channels.display_frames)) or frame.frame_id in {i.frame.frame_id for i in seen},
+             5, "the model's frame on the screen's queue")
