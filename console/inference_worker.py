@@ -416,12 +416,15 @@ class InferenceLoop:
 
 def _nan_answer(answer):
     """The model's answer with every coordinate NaN (its own `valid` left as it was)."""
-    import copy
+    import dataclasses
 
-    spoiled = copy.copy(answer)
-    for name in ("curve_px", "control_points_px", "tip_px"):
-        setattr(spoiled, name, np.full(np.shape(getattr(answer, name)), np.nan, np.float32))
-    return spoiled
+    nan = {name: np.full(np.shape(getattr(answer, name)), np.nan, np.float32)
+           for name in ("curve_px", "control_points_px", "tip_px")}
+    if dataclasses.is_dataclass(answer):
+        return dataclasses.replace(answer, **nan)  # ShapePrediction is frozen
+    for name, value in nan.items():
+        setattr(answer, name, value)
+    return answer
 
 
 def inference_main(config: InferenceConfig, channels: InferenceChannels) -> None:

@@ -59,7 +59,7 @@ import numpy as np
 from console.blueprint import DEFAULT_PLANES, review_blueprint
 from console.messages import InferenceResult
 from console.run_segments import segment_path
-from console.segment_file import SegmentFile
+from console.segment_file import DiskReserve, SegmentFile, reserve_path
 
 APPLICATION_ID = "splineformer-console"
 DROP_WARN_EVERY_S = 10.0  # a recorder falling behind is reported at once, then at most this often
@@ -133,6 +133,7 @@ class RunRecorder:
         self._sink_failures = 0
         self._planes: tuple[str, ...] | None = None  # the planes the blueprint laid out (sent with the first frame)
         self._drop_warned_s = -1e18
+        self._reserve: DiskReserve | None = None  # disk space held back for a full disk (console.segment_file)
         self._queue: queue.Queue = queue.Queue(maxsize=int(queue_size))
         self._closed = threading.Event()
         try:
@@ -220,7 +221,9 @@ class RunRecorder:
         self.segments.append(path)
         path.parent.mkdir(parents=True, exist_ok=True)
         self._segment_started_s = time.monotonic()
-        self._file = SegmentFile(path)
+        if self._reserve is None:
+            self._reserve = DiskReserve(reserve_path(self.path))
+        self._file = SegmentFile(path, self._reserve)
         batcher = rr.ChunkBatcherConfig(flush_tick=self.flush_every_s, flush_num_bytes=4 << 20)
         try:
             self.rec = rr.RecordingStream(APPLICATION_ID, recording_id=self.path.stem, batcher_config=batcher)
@@ -391,6 +394,8 @@ class RunRecorder:
         self._thread.join(timeout=CLOSE_WAIT_S * 2)
         if self._thread.is_alive():
             self._report(f"recorder: {self.segment_path} was still being written at close; its end may be missing")
+        if self._reserve is not None:
+            self._reserve.release()
         self.finished = True
 
 

@@ -9,6 +9,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 from console.inference_worker import InjectFault
+from hardware.grbl.config import GrblConfig
 
 
 @dataclass(frozen=True)
@@ -105,11 +106,15 @@ def click_flood(run) -> float:
 # (no new step starts), and the step under way completes. A STOP on the simulator is still within that step plus
 # the 50 ms a STOP may take; on the robot (the fake GRBL board) within 50 ms.
 SIM_STOP_S = 0.05 + 0.1
+# The robot decelerates from its jog speed at its acceleration ($120): 10 mm/s at 200 mm/s^2 takes 50 ms, so a
+# STOP on the fake GRBL board is still within the 50 ms a STOP may take to reach it plus that.
+GRBL_STOP_S = 0.05 + (GrblConfig().jog_feed_mm_min / 60.0) / GrblConfig().accel_mm_s2
 
 FAULTS: tuple[Fault, ...] = (
     Fault("STOP press", "sim", "autonomy", stop_press, r"STOP pressed", SIM_STOP_S,
           "STOP clicked while the policy drives; the physics step under way completes"),
-    Fault("STOP press", "grbl", "teleop", stop_press, r"STOP pressed", 0.05, "STOP clicked mid-jog"),
+    Fault("STOP press", "grbl", "teleop", stop_press, r"STOP pressed", GRBL_STOP_S,
+          "STOP clicked mid-jog; the board decelerates from 10 mm/s"),
     Fault("serial unplug mid-jog", "grbl", "teleop", serial_unplug, r"(?i)robot.*(lost|disconnect)|serial",
           description="the pty closes while the operator jogs"),
     Fault("board reset mid-jog", "grbl", "teleop", board_reset, r"robot reset: position unknown",

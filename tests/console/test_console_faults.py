@@ -3,6 +3,8 @@ with the stand-in shape model and policy (the robot, the browser process, the pr
 
 from __future__ import annotations
 
+import os
+
 import pytest
 from console_standins import make_toy_policy, make_toy_predictor
 
@@ -23,8 +25,11 @@ def _fault(name: str, world: str):
     ("board reset mid-jog", "grbl"),
     ("browser network cut", "sim"),
     ("NaN prediction", "sim"),
+    ("disk full", "sim"),
 ])
 def test_fault_leaves_the_robot_still_names_it_and_keeps_the_recording(tmp_path, name, world):
+    if name == "disk full" and os.geteuid() != 0:
+        pytest.skip("the disk-full fault mounts a small tmpfs: needs root")
     row = run_fault(_fault(name, world), tmp_path, factories=STANDINS)
     assert row.still_after_ms is not None, row.note
     assert row.passed, row

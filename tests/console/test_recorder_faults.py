@@ -177,16 +177,21 @@ def test_a_slow_disk_drops_and_reports_frames_instead_of_blocking(tmp_path):
     recorder = RunRecorder(fifo, {"robot": "sim"}, flush_every_s=0.1, flush_wait_s=0.5, queue_size=8, segment_s=None,
                            on_warning=warnings.append)
     slowest_s = 0.0
-    for i in range(120):
+    sent = 0
+    deadline = time.monotonic() + 20.0  # frames keep coming until both warnings were given (a loaded machine)
+    while sent < 120 or (time.monotonic() < deadline and not (
+            any(w.startswith("recorder falling behind") for w in warnings)
+            and any("the disk is slow" in w for w in warnings))):
         started = time.monotonic()
-        recorder.record_frame(_frame(i))
+        recorder.record_frame(_frame(sent))
         slowest_s = max(slowest_s, time.monotonic() - started)
+        sent += 1
         time.sleep(0.005)
     assert slowest_s < 0.25, slowest_s  # the frame path never waited on the disk
     fast.set()
     recorder.close()
     reader.join(timeout=30)
-    assert recorder.frames_dropped > 0 and recorder.frames_recorded + recorder.frames_dropped == 120
+    assert recorder.frames_dropped > 0 and recorder.frames_recorded + recorder.frames_dropped == sent
     assert any(w.startswith("recorder falling behind (slow disk?):") and "frames" in w for w in warnings), warnings
     assert any("the disk is slow" in w for w in warnings), warnings
     copy = tmp_path / "received.rrd"
