@@ -24,7 +24,7 @@ def register(subparsers) -> None:
         "teleoperation and autonomy with human override, a latching STOP, and a Rerun recording of the run.",
     )
     p.add_argument("--source", default="sim",
-                   help="frame source: sim (default), a video file, a folder of images, capture:N / capture:/dev/videoN, or capture:N,M (bi-planar: AP, LAT)")
+                   help="frame source: sim (default), a video file, a folder of images (or of ap.mp4 + lat.mp4: a bi-planar video), loop:VIDEO|FOLDER (replayed in a loop), capture:N / capture:/dev/videoN, or capture:N,M (bi-planar: AP, LAT)")
     p.add_argument("--robot", choices=("sim", "grbl"), default="sim", help="robot: the simulator's wire or a GRBL robot")
     p.add_argument("--serial-port", default=None, help="serial device of the GRBL robot (with --robot grbl)")
     p.add_argument("--joystick", nargs="?", const="", default=None, metavar="NAME",
