@@ -33,7 +33,8 @@ CONTROL_PROCESS = "control process"
 INFERENCE_WORKER = "inference worker"
 WORKER_LIMITS_S = {CONTROL_PROCESS: 1.5, INFERENCE_WORKER: 3.0}
 NEW_EPISODE_PAUSE_S = 30.0  # a new simulator episode blocks the control loop this long at most
-_lost_connections: weakref.WeakSet = weakref.WeakSet()  # controllers' connections already handled as lost
+_lost_connections: weakref.WeakSet = weakref.WeakSet()  # controllers' connections already cut as lost
+_stalled_connections: weakref.WeakSet = weakref.WeakSet()  # controllers' connections whose pings wait: motion stopped
 
 
 class WorkerWatch:
@@ -158,9 +159,11 @@ def unanswered_ping_s(connection, now: float | None = None) -> float | None:
 
 def watch_controller(app: ConsoleApp) -> None:
     """Supervisor step: the controlling browser's keepalive pings (console.web_access) go unanswered for
-    PING_TIMEOUT_S (a silent network cut, a frozen machine): motion stops and the robot halts at once, and the
-    connection is cut so that viser's disconnect callbacks run now, not after the close handshake times out."""
-    from console.web_access import PING_TIMEOUT_S
+    PING_TIMEOUT_S (a silent network cut, a frozen machine, or a busy one): motion stops and the robot halts at
+    once; the browser keeps its page and control, and the operator engages again once it answers. Unanswered for
+    DROP_AFTER_S (or closed), the connection is cut, so that viser's disconnect callbacks run now, not after the
+    close handshake times out."""
+    from console.web_access import DROP_AFTER_S, PING_TIMEOUT_S
 
     connection, loop = _controller_connection(app)
     if connection is None or connection in _lost_connections:
@@ -170,13 +173,20 @@ def watch_controller(app: ConsoleApp) -> None:
     except (AttributeError, RuntimeError):  # a websockets without pending_pings: the keepalive alone decides
         return
     if waited_s is None or waited_s <= PING_TIMEOUT_S:
+        if connection in _stalled_connections:
+            _stalled_connections.discard(connection)
+            app._warn("the controlling browser answers again: engage TELEOP or AUTONOMOUS to move")
         return
-    shown = "closed" if waited_s == float("inf") else f"no answer for {waited_s:.1f} s"
-    reason = f"controlling browser lost ({shown})"
+    if connection not in _stalled_connections:
+        _stalled_connections.add(connection)
+        shown = "closed" if waited_s == float("inf") else f"no answer for {waited_s:.1f} s"
+        reason = f"controlling browser lost ({shown})"
+        app.modes.fault(reason)
+        app._put(app.channels.commands, HaltRobot(reason))
+        app._warn(f"the {reason}: motion stopped")
+    if waited_s <= DROP_AFTER_S:
+        return
     _lost_connections.add(connection)
-    app.modes.fault(reason)
-    app._put(app.channels.commands, HaltRobot(reason))
-    app._warn(f"the {reason}: motion stopped")
     transport = getattr(connection, "transport", None)
     if loop is not None and transport is not None:
         with contextlib.suppress(RuntimeError):  # the loop has closed: the server is going away anyway

@@ -10,9 +10,10 @@ duration of the construction only (under a lock), and only for viser's call, by 
   `127.0.0.1` and `[::1]`) nor one given with `--allow-origin` gets HTTP 403 and is logged. Without an `Origin`
   (a browser always sends one; scripts and tests need not) the upgrade is accepted only on a loopback host.
   The `Host` header is never trusted (a DNS-rebinding page controls it);
-- keepalive pings every PING_INTERVAL_S; a connection whose pong is PING_TIMEOUT_S late is closed by websockets
+- keepalive pings every PING_INTERVAL_S; a pong PING_TIMEOUT_S late stops motion (console.liveness), one
+  DROP_AFTER_S late closes the connection (websockets, and console.liveness for the controlling browser)
   (a peer that is gone is cut off CLOSE_TIMEOUT_S later, not after websockets' 10 s), and viser's disconnect
-  callbacks run: about 1.3 s after a browser's network died;
+  callbacks run: about 2.8 s after a browser's network died (motion stopped after 0.5-0.75 s);
 - `ssl=` the context from `--certfile/--keyfile` (then the page and the websocket are https/wss only).
 """
 
@@ -32,7 +33,9 @@ from urllib.parse import urlsplit
 log = logging.getLogger(__name__)
 
 PING_INTERVAL_S = 0.25  # keepalive ping period on every browser websocket
-PING_TIMEOUT_S = 0.5  # a pong later than this closes the connection (the browser counts as gone)
+PING_TIMEOUT_S = 0.5  # a pong later than this stops motion (console.liveness): the browser may be gone
+DROP_AFTER_S = 2.0  # a pong later than this closes the connection: the browser is gone (a busy machine's browser
+# can miss 0.5 s now and then, e.g. while it loads a second page; it then only stops motion and keeps its page)
 CLOSE_TIMEOUT_S = 0.5  # a peer that does not answer the closing handshake (or TLS shutdown) is cut off after this
 WILDCARD_HOSTS = ("", "0.0.0.0", "::")  # listening on every address: the origin may name any of them
 LOOPBACK_NAMES = ("localhost", "127.0.0.1", "::1")
@@ -174,12 +177,12 @@ def serving(policy: AccessPolicy) -> Iterator[AccessPolicy]:
                 return original(handler, host, port, **kwargs)
             kwargs["process_request"] = policy.wrap_process_request(kwargs.get("process_request"))
             kwargs["ping_interval"] = PING_INTERVAL_S
-            kwargs["ping_timeout"] = PING_TIMEOUT_S
+            kwargs["ping_timeout"] = DROP_AFTER_S
             kwargs["close_timeout"] = CLOSE_TIMEOUT_S  # else a dead peer's disconnect waits 10 s (websockets' default)
             if policy.ssl_context is not None:
                 kwargs["ssl"] = policy.ssl_context
             policy.served.append({"host": host, "port": port, "ping_interval": PING_INTERVAL_S,
-                                  "ping_timeout": PING_TIMEOUT_S, "close_timeout": CLOSE_TIMEOUT_S, "ssl": policy.ssl_context is not None})
+                                  "ping_timeout": DROP_AFTER_S, "close_timeout": CLOSE_TIMEOUT_S, "ssl": policy.ssl_context is not None})
             return original(handler, host, port, **kwargs)
 
         ws_server.serve = serve

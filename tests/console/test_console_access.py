@@ -31,7 +31,7 @@ from console.modes import Mode
 from console.passcode_guard import PasscodeGuard
 from console.passcode_source import PASSCODE_ENV, resolve_passcode
 from console.viser_wire import ViserWireClient
-from console.web_access import PING_INTERVAL_S, PING_TIMEOUT_S, AccessPolicy, normalise_origin, tls_context
+from console.web_access import DROP_AFTER_S, PING_INTERVAL_S, AccessPolicy, normalise_origin, tls_context
 
 pytestmark = pytest.mark.filterwarnings("ignore:Queued a .* on a closed connection:UserWarning")
 
@@ -176,7 +176,7 @@ def test_own_origin_localhost_allowed_origin_and_no_origin_on_loopback_are_accep
 def test_the_live_connection_pings_every_quarter_second(console, clients):
     _client, session = clients()
     connection = console.server._websock_server._live_connections[session.client.client_id]
-    assert (connection.ping_interval, connection.ping_timeout) == (PING_INTERVAL_S, PING_TIMEOUT_S) == (0.25, 0.5)
+    assert (connection.ping_interval, connection.ping_timeout) == (PING_INTERVAL_S, DROP_AFTER_S) == (0.25, 2.0)
     assert console.access.served[-1]["ssl"] and console.access.served[-1]["ping_interval"] == PING_INTERVAL_S
 
 
@@ -195,7 +195,7 @@ def test_a_browser_that_stops_answering_pings_is_disconnected(console, trust):
         wait_for(lambda: console.browsers.sessions, 10, "the silent browser to connect")
         opened = time.monotonic()
         wait_for(lambda: not console.browsers.sessions, 10, "the silent browser to be dropped")
-        assert time.monotonic() - opened < 3.0  # ping timeout + close timeout, not the ~40 s of the defaults
+        assert time.monotonic() - opened < DROP_AFTER_S + 1.5  # ping timeout + close timeout, not the ~40 s of the defaults
     finally:
         raw.close()
 
