@@ -204,7 +204,6 @@ class ConsoleApp:
         self.workers.stop()
         for thread in self._threads:
             thread.join(timeout=2.0)
-        self.workers.release_queues()
         if self.recorder is not None:
             self.recorder.close()
         if self.review_web is not None:

@@ -20,6 +20,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from common.agent import AgentRefusal, Observation
+from console.control.channels import worker_queue
 from console.live_frames import screen_copy
 from console.messages import FrameMsg, InferenceResult, PlanePrediction, WorkerEvent, to_frame_msg
 from console.signals import Heartbeat, SharedFlag, run_worker
@@ -106,9 +107,9 @@ class InferenceChannels:
 def make_inference_channels(ctx, frames) -> InferenceChannels:
     return InferenceChannels(
         frames=frames,
-        results=ctx.Queue(maxsize=2),
-        events=ctx.Queue(maxsize=256),
-        commands=ctx.Queue(maxsize=16),
+        results=worker_queue(ctx, 2),
+        events=worker_queue(ctx, 256),
+        commands=worker_queue(ctx, 16),
         shutdown=SharedFlag(ctx),
         position=None,
         heartbeat=Heartbeat(ctx),

@@ -99,10 +99,3 @@ class WorkerProcesses:
                     proc.kill()  # stuck in native code: never hang the console's exit on it
                     proc.join(timeout=2.0)
 
-    def release_queues(self) -> None:
-        """Let the interpreter exit without flushing pipes nobody reads any more."""
-        for q in (self.channels.commands, self.inference_channels.commands, self.channels.status,
-                  self.channels.events, self.channels.frames, self.inference_channels.results,
-                  self.inference_channels.events, self.channels.display_frames):
-            with contextlib.suppress(Exception):
-                q.cancel_join_thread()

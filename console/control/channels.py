@@ -27,21 +27,33 @@ class ControlChannels:
     display_frames: object = None  # mp.Queue of LiveFrame to the GUI: every frame, for the screen (latest only)
 
 
+def worker_queue(ctx, maxsize: int):
+    """A bounded mp.Queue whose creator never waits at exit to flush it.
+
+    A process exits only after its queues' feeder threads have written everything put; a frame larger than the
+    pipe's buffer, put on a queue whose reader is gone, holds the exit forever (CI's pytest hung after its summary
+    on such a queue). The creator is the GUI or a test: what it had not sent when it exits has no one to read it.
+    Each worker gets its own copy on spawn, which flushes as usual (its last events still arrive)."""
+    q = ctx.Queue(maxsize=maxsize)
+    q.cancel_join_thread()
+    return q
+
+
 def make_channels(ctx=None, frame_queue_size: int = 2) -> ControlChannels:
     ctx = ctx or mp.get_context("spawn")
     stop = StopSignal(ctx)
     return ControlChannels(
-        commands=ctx.Queue(maxsize=64),
-        status=ctx.Queue(maxsize=32),
-        events=ctx.Queue(maxsize=256),
-        frames=ctx.Queue(maxsize=frame_queue_size),
+        commands=worker_queue(ctx, 64),
+        status=worker_queue(ctx, 32),
+        events=worker_queue(ctx, 256),
+        frames=worker_queue(ctx, frame_queue_size),
         stop_event=stop,
         stop_time=stop.set_time,
         shutdown=SharedFlag(ctx),
         position=ctx.RawArray("d", 3),
         frame_request=WakeFlag(ctx),
         heartbeat=Heartbeat(ctx),
-        display_frames=ctx.Queue(maxsize=2),
+        display_frames=worker_queue(ctx, 2),
     )
 
 
