@@ -27,16 +27,18 @@ import time
 from collections import Counter, deque
 from pathlib import Path
 
+from common.roadmap import Roadmap, RoadmapError, roadmap_from_simulator
 from console import result_feed, robot_faults, status_feed, supervisor
 from console.autonomy import AutonomyGuard, PolicyAnswer
 from console.config import TARGETS, ConsoleConfig
 from console.gui.client import build_client_gui
 from console.gui.mode_panel import refresh_mode
 from console.gui.status_panel import refresh_status
-from console.inference_worker import AttentionWanted, PolicyDriving, PolicyPoke, PolicyTarget
+from console.inference_worker import AttentionWanted, PolicyDriving, PolicyPoke, PolicyTarget, SetRoadmap
 from console.joystick_bridge import start_bridge
 from console.live_feed import LiveFeed
 from console.liveness import CONTROL_PROCESS, StaleFrameHold, WorkerWatch, teleop_frame_hold
+from console.marks import MarksBook, click_on_plane, describe, undo_last_waypoint
 from console.messages import (
     CancelMoves,
     ControlStatus,
@@ -78,6 +80,8 @@ class ConsoleApp:
         self.live_feed = LiveFeed(self)  # the live frames at the source's rate, apart from the model's path
         self.target = config.target
         self.seed = config.seed  # simulator: the current episode's anatomy
+        # The operator's marks (console.marks); with --marks simulator, the simulator's roadmap once it is seen
+        self.marks = MarksBook(Roadmap.load(Path(config.roadmap)) if config.roadmap else None)
         # What the workers last reported (written by the feed threads, read by everyone).
         self.latest_status: ControlStatus | None = None
         self.status_history: deque = deque(maxlen=600)  # recent ControlStatus (tests, STOP latency checks)
@@ -129,6 +133,8 @@ class ConsoleApp:
                                         on_warning=self._recorder_warning)  # recorder faults: console warnings
         self.workers.start()
         self._put(self.inference_channels.commands, PolicyTarget(self.target))
+        if cfg.marks_mode == "operator":
+            self._put(self.inference_channels.commands, SetRoadmap(self.marks.roadmap))
         self._start_server()
         self._start_review_web()
         gc.collect()
@@ -161,6 +167,7 @@ class ConsoleApp:
                                         brand_color=(40, 120, 200))
         self.server.on_client_connect(self._on_connect)
         self.server.on_client_disconnect(self._on_disconnect)
+        self.server.scene.on_click()(self._on_scene_click)  # marking on the live planes (console.marks)
 
     def _start_review_web(self) -> None:
         """Rerun's web viewer for the Past runs (and the run in progress), on the console's host and passcode."""
@@ -291,6 +298,10 @@ class ConsoleApp:
         self._put(self.channels.commands, NewEpisode(self.seed, self.target, self.config.wire))
         self._put(self.inference_channels.commands, PolicyTarget(self.target))
         self._rotate_recording()
+        if self.config.marks_mode == "simulator":  # the new anatomy's own roadmap, once its first frame is seen
+            self._put(self.inference_channels.commands, SetRoadmap(None))
+        elif self.marks.roadmap.views:
+            self._marks_changed(self.marks.replace(Roadmap()), "new anatomy: marks cleared (mark target and route again)")
 
     def set_target(self, target: str) -> None:
         target = target.lower()
@@ -365,6 +376,87 @@ class ConsoleApp:
             self.warnings.append((stamp, text))
         if self.recorder is not None:
             self.recorder.record_warning(self.frames_processed, text)
+
+    # ---------------------------------------------------------------------------------------- marks
+    def simulator_marks_seen(self, frame) -> None:
+        """--marks simulator: the first frame of each anatomy loads the simulator's roadmap as if drawn."""
+        if (self.config.marks_mode != "simulator" or frame.episode_seed is None or not frame.target_px
+                or frame.episode_seed != self.seed or self.marks.seeded_for == self.seed):
+            return
+        sizes = {p: (image.shape[1], image.shape[0]) for p, image in frame.images.items()}
+        roadmap = self.marks.replace(roadmap_from_simulator(frame.target_px, frame.route_px, sizes), seeded_for=self.seed)
+        self._marks_changed(roadmap, f"the simulator's roadmap of anatomy {self.seed} loaded (as if drawn)")
+
+    def _on_scene_click(self, event) -> None:
+        """A click on the live planes (viser's scene click): the controlling browser's Marks tool there."""
+        session = self.browsers.sessions.get(event.client_id)
+        if session is None or session.widgets is None:
+            return
+        if not self.browsers.may_control(session):
+            self.browsers.refused(session, "mark")
+            return
+        tool = str(session.widgets.mark_tool.value)
+        shown = session.shown
+        if tool == "off" or shown is None:
+            return
+        from console.gui.main_view import canvas_px
+
+        hit = click_on_plane(event.screen_pos, canvas_px(session), shown)
+        if hit is None:
+            self._marks_note(session, "the click was beside the planes")
+            return
+        plane, xy = hit
+        size = shown.frame_sizes_px[shown.planes.index(plane)]
+        roadmap, what = self.marks.click(session.client.client_id, tool, plane, xy, size)
+        if roadmap is None:
+            self._marks_note(session, what)
+        else:
+            self._marks_changed(roadmap, what)
+
+    def marks_undo(self, plane: str) -> None:
+        self._marks_edit(lambda r: undo_last_waypoint(r, plane), f"last waypoint undone in {plane.upper()}")
+
+    def marks_clear(self, plane: str | None) -> None:
+        self._marks_edit(lambda r: r.cleared(plane), f"marks cleared in {plane.upper() if plane else 'every plane'}")
+
+    def marks_save(self, path: str) -> None:
+        try:
+            self.marks.roadmap.save(Path(path))
+        except OSError as error:
+            self._warn(f"marks not saved: {path}: {error.strerror or error}")
+            return
+        self._warn(f"marks saved to {path}")
+
+    def marks_load(self, path: str) -> None:
+        try:
+            roadmap = Roadmap.load(Path(path))
+        except RoadmapError as error:
+            self._warn(f"marks not loaded: {error}")
+            return
+        self._marks_changed(self.marks.replace(roadmap), f"marks loaded from {path}")
+
+    def _marks_edit(self, change, what: str) -> None:
+        try:
+            roadmap = self.marks.edit(change)
+        except RoadmapError as error:
+            self._warn(str(error))
+            return
+        self._marks_changed(roadmap, what)
+
+    def _marks_changed(self, roadmap: Roadmap, what: str) -> None:
+        """Every change: to the policy, the recording, every browser's panel and overlay."""
+        self._put(self.inference_channels.commands, SetRoadmap(roadmap))
+        if self.recorder is not None:
+            self.recorder.record_marks(self.frames_processed, roadmap, what)
+        for session in self.browsers.all():
+            self._marks_note(session, what)
+        self.live_feed.redraw()
+
+    def _marks_note(self, session: ClientSession, what: str) -> None:
+        if session.widgets is None:
+            return
+        with contextlib.suppress(Exception):
+            session.widgets.marks_note.content = f"{what}.\n\n{describe(self.marks.roadmap, self.planes or ('ap', 'lat'))}"
 
     # ---------------------------------------------------------------------------------- mode events
     def _on_mode_change(self, transition: Transition) -> None:

@@ -65,6 +65,11 @@ class ConsoleConfig:
     wire: str = "angled"  # simulator wire
     image_size_px: int | None = None  # simulator: rendered frame size (None = the env's default)
     jpeg_quality: int = 85  # browser frames
+    # Whose marks (target site, roadmap) the policy follows: "operator" (clicked in the browser or --roadmap; the
+    # simulator, if any, is the world only) or "simulator" (its own roadmap loaded as if drawn, labelled so).
+    # None: "simulator" on the simulator's frames, else "operator".
+    marks: str | None = None
+    roadmap: str | None = None  # --roadmap FILE: marks loaded at start (common.roadmap), saved there by default
     control_factories: dict = field(default_factory=dict)  # tests only: plant/predictor/policy factories
 
     def __post_init__(self) -> None:
@@ -91,8 +96,19 @@ class ConsoleConfig:
             raise ValueError("min_confidence must be within 0..1")
         if self.max_bad_predictions < 1:
             raise ValueError("max_bad_predictions must be >= 1")
-        if self.source != "sim" and self.robot == "sim":
-            pass  # allowed: replay a recording while the simulated robot moves (frames come from the source)
+        if self.marks not in (None, "operator", "simulator"):
+            raise ValueError(f"--marks must be operator or simulator, got {self.marks!r}")
+        if self.marks == "simulator" and self.source != "sim":
+            raise ValueError(f"--marks simulator needs the simulator's frames (--source sim), not {self.source!r}")
+        if self.roadmap is not None:
+            from common.roadmap import Roadmap
+
+            Roadmap.load(Path(self.roadmap))  # RoadmapError (a ValueError) names the file and the field
+
+    @property
+    def marks_mode(self) -> str:
+        """"operator" or "simulator" (see `marks`)."""
+        return self.marks or ("simulator" if self.source == "sim" and self.roadmap is None else "operator")
 
     def summary(self) -> dict:
         """The config as written once into the recording (no passcode, no test factories)."""

@@ -84,6 +84,14 @@ class PolicyPoke:
 
 
 @dataclass(frozen=True)
+class SetRoadmap:
+    """GUI -> worker: the marks the policy follows from now on (common.roadmap.Roadmap), in place of the
+    frames' own; None: the frames' own (a source that carries marks)."""
+
+    roadmap: object
+
+
+@dataclass(frozen=True)
 class InjectFault:
     """Fault suite -> worker (console.faults): spoil the next frame as a fault would. "corrupt_frame": the
     frame's images become unreadable bytes; "nan_prediction": the model's answer becomes NaN, still saying valid."""
@@ -172,19 +180,25 @@ def load_predictor(config: InferenceConfig):
     return ShapePredictor.load(config.checkpoint, fast=config.fast_model)
 
 
-def observation_of(frame: FrameMsg, raw: dict, position: tuple[float, float] | None) -> Observation:
-    """The agent's observation of a console frame: the source's marks, the robot's position (the frame's own
-    when the simulator gives one, else the robot's encoders), and the predictions already made for it."""
+def observation_of(frame: FrameMsg, raw: dict, position: tuple[float, float] | None,
+                   roadmap=None) -> Observation:
+    """The agent's observation of a console frame: the console's marks (`roadmap`, common.roadmap.Roadmap; None:
+    the source's own), the robot's position (the frame's own when the simulator gives one, else the robot's
+    encoders), and the predictions already made for it."""
     inserted = frame.inserted_mm if frame.inserted_mm is not None else (position[0] if position else None)
     rotation = frame.rotation_deg if frame.rotation_deg is not None else (position[1] if position else None)
-    return Observation(images=dict(frame.images), target_px=dict(frame.target_px),
-                       route_px=dict(frame.route_px), inserted_mm=inserted, rotation_deg=rotation, predictions=raw)
+    target_px, route_px = dict(frame.target_px), dict(frame.route_px)
+    if roadmap is not None:
+        sizes = {plane: (image.shape[1], image.shape[0]) for plane, image in frame.images.items()}
+        target_px, route_px = roadmap.policy_marks(sizes)
+    return Observation(images=dict(frame.images), target_px=target_px, route_px=route_px, inserted_mm=inserted,
+                       rotation_deg=rotation, predictions=raw)
 
 
-def policy_answer(agent, frame: FrameMsg, raw: dict, position: tuple[float, float] | None):
+def policy_answer(agent, frame: FrameMsg, raw: dict, position: tuple[float, float] | None, roadmap=None):
     """(2,) action, or a string saying why the agent cannot act on this frame."""
     try:
-        return np.asarray(agent.act(observation_of(frame, raw, position)), np.float64).reshape(2)
+        return np.asarray(agent.act(observation_of(frame, raw, position, roadmap)), np.float64).reshape(2)
     except AgentRefusal as refusal:
         return str(refusal)
 
@@ -277,6 +291,7 @@ class InferenceLoop:
         self.attention_made_s = -1e18  # when the worker last made attention maps (monotonic)
         self.frames_seen = 0
         self.injected: str | None = None  # InjectFault kind to apply to the next frame
+        self.roadmap = None  # SetRoadmap: the console's marks (None: the frames' own)
 
     def _next_frame(self, reader: _SourceReader | None) -> tuple[FrameMsg | None, int]:
         """The newest frame (waiting up to 0.1 s) and how many older ones were dropped."""
@@ -314,6 +329,9 @@ class InferenceLoop:
                 self.policy_step = None
             elif isinstance(command, AttentionWanted):
                 self.attention_wanted = command.wanted
+            elif isinstance(command, SetRoadmap):
+                self.roadmap = command.roadmap
+                self.policy_step = None  # answer the current step again, on the new marks
             elif isinstance(command, InjectFault):
                 self.injected = command.kind
 
@@ -399,7 +417,7 @@ class InferenceLoop:
             if self.policy.target is None and (self.target or frame.target):
                 self.policy.reset(self.target or frame.target)
             try:
-                answer = policy_answer(self.policy, frame, raw, position)
+                answer = policy_answer(self.policy, frame, raw, position, self.roadmap)
             except Exception as failure:  # noqa: BLE001 - reported; autonomy stops on it
                 answer = f"policy failed: {type(failure).__name__}: {failure}"
             policy_ms = (time.perf_counter() - t1) * 1e3

@@ -19,6 +19,7 @@ from typing import TYPE_CHECKING
 from console.gui.frame_view import compose, frame_info_html, plane_order
 from console.gui.main_view import canvas_px, layout_for, send_to_viewport
 from console.live_stats import LiveStats
+from console.marks import Shown
 from console.messages import InferenceResult, LiveFrame
 
 if TYPE_CHECKING:
@@ -74,6 +75,12 @@ class LiveFeed:
         elif own or time.monotonic() - self.live_s > LIVE_PAUSED_S:
             self.show(live)
 
+    def redraw(self) -> None:
+        """Show the frame on screen again (the marks changed while the source may be still)."""
+        live = self.live
+        if live is not None:
+            self.show(live)
+
     # --------------------------------------------------------------------------------------- output
     def show(self, live: LiveFrame) -> None:
         """Draw `live` with the newest result for every watching browser and send it."""
@@ -105,15 +112,19 @@ class LiveFeed:
         groups: dict[object, list[ClientSession]] = {}
         for session in sessions:
             groups.setdefault(session.overlay, []).append(session)
-        shapes = [live.frame.images[p].shape[:2] for p in plane_order(live.frame.images)]
+        planes = plane_order(live.frame.images)
+        shapes = [live.frame.images[p].shape[:2] for p in planes]
         shapes = [(round(h / live.image_scale), round(w / live.image_scale)) for h, w in shapes]  # source px
-        info = frame_info_html(live, result, self.app.target)
+        roadmap = self.app.marks.roadmap
+        info = frame_info_html(live, result, self.app.target, roadmap.origin)
         sent = []
         for options, members in groups.items():
             layout = max((layout_for(shapes, canvas_px(s), cfg.display_size_px) for s in members),
                          key=lambda lay: lay.plane_h_px)  # the largest any member shows
-            jpeg = compose(live, result, options, layout, cfg.jpeg_quality)
+            jpeg = compose(live, result, options, layout, cfg.jpeg_quality, roadmap)
+            shown = Shown(layout, planes, tuple((w, h) for h, w in shapes))
             for session in members:
+                session.shown = shown
                 sent.append((options, (session.client.client_id, self._push(session, jpeg, info))))
         return sent
 

@@ -144,6 +144,7 @@ class FrameMsg:
     tip_force_n: float | None = None
     sim_time_s: float | None = None
     step_index: int | None = None  # simulator: physics steps done when this frame was rendered
+    episode_seed: int | None = None  # simulator: the anatomy seed of the episode this frame shows
 
 
 @dataclass(frozen=True)

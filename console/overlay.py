@@ -85,6 +85,7 @@ def render_plane(
     label: str = "",
     route_px: np.ndarray | None = None,  # (R, 2) planned route to the target
     *,
+    waypoints_px: np.ndarray | None = None,  # (K, 2) the operator's clicked waypoints (numbered dots)
     size_px: int | None = None,  # the output's height (None: options.display_size_px)
     px_scale: float = 1.0,  # the image's pixels per pixel of the coordinates (a downscaled live frame: < 1)
     dim: bool = False,  # the prediction is older than the frame by more than the dimming limit: drawn faintly
@@ -110,6 +111,12 @@ def render_plane(
     if route_px is not None and len(route_px) >= 2 and np.all(np.isfinite(route_px)):
         pts = np.round(np.asarray(route_px, float) * k).astype(np.int32).reshape(-1, 1, 2)
         cv2.polylines(bgr, [pts], False, ROUTE, 1, cv2.LINE_AA, shift)
+    if waypoints_px is not None and len(waypoints_px) and np.all(np.isfinite(waypoints_px)):
+        for i, point in enumerate(np.asarray(waypoints_px, float).reshape(-1, 2)):
+            c = tuple(int(v) for v in np.round(point * k))
+            cv2.circle(bgr, c, int(4 * (1 << shift)), CYAN, -1, cv2.LINE_AA, shift)
+            cv2.putText(bgr, str(i + 1), (c[0] // (1 << shift) + 6, c[1] // (1 << shift) - 4),
+                        cv2.FONT_HERSHEY_SIMPLEX, 0.4, CYAN, 1, cv2.LINE_AA)
     if target_px is not None and np.all(np.isfinite(target_px)):
         c = tuple(int(v) for v in np.round(np.asarray(target_px, float) * k))
         r = int(8 * (1 << shift))

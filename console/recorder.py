@@ -166,6 +166,10 @@ class RunRecorder:
     def record_warning(self, frame_index: int, text: str) -> None:
         self._put(("warning", frame_index, time.time(), text))
 
+    def record_marks(self, frame_index: int, roadmap, why: str) -> None:
+        """The operator's marks after a change (common.roadmap.Roadmap): drawn per plane, and as JSON."""
+        self._put(("marks", frame_index, time.time(), roadmap, why))
+
     def _put(self, item) -> None:
         if self._closed.is_set() or self.stopped:
             return
@@ -325,6 +329,11 @@ class RunRecorder:
                 rotate_deg=float("nan") if status.rotate_deg is None else float(status.rotate_deg)))
             self.rec.reset_time()
             return
+        if kind == "marks":
+            _, index, wall, roadmap, why = item
+            self._times(index, wall)
+            self._write_marks(roadmap, why)
+            return
         if kind == "warning":
             _, index, wall, text = item
             self._times(index, wall)
@@ -387,6 +396,21 @@ class RunRecorder:
                                        sim_time_s=float(frame.sim_time_s or 0.0),
                                        step_index=int(-1 if frame.step_index is None else frame.step_index)))
         self.frames_recorded += 1
+
+    def _write_marks(self, roadmap, why: str) -> None:
+        rr = self.rr
+        for plane in sorted({*self._planes, *roadmap.views}):
+            self.rec.log(f"{plane}/marks", rr.Clear(recursive=True))
+            marks = roadmap.views.get(plane)
+            if marks is None:
+                continue
+            if marks.target_px is not None:
+                self.rec.log(f"{plane}/marks/target", rr.Points2D([marks.target_px], colors=[(0, 230, 255)], radii=6.0))
+            if len(marks.route_px) >= 2:
+                self.rec.log(f"{plane}/marks/route", rr.LineStrips2D([marks.route_px], colors=[(0, 160, 200)]))
+            if marks.route_px and roadmap.origin != "simulator":
+                self.rec.log(f"{plane}/marks/waypoints", rr.Points2D(marks.route_px, colors=[(0, 200, 255)], radii=3.0))
+        self.rec.log("marks", rr.TextLog(f"{why} | {json.dumps(roadmap.to_json())}", level="INFO"))
 
     def close(self) -> None:
         """Write what is queued, flush and close the last segment (errors are reported, never raised)."""

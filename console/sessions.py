@@ -37,6 +37,7 @@ class ClientSession:
     widgets: ClientWidgets | None = None  # made by console.gui.build; None until then
     overlay: OverlayOptions = field(default_factory=OverlayOptions)
     lock: threading.Lock = field(default_factory=threading.Lock)  # one frame update at a time
+    shown: object = None  # console.marks.Shown: what its live image shows (a click is placed by it)
 
 
 class BrowserSessions:

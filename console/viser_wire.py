@@ -120,6 +120,11 @@ class ViserWireClient:
             self.hold(label, hz)
             time.sleep(1.0 / hz)
 
+    def scene_click(self, screen_pos: tuple[float, float]) -> None:
+        """What the real client sends for a click on the scene canvas at `screen_pos` (0..1, top left 0, 0)."""
+        self._send(_messages.ScenePointerMessage("click", (0.0, 0.0, 0.0), (0.0, 0.0, -1.0),
+                                                 ((float(screen_pos[0]), float(screen_pos[1])),), None))
+
     def set_value(self, label: str, value) -> None:
         self._send(_messages.GuiUpdateMessage(self.uuid(label), {"value": value}))
 

@@ -42,7 +42,7 @@ class WorkerProcesses:
         self._control_config = ControlConfig(
             robot=cfg.robot, serial_port=cfg.serial_port, rate_hz=cfg.control_rate_hz,
             publish_frames=cfg.source == "sim", frames_on_demand=cfg.source == "sim", seed=cfg.seed,
-            target=cfg.target, wire=cfg.wire,
+            target=cfg.target, wire=cfg.wire, ground_truth_out=cfg.marks_mode == "simulator",
             env_options=env_options, plant_factory=factories.get("plant"),
         )
         if cfg.source != "sim":

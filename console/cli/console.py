@@ -51,6 +51,13 @@ def register(subparsers) -> None:
     p.add_argument("--rate-hz", type=float, default=None,
                    help="control ticks per second (default: the simulator's real time, 10; 20 for GRBL)")
     p.add_argument("--no-record", action="store_true", help="do not write a Rerun recording")
+    p.add_argument("--marks", choices=("operator", "simulator"), default=None,
+                   help="whose target site and roadmap the policy follows: operator (clicked in the browser or "
+                   "--roadmap; the simulator is then the world only) or simulator (its own roadmap, loaded as if "
+                   "drawn); default simulator on --source sim without --roadmap, else operator")
+    p.add_argument("--roadmap", default=None, metavar="FILE",
+                   help="load the marks from this JSON file at start (per view target_px and route_px in frame "
+                   "pixels, with the frame size); the Marks panel saves there")
     p.set_defaults(handler=run_console)
 
     r = subparsers.add_parser(
@@ -87,6 +94,7 @@ def run_console(args: argparse.Namespace) -> int:
             allow_origins=tuple(args.allow_origin), certfile=args.certfile, keyfile=args.keyfile,
             checkpoint=args.checkpoint, policy_checkpoint=args.policy_checkpoint, record=not args.no_record,
             control_rate_hz=args.rate_hz, seed=args.seed, target=args.target, wire=args.wire,
+            marks=args.marks, roadmap=args.roadmap,
         )
     except ValueError as error:
         raise CommandError(str(error)) from None

@@ -23,6 +23,9 @@ class ControlConfig:
     seed: int = 0  # simulator: anatomy seed of the first episode
     target: str = "bca"  # simulator: target of the first episode
     wire: str = "angled"  # simulator: wire of the first episode
+    # simulator only: frames and status carry the simulator's target site, planned route and tip-to-target
+    # distance (False with --marks operator: the simulator is the world only, the operator marks the frames)
+    ground_truth_out: bool = True
     env_options: dict = field(default_factory=dict)  # simulator: extra EnvConfig fields (e.g. image size)
     plant_factory: object = None  # tests only: a picklable callable(ControlConfig) -> plant (see console.control.plant)
 

@@ -105,6 +105,7 @@ class SimPlant(SafetyPlant):
         self.steps = 0
         self.still_ticks = self.config.settle_ticks + 1  # no settling steps before the first move
         self._episode += 1
+        self._seed = int(seed)
         self._snap(observation)
 
     def _snap(self, observation) -> None:
@@ -157,7 +158,8 @@ class SimPlant(SafetyPlant):
         state = "Jog" if stepped is not None and moving and status.state == "Idle" else status.state
         return self._tick_result(
             status, warning, state=state, advance_mm=snap.inserted_mm, rotate_deg=snap.rotation_deg,
-            target=self.target, distance_to_target_mm=snap.distance_to_target_mm, tip_force_n=snap.tip_force_n,
+            target=self.target, tip_force_n=snap.tip_force_n,
+            distance_to_target_mm=snap.distance_to_target_mm if self.config.ground_truth_out else None,
             episode_done=self.done, episode_success=self.success,
         )
 
@@ -178,19 +180,21 @@ class SimPlant(SafetyPlant):
             target_px = {name: np.asarray(snap.renderer.target_px(name, snap.target_point_mm), float)
                          for name in views}
         self._frame_id += 1
+        truth = self.config.ground_truth_out
         return FrameMsg(
             frame_id=self._frame_id,
             acquired_s=time.monotonic(),
             images=images,
             target=snap.target,
-            target_px=target_px,
-            route_px=snap.route_px,
-            distance_to_target_mm=snap.distance_to_target_mm,
+            target_px=target_px if truth else {},
+            route_px=snap.route_px if truth else {},
+            distance_to_target_mm=snap.distance_to_target_mm if truth else None,
             inserted_mm=snap.inserted_mm,
             rotation_deg=snap.rotation_deg,
             tip_force_n=snap.tip_force_n,
             sim_time_s=snap.sim_time_s,
             step_index=snap.step_index,
+            episode_seed=self._seed,
         )
 
     def _step_frame_pending(self) -> bool:

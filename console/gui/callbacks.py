@@ -6,6 +6,7 @@ import contextlib
 from dataclasses import replace
 from typing import TYPE_CHECKING
 
+from console.gui.marks_panel import connect_marks_callbacks
 from console.gui.mode_panel import set_visible
 from console.gui.robot_panel import connect_robot_callbacks
 
@@ -58,6 +59,7 @@ def connect_callbacks(app: ConsoleApp, session: ClientSession) -> None:
 
     w.stop.on_click(on_stop)
     connect_robot_callbacks(app, session, controlled)  # Set origin, Unlock ($X), Reconnect (GRBL only)
+    connect_marks_callbacks(app, session, controlled)  # Undo, Clear, Save, Load (clicks: ConsoleApp)
     w.reset_stop.on_click(controlled(lambda _event: app.reset_stop()))
     w.take_control.on_click(lambda _event: app.take_control(session))
     w.release_control.on_click(lambda _event: app.release_control(session))

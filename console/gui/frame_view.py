@@ -8,6 +8,7 @@ with its age ("overlay 120 ms old") and, past OVERLAY_DIM_AFTER_S, drawn faintly
 from __future__ import annotations
 
 import html
+from typing import TYPE_CHECKING
 
 import cv2
 import numpy as np
@@ -15,6 +16,9 @@ import numpy as np
 from console.gui.main_view import MARGIN_GREY, Layout
 from console.messages import InferenceResult, LiveFrame
 from console.overlay import OverlayOptions, render_plane
+
+if TYPE_CHECKING:
+    from common.roadmap import Roadmap
 
 OVERLAY_DIM_AFTER_S = 0.25  # an overlay older than its live frame by more than this is dimmed
 
@@ -32,8 +36,9 @@ def overlay_age_s(live: LiveFrame, result: InferenceResult | None) -> float | No
 
 
 def compose(live: LiveFrame, result: InferenceResult | None, options: OverlayOptions, layout: Layout,
-            jpeg_quality: int) -> bytes:
-    """The planes side by side as the layout places them, with the result's overlay, as one JPEG."""
+            jpeg_quality: int, roadmap: Roadmap | None = None) -> bytes:
+    """The planes side by side as the layout places them, with the result's overlay and the console's marks
+    (`roadmap`; None: the frame's own), as one JPEG."""
     frame = live.frame
     age_s = overlay_age_s(live, result)
     dim = age_s is not None and age_s > OVERLAY_DIM_AFTER_S
@@ -41,8 +46,9 @@ def compose(live: LiveFrame, result: InferenceResult | None, options: OverlayOpt
     w, h = layout.image_px
     canvas = np.full((h, w, 3), MARGIN_GREY, np.uint8)  # (H, W, 3) BGR
     for plane, x in zip(plane_order(frame.images), layout.plane_x_px, strict=False):
+        target, route, waypoints = _marks(frame, plane, roadmap, live.image_scale)
         drawn = render_plane(frame.images[plane], result.predictions.get(plane) if result else None,
-                             frame.target_px.get(plane), options, plane.upper(), route_px=frame.route_px.get(plane),
+                             target, options, plane.upper(), route_px=route, waypoints_px=waypoints,
                              size_px=layout.plane_h_px, px_scale=live.image_scale, dim=dim, note=note)
         part = drawn[:h, : max(0, w - x)]
         canvas[:part.shape[0], x:x + part.shape[1]] = part
@@ -52,7 +58,21 @@ def compose(live: LiveFrame, result: InferenceResult | None, options: OverlayOpt
     return data.tobytes()
 
 
-def frame_info_html(live: LiveFrame, result: InferenceResult | None, target: str) -> str:
+def _marks(frame, plane: str, roadmap: Roadmap | None, image_scale: float):
+    """(target (2,), route (R, 2), waypoints (K, 2) or None) in the plane's source pixels."""
+    if roadmap is None:
+        return frame.target_px.get(plane), frame.route_px.get(plane), None
+    marks = roadmap.views.get(plane)
+    if marks is None:
+        return None, None, None
+    h, w = frame.images[plane].shape[:2]
+    marks = marks.scaled_to((round(w / image_scale), round(h / image_scale)))
+    route = np.asarray(marks.route_px, float).reshape(-1, 2)
+    target = None if marks.target_px is None else np.asarray(marks.target_px, float)
+    return target, route, None if roadmap.origin == "simulator" else route
+
+
+def frame_info_html(live: LiveFrame, result: InferenceResult | None, target: str, marks_origin: str = "") -> str:
     """The line beside the viewport. Its text starts `frame N ·` (benchmarks/console.py and the browser
     tests find each live frame by it); data-* attributes carry the numbers for the tests."""
     frame = live.frame
@@ -61,6 +81,8 @@ def frame_info_html(live: LiveFrame, result: InferenceResult | None, target: str
     if frame.sim_time_s is not None:
         parts.append(f"sim {frame.sim_time_s:.1f} s")
     parts.append(f"target <b>{html.escape(target.upper())}</b>")
+    if marks_origin == "simulator":
+        parts.append("marks: the simulator's roadmap")
     if frame.distance_to_target_mm is not None:
         parts.append(f"tip → target {frame.distance_to_target_mm:.1f} mm")
     if result is None:

@@ -37,7 +37,8 @@ def live_image_css(panel_width_px: int) -> str:
     """The style rule that lays the live image (viser's only blob: image on the page) over the scene viewport."""
     rules = {"position": "fixed", "left": "0", "top": "0", "width": f"calc(100vw - {int(panel_width_px)}px)",
              "height": "100vh", "max-width": "none", "object-fit": "contain", "z-index": "0",
-             "background": f"rgb({MARGIN_GREY}, {MARGIN_GREY}, {MARGIN_GREY})"}  # over viser's inline styles
+             "background": f"rgb({MARGIN_GREY}, {MARGIN_GREY}, {MARGIN_GREY})",
+             "pointer-events": "none"}  # over viser's inline styles; clicks go to the scene canvas (console.marks)
     return '<style>img[src^="blob:"] { ' + " ".join(f"{k}: {v} !important;" for k, v in rules.items()) + " }</style>"
 
 

@@ -8,12 +8,14 @@ from __future__ import annotations
 
 import contextlib
 from dataclasses import dataclass
+from pathlib import Path
 from typing import TYPE_CHECKING
 
 import numpy as np
 
 from console.config import ConsoleConfig
 from console.gui import main_view
+from console.gui.marks_panel import add_marks_widgets
 from console.gui.mode_panel import mode_html
 from console.gui.passcode import passcode_mask_css
 from console.gui.robot_panel import add_robot_widgets
@@ -83,6 +85,15 @@ class ClientWidgets:
     warnings: GuiMarkdownHandle
     runs_folder: GuiFolderHandle
     runs: GuiHtmlHandle  # console.gui.status_panel.runs_html
+    # Marks (console.gui.marks_panel)
+    marks_folder: GuiFolderHandle | None = None
+    mark_tool: GuiDropdownHandle | None = None
+    mark_undo: object = None  # GuiButtonGroupHandle
+    mark_clear: object = None  # GuiButtonGroupHandle
+    marks_file: GuiTextHandle | None = None
+    marks_save: GuiButtonHandle | None = None
+    marks_load: GuiButtonHandle | None = None
+    marks_note: GuiMarkdownHandle | None = None
     # Robot (only with --robot grbl: console.gui.robot_panel)
     robot_folder: GuiFolderHandle | None = None
     set_origin: GuiButtonHandle | None = None
@@ -103,7 +114,7 @@ class ClientWidgets:
                             self.idle, self.target, self.new_episode, self.live_image, self.frame_info,
                             self.jog_folder,
                             self.overlay_folder, self.status_folder, self.warnings_folder, self.runs_folder,
-                            self.robot_folder)
+                            self.robot_folder, self.marks_folder)
                 if w is not None]
 
     def controls(self) -> list:
@@ -111,8 +122,8 @@ class ClientWidgets:
         return [w for w in (self.reset_stop, self.teleop, self.autonomous, self.idle, self.target,
                             self.new_episode, self.joystick_reconnect, self.advance, self.retract,
                             self.rotate_ccw, self.rotate_cw, self.jog_speed, self.set_origin, self.robot_unlock,
-                            self.robot_reconnect)
-                if w is not None]
+                            self.robot_reconnect, self.mark_tool, self.marks_save, self.marks_load)
+                if w is not None]  # button groups (Undo, Clear) cannot be disabled in viser: refused by the server
 
 
 def add_widgets(gui, config: ConsoleConfig, target: str, runs_html: str) -> ClientWidgets:
@@ -155,6 +166,7 @@ def add_widgets(gui, config: ConsoleConfig, target: str, runs_html: str) -> Clie
         rotate_ccw = gui.add_button("Rotate CCW")
         rotate_cw = gui.add_button("Rotate CW")
     robot = add_robot_widgets(gui, config)
+    marks = add_marks_widgets(gui, config.roadmap or str(Path(config.runs_dir) / "roadmap.json"))
     with gui.add_folder("Overlay", order=10) as overlay_folder:  # at hand, above the jog buttons
         show_spline = gui.add_checkbox("Spline, control points, tip", True)
         show_attention = gui.add_checkbox("Attention heatmap", False)
@@ -177,5 +189,5 @@ def add_widgets(gui, config: ConsoleConfig, target: str, runs_html: str) -> Clie
         overlay_folder=overlay_folder, show_spline=show_spline, show_attention=show_attention,
         attention_map=attention_map, attention_opacity=attention_opacity, status_folder=status_folder,
         status=status, warnings_folder=warnings_folder, warnings=warnings, runs_folder=runs_folder, runs=runs,
-        **robot,
+        **robot, **marks,
     )

@@ -62,8 +62,10 @@ class ToyPlant:
         self.rotation_deg = 0.0
         self.frame_id = 0
         self.target = config.target
+        self.seed = config.seed
 
     def new_episode(self, seed: int, target: str, wire: str) -> None:
+        self.seed = seed
         self.steps = 0
         self.inserted_mm = 0.0
         self.rotation_deg = 0.0
@@ -84,11 +86,12 @@ class ToyPlant:
             self.steps += 1
         self.frame_id += 1
         image = self._image()
+        truth = self.config.ground_truth_out  # as the simulator: no target or route with --marks operator
+        marks = {"ap": np.array([SIZE / 2, 5.0]), "lat": np.array([SIZE / 2, 5.0])} if truth else {}
         frame = FrameMsg(self.frame_id, time.monotonic(), {"ap": image, "lat": image.copy()}, target=self.target,
-                         target_px={"ap": np.array([SIZE / 2, 5.0]), "lat": np.array([SIZE / 2, 5.0])},
-                         distance_to_target_mm=max(0.0, 100.0 - self.inserted_mm), inserted_mm=self.inserted_mm,
-                         rotation_deg=self.rotation_deg, tip_force_n=0.0, sim_time_s=self.frame_id * 0.05,
-                         step_index=self.steps)
+                         target_px=marks, distance_to_target_mm=max(0.0, 100.0 - self.inserted_mm),
+                         inserted_mm=self.inserted_mm, rotation_deg=self.rotation_deg, tip_force_n=0.0,
+                         sim_time_s=self.frame_id * 0.05, step_index=self.steps, episode_seed=self.seed)
         return TickResult(connected=True, state="Idle" if action is None else "Jog", advance_mm=self.inserted_mm,
                           rotate_deg=self.rotation_deg, frame=frame if self.config.publish_frames else None, target=self.target,
                           distance_to_target_mm=frame.distance_to_target_mm, tip_force_n=0.0)
@@ -149,6 +152,21 @@ class ToyPolicy:
 
 def make_toy_policy(config):
     return ToyPolicy()
+
+
+class MarkedTargetPolicy(ToyPolicy):
+    """Acts only on a marked target, and its action says where the target was: (x, y) / SIZE in AP."""
+
+    def act(self, observation):
+        from common.agent import AgentRefusal
+
+        if "ap" not in observation.target_px:
+            raise AgentRefusal("target site not marked in plane(s) ['ap']")
+        return np.asarray(observation.target_px["ap"], float) / SIZE
+
+
+def make_marked_target_policy(config):
+    return MarkedTargetPolicy()
 
 
 TOY_FACTORIES = {"plant": make_toy_plant, "predictor": make_toy_predictor, "policy": make_toy_policy}

@@ -5,13 +5,11 @@ is on the page."""
 
 from __future__ import annotations
 
-import shutil
-import tempfile
-from pathlib import Path
-
 import pytest
+from chromium_page import chromium_missing, chromium_page
 
-pytest.importorskip("playwright.sync_api")
+if chromium_missing():
+    pytest.skip(chromium_missing(), allow_module_level=True)
 
 from console_standins import TOY_FACTORIES, wait_for  # noqa: E402
 from slow_standins import SLOW_MODEL_S, make_slow_predictor  # noqa: E402
@@ -20,12 +18,6 @@ from console.app import ConsoleApp, ConsoleConfig  # noqa: E402
 from console.ports import free_local_port  # noqa: E402
 
 pytestmark = pytest.mark.filterwarnings("ignore:Queued a GuiUpdateMessage on a closed connection")
-
-CHROMIUM = "/usr/bin/chromium"
-CHROMIUM_ARGS = ["--headless=new", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
-                 "--disable-background-networking", "--disable-component-update", "--disable-sync"]
-if not Path(CHROMIUM).exists():
-    pytest.skip("Debian chromium is not installed at /usr/bin/chromium", allow_module_level=True)
 
 # Every change of the page's frame line, read on each animation frame: [ms, live frame, overlay frame, age ms].
 WATCH_JS = """
@@ -58,24 +50,13 @@ def slow_console(tmp_path_factory):
 
 
 def test_live_frames_reach_the_page_at_the_source_rate_while_the_model_is_slow(slow_console):
-    from playwright.sync_api import sync_playwright
-
-    profile = tempfile.mkdtemp(prefix="chromium-profile-")
-    try:
-        with sync_playwright() as p:
-            context = p.chromium.launch_persistent_context(profile, executable_path=CHROMIUM, args=CHROMIUM_ARGS,
-                                                           headless=True, viewport={"width": 1400, "height": 900})
-            page = context.pages[0] if context.pages else context.new_page()
-            page.goto(f"http://127.0.0.1:{slow_console.port}")
-            page.locator("#sf-frame").first.wait_for(timeout=60000)
-            wait_for(lambda: page.locator("#sf-frame").first.get_attribute("data-overlay-frame"), 20,
-                     "a first overlay on the page")
-            page.evaluate(WATCH_JS)
-            page.wait_for_timeout(4000)
-            seen = page.evaluate("() => window.__live")
-            context.close()
-    finally:
-        shutil.rmtree(profile, ignore_errors=True)
+    with chromium_page(f"http://127.0.0.1:{slow_console.port}") as page:
+        page.locator("#sf-frame").first.wait_for(timeout=60000)
+        wait_for(lambda: page.locator("#sf-frame").first.get_attribute("data-overlay-frame"), 20,
+                 "a first overlay on the page")
+        page.evaluate(WATCH_JS)
+        page.wait_for_timeout(4000)
+        seen = page.evaluate("() => window.__live")
     live_frames = {fid for _, fid, _, _, _ in seen}
     print(f"in 4 s: {len({f for _, f, *_ in seen})} live frames, {len({o for _, _, o, *_ in seen if o})} overlays")
     overlays = {ofid for _, _, ofid, _, _ in seen if ofid}

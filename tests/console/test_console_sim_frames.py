@@ -21,18 +21,42 @@ from console.messages import LiveFrame, MoveRequest
 FPS = 20.0
 
 
-@pytest.fixture()
-def sim_loop():
+@contextlib.contextmanager
+def running_sim(**config):
     channels = make_channels()
-    loop = ControlLoop(ControlConfig(frames_on_demand=True, fluoro_fps=FPS, seed=500000), channels)
+    loop = ControlLoop(ControlConfig(frames_on_demand=True, fluoro_fps=FPS, seed=500000, **config), channels)
     thread = threading.Thread(target=loop.run, daemon=True)
     thread.start()
     wait_for(lambda: loop.plant is not None and loop.plant._frame_thread is not None, 120, "the simulator")
-    yield loop, channels
-    channels.shutdown.set()
-    thread.join(timeout=10)
-    for q in (channels.commands, channels.status, channels.events, channels.frames, channels.display_frames):
-        q.cancel_join_thread()
+    try:
+        yield loop, channels
+    finally:
+        channels.shutdown.set()
+        thread.join(timeout=10)
+
+
+@pytest.fixture()
+def sim_loop():
+    with running_sim() as running:
+        yield running
+
+
+def test_with_operator_marks_the_simulator_sends_frames_without_its_target_route_or_distance():
+    with running_sim() as (_, channels):
+        channels.frame_request.set()
+        truth = _frame(channels)
+    assert set(truth.target_px) == set(truth.route_px) == {"ap", "lat"} and truth.distance_to_target_mm > 0
+    with running_sim(ground_truth_out=False) as (loop, channels):
+        channels.frame_request.set()
+        frame = _frame(channels)
+        live = channels.display_frames.get(timeout=10).frame
+        status = channels.status.get(timeout=10)
+    for seen in (frame, live):
+        assert seen.target_px == {} and seen.route_px == {} and seen.distance_to_target_mm is None
+        assert seen.episode_seed == 500000 and set(seen.images) == {"ap", "lat"}
+        assert seen.inserted_mm is not None  # the robot's own position stays (its encoders)
+    assert status.distance_to_target_mm is None
+    assert np.array_equal(frame.images["ap"].shape, truth.images["ap"].shape)
 
 
 def _frame(channels, timeout_s=10.0):
