@@ -134,6 +134,21 @@ class Roadmap:
             return f"planned route not drawn in plane(s) {short} (at least {MIN_WAYPOINTS} waypoints)"
         return None
 
+    def mismatch(self, frame_sizes_px: dict[str, tuple[int, int]], where: str = "marks") -> str | None:
+        """Why these marks do not fit frames of these sizes (a view the source lacks or lacks marks for, or a
+        frame of another shape), or None. A frame of the same shape at another size is fine (rescaled)."""
+        missing = sorted(set(frame_sizes_px) - set(self.views))
+        if missing:
+            return f"{where}: no view {missing[0]!r} (the source's planes: {sorted(frame_sizes_px)})"
+        extra = sorted(set(self.views) - set(frame_sizes_px))
+        if extra:
+            return f"{where}: view {extra[0]!r} is not a plane of the source ({sorted(frame_sizes_px)})"
+        for view, (w, h) in frame_sizes_px.items():
+            mw, mh = self.views[view].frame_size_px
+            if abs(mw / mh - w / h) > 0.01 * (w / h):
+                return f"{where}: views.{view}.frame_size_px {mw}x{mh} does not fit the source's {w}x{h} frames"
+        return None
+
     def policy_marks(self, frame_sizes_px: dict[str, tuple[int, int]], spacing_mm: float = 1.0):
         """(target_px, route_px) per view on frames of these sizes, as the policy reads them: each route a dense
         polyline along the clicked straight segments, every view with the same number of points spread evenly

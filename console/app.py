@@ -82,6 +82,7 @@ class ConsoleApp:
         self.seed = config.seed  # simulator: the current episode's anatomy
         # The operator's marks (console.marks); with --marks simulator, the simulator's roadmap once it is seen
         self.marks = MarksBook(Roadmap.load(Path(config.roadmap)) if config.roadmap else None)
+        self._roadmap_checked = False  # --roadmap checked against the first frame's planes
         # What the workers last reported (written by the feed threads, read by everyone).
         self.latest_status: ControlStatus | None = None
         self.status_history: deque = deque(maxlen=600)  # recent ControlStatus (tests, STOP latency checks)
@@ -378,13 +379,15 @@ class ConsoleApp:
             self.recorder.record_warning(self.frames_processed, text)
 
     # ---------------------------------------------------------------------------------------- marks
-    def simulator_marks_seen(self, frame) -> None:
-        """--marks simulator: the first frame of each anatomy loads the simulator's roadmap as if drawn."""
+    def frame_marks_seen(self, frame) -> None:
+        """Each processed frame (the results thread): --roadmap checked against the first one's planes; with
+        --marks simulator the first frame of each anatomy loads the simulator's roadmap as if drawn."""
+        self.roadmap_fits(frame)
         if (self.config.marks_mode != "simulator" or frame.episode_seed is None or not frame.target_px
                 or frame.episode_seed != self.seed or self.marks.seeded_for == self.seed):
             return
-        sizes = {p: (image.shape[1], image.shape[0]) for p, image in frame.images.items()}
-        roadmap = self.marks.replace(roadmap_from_simulator(frame.target_px, frame.route_px, sizes), seeded_for=self.seed)
+        roadmap = self.marks.replace(roadmap_from_simulator(frame.target_px, frame.route_px, _frame_sizes(frame)),
+                                     seeded_for=self.seed)
         self._marks_changed(roadmap, f"the simulator's roadmap of anatomy {self.seed} loaded (as if drawn)")
 
     def _on_scene_click(self, event) -> None:
@@ -433,7 +436,22 @@ class ConsoleApp:
         except RoadmapError as error:
             self._warn(f"marks not loaded: {error}")
             return
+        frame = self.latest_result.frame if self.latest_result is not None else None
+        why = None if frame is None else roadmap.mismatch(_frame_sizes(frame), path)
+        if why:
+            self._warn(f"marks not loaded: {why}")
+            return
         self._marks_changed(self.marks.replace(roadmap), f"marks loaded from {path}")
+
+    def roadmap_fits(self, frame) -> None:
+        """--roadmap: on the first frame, marks that do not fit the source's planes are dropped, with the reason."""
+        if self._roadmap_checked or not self.config.roadmap:
+            return
+        self._roadmap_checked = True
+        why = self.marks.roadmap.mismatch(_frame_sizes(frame), self.config.roadmap)
+        if why:
+            self._marks_changed(self.marks.replace(Roadmap()), f"marks not loaded: {why}")
+            self._warn(f"marks not loaded: {why}")
 
     def _marks_edit(self, change, what: str) -> None:
         try:
@@ -541,3 +559,8 @@ class ConsoleApp:
     def status_snapshot(self) -> dict:
         """The numbers on the status panel (also used by tests and the benchmark)."""
         return status_snapshot(self)
+
+
+def _frame_sizes(frame) -> dict[str, tuple[int, int]]:
+    """plane -> (W, H) of a frame's images."""
+    return {plane: (image.shape[1], image.shape[0]) for plane, image in frame.images.items()}

@@ -47,7 +47,7 @@ def apply_result(app: ConsoleApp, result: InferenceResult) -> None:
     app.frames_dropped += result.dropped_frames
     if not app.planes or set(app.planes) != set(result.frame.images):
         app.planes = tuple(sorted(result.frame.images, key=lambda p: (p != "ap", p)))
-    app.simulator_marks_seen(result.frame)  # --marks simulator: a new anatomy's roadmap
+    app.frame_marks_seen(result.frame)  # --roadmap fits the planes; --marks simulator: a new anatomy's roadmap
     autonomy_step(app, result, received_s)
     command = app.take_last_command()
     app.live_feed.result_arrived(result, received_s)

@@ -113,3 +113,12 @@ def test_simulator_roadmap_goes_to_the_policy_exactly_and_becomes_waypoints_on_t
 def test_dense_route_keeps_both_ends():
     points = dense_route([(0, 0), (10, 0), (10, 10)], 5)
     assert np.allclose(points, [(0, 0), (5, 0), (10, 0), (10, 5), (10, 10)])
+
+
+def test_marks_that_do_not_fit_the_sources_planes_are_named():
+    r = drawn().with_target("lat", (10, 10), (256, 256))
+    assert r.mismatch({"ap": (1024, 1024), "lat": (512, 512)}) is None  # same shape, other size: rescaled
+    assert "no view 'lat'" in drawn().mismatch({"ap": (256, 256), "lat": (256, 256)}, "f.json")
+    assert "view 'lat' is not a plane of the source" in r.mismatch({"ap": (256, 256)})
+    assert "views.ap.frame_size_px 256x256 does not fit the source's 1024x768" in r.mismatch(
+        {"ap": (1024, 768), "lat": (256, 256)})

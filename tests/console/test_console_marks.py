@@ -201,3 +201,19 @@ def test_marks_options_are_checked_at_start(tmp_path):
     drawn = tmp_path / "drawn.json"
     Roadmap().with_target("ap", (10, 10), (256, 256)).save(drawn)
     assert ConsoleConfig(roadmap=str(drawn)).marks_mode == "operator"  # a drawn roadmap on the simulator
+
+
+def test_a_roadmap_file_for_other_planes_is_dropped_with_one_clear_warning(tmp_path):
+    path = tmp_path / "one_view.json"
+    Roadmap().with_target("ap", (10, 10), (SIZE, SIZE)).save(path)  # the toy source has AP and LAT
+    app = ConsoleApp(ConsoleConfig(http_port=0, runs_dir=tmp_path, record=False, roadmap=str(path),
+                                   control_factories=TOY_FACTORIES))
+    app.start()
+    try:
+        assert app.wait_ready(60)
+        wait_for(lambda: any("marks not loaded" in text for _, text in app.warnings), 20, "the warning")
+        assert [text for _, text in app.warnings if "marks not loaded" in text] == [
+            f"marks not loaded: {path}: no view 'lat' (the source's planes: ['ap', 'lat'])"]
+        assert app.marks.roadmap.views == {}
+    finally:
+        app.close()
