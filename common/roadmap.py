@@ -22,6 +22,8 @@ from pathlib import Path
 
 import numpy as np
 
+from common.polyline import cut_polyline_to_image
+
 ROADMAP_FORMAT = "splineformer-roadmap/1"
 MIN_WAYPOINTS = 3  # fewer: the route counts as not drawn
 MAX_WAYPOINTS = 12
@@ -65,11 +67,12 @@ class Roadmap:
 
     # ------------------------------------------------------------------------------------------- edits
     def as_operator(self) -> Roadmap:
-        """These marks as the operator's own: the simulator's dense routes become MAX_WAYPOINTS waypoints."""
+        """These marks as the operator's own: the simulator's dense routes become MAX_WAYPOINTS waypoints along
+        their visible part (the simulator's access end lies below the frame)."""
         if self.origin != "simulator":
             return self
-        return Roadmap({v: replace(m, route_px=_waypoints_along(m.route_px)) for v, m in self.views.items()},
-                       "operator")
+        return Roadmap({v: replace(m, route_px=_waypoints_along(visible_part(m.route_px, m.frame_size_px)))
+                        for v, m in self.views.items()}, "operator")
 
     def _view(self, view: str, frame_size_px: tuple[int, int] | None) -> ViewMarks:
         marks = self.as_operator().views.get(view)
@@ -104,6 +107,11 @@ class Roadmap:
         route = list(marks.route_px)
         del route[_index(route, index, view)]
         return self._with(view, replace(marks, route_px=tuple(route)))
+
+    def with_views(self, frame_sizes_px: dict[str, tuple[int, int]]) -> Roadmap:
+        """Every view of `frame_sizes_px` present (an empty entry for a view not marked yet)."""
+        views = {v: ViewMarks((int(size[0]), int(size[1]))) for v, size in frame_sizes_px.items()}
+        return replace(self, views={**views, **self.views})
 
     def cleared(self, view: str | None = None) -> Roadmap:
         """No marks in `view` (every view when None)."""
@@ -186,8 +194,9 @@ class Roadmap:
         views = data.get("views")
         if not isinstance(views, dict) or not views:
             raise RoadmapError(f"{where}: field 'views' must be an object with one entry per view")
-        most = MAX_SIMULATOR_ROUTE_POINTS if origin == "simulator" else MAX_WAYPOINTS
-        return Roadmap({str(v): _view_from_json(m, f"{where}: views.{v}", most) for v, m in views.items()}, origin)
+        simulator = origin == "simulator"  # its route is dense and starts off the frame (the access)
+        return Roadmap({str(v): _view_from_json(m, f"{where}: views.{v}", simulator) for v, m in views.items()},
+                       origin)
 
     def save(self, path: Path) -> None:
         path = Path(path)
@@ -236,7 +245,7 @@ def _index(route: list, index: int, view: str) -> int:
     return int(index) % len(route)
 
 
-def _view_from_json(m, where: str, most_points: int) -> ViewMarks:
+def _view_from_json(m, where: str, simulator: bool) -> ViewMarks:
     if not isinstance(m, dict):
         raise RoadmapError(f"{where}: expected an object")
     size = m.get("frame_size_px")
@@ -248,12 +257,14 @@ def _view_from_json(m, where: str, most_points: int) -> ViewMarks:
         target = _point(target, where, "target_px")
         _inside(target, w, h, f"{where}.target_px")
     route = m.get("route_px", [])
-    if not isinstance(route, list) or len(route) > most_points:
-        raise RoadmapError(f"{where}.route_px: expected a list of at most {most_points} [x, y] waypoints")
+    most = MAX_SIMULATOR_ROUTE_POINTS if simulator else MAX_WAYPOINTS
+    if not isinstance(route, list) or len(route) > most:
+        raise RoadmapError(f"{where}.route_px: expected a list of at most {most} [x, y] waypoints")
     points = []
     for i, p in enumerate(route):
         point = _point(p, where, f"route_px[{i}]")
-        _inside(point, w, h, f"{where}.route_px[{i}]")
+        if not simulator:
+            _inside(point, w, h, f"{where}.route_px[{i}]")
         points.append(point)
     fov = m.get("field_of_view_mm", DEFAULT_FIELD_OF_VIEW_MM)
     if not isinstance(fov, (int, float)) or not 1.0 <= float(fov) <= 1000.0:
@@ -267,9 +278,16 @@ def _inside(point, w: int, h: int, where: str) -> None:
         raise RoadmapError(f"{where}: {list(point)} lies outside the {w}x{h} frame")
 
 
+def visible_part(route_px, frame_size_px) -> np.ndarray:
+    """(R', 2) the part of a route (access end first) from where it last enters the frame to its end; (0, 2)
+    when its end is out of view."""
+    points = np.asarray(route_px, float).reshape(-1, 2)
+    return cut_polyline_to_image(points[::-1], tuple(frame_size_px))[::-1]
+
+
 def _waypoints_along(route_px) -> tuple[tuple[float, float], ...]:
     if len(route_px) <= MAX_WAYPOINTS:
-        return tuple(route_px)
+        return tuple((float(x), float(y)) for x, y in route_px)
     return tuple((float(x), float(y)) for x, y in dense_route(route_px, MAX_WAYPOINTS))
 
 

@@ -423,8 +423,12 @@ class ConsoleApp:
         self._marks_edit(lambda r: r.cleared(plane), f"marks cleared in {plane.upper() if plane else 'every plane'}")
 
     def marks_save(self, path: str) -> None:
+        """Save the marks, with an entry for every plane of the source (the file then fits it again)."""
+        roadmap = self.marks.roadmap
+        if self.latest_result is not None:
+            roadmap = roadmap.with_views(_frame_sizes(self.latest_result.frame))
         try:
-            self.marks.roadmap.save(Path(path))
+            roadmap.save(Path(path))
         except OSError as error:
             self._warn(f"marks not saved: {path}: {error.strerror or error}")
             return

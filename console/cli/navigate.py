@@ -7,6 +7,8 @@ import json
 import sys
 from pathlib import Path
 
+MARKS = ("simulator", "operator", "target-only")
+
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser(
@@ -32,6 +34,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--state", choices=("predicted", "gt"), default="predicted",
                    help="--policy splineformer: its spline state from the shape model (default) or, for development "
                    "only, the simulator's ground-truth wire (then a simulator result with ground truth in the loop)")
+    p.add_argument("--marks", choices=MARKS, default="simulator",
+                   help="the target site and route the policy reads: the simulator's exact ones (default), a "
+                   "simulated operator's clicks (hardware/sim/operator_marks.py: a few waypoints per view, a few "
+                   "pixels off, the target near the site), or target-only (no route: a policy with route "
+                   "features refuses); drawn per trial from its anatomy seed")
     p.add_argument("--record", type=Path, default=None, metavar="DIR",
                    help="write one Rerun recording (.rrd) per trial to DIR (frames, predicted spline, actions)")
     p.set_defaults(handler=_navigate)
@@ -43,6 +50,7 @@ def _navigate(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
     from hardware.sim.env import NavigationEnv
+    from hardware.sim.operator_marks import OperatorMarks
     from hardware.sim.trials import env_config_for, format_table, run_trial, summarize
     from model.policy.agents import AGENT_NEEDS_IMAGES, make_agent
 
@@ -52,6 +60,9 @@ def _navigate(args: argparse.Namespace) -> int:
         raise ValueError("--trials must be >= 1")
     if args.max_steps is not None and args.max_steps < 1:
         raise ValueError("--max-steps must be >= 1")
+    if args.policy == "expert" and args.marks != "simulator":
+        raise ValueError(f"--marks {args.marks} needs a learned policy: the expert reads the simulator's ground "
+                         "truth and ignores any marks")
     config = env_config_for(AGENT_NEEDS_IMAGES[args.policy], args.max_steps)
     if args.record is not None and not config.render:
         config = replace(config, render=True)  # recordings show the frames
@@ -68,12 +79,16 @@ def _navigate(args: argparse.Namespace) -> int:
 
         recorder = TrialRecorder(args.record, every_n_steps=2)
     results = []
-    bar = tqdm(range(args.trials), desc=f"navigate {args.policy} -> {args.target}", unit="trial", file=sys.stderr)
+    bar = tqdm(range(args.trials), desc=f"navigate {args.policy} -> {args.target} ({args.marks} marks)", unit="trial",
+               file=sys.stderr)
     for i in bar:
+        marks = None if args.marks == "simulator" else OperatorMarks(args.seed + i,
+                                                                      target_only=args.marks == "target-only")
         results.append(run_trial(env, agent, seed=args.seed + i, target=args.target, wire=args.wire, recorder=recorder,
-                                 trial=i, policy_name=args.policy))
+                                 trial=i, policy_name=args.policy, marks=marks))
         bar.set_postfix(success=f"{sum(r.success for r in results)}/{len(results)}")
     summary = summarize(results, args.policy)
+    summary["marks"] = args.marks
     if args.policy != "expert" and args.state == "gt":
         summary["state"] = "gt"
     print(json.dumps(summary) if args.json else format_table(summary))

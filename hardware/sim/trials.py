@@ -12,6 +12,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
+from common.agent import AgentRefusal
 from hardware.sim.env import EnvConfig, NavigationEnv
 
 SAFE_FORCE_N = 2.0
@@ -33,28 +34,38 @@ class TrialResult:
 
 
 def run_trial(env: NavigationEnv, agent, seed: int, target: str, wire: str, *, recorder=None, trial: int = 0,
-              policy_name: str = "policy", safe_force_n: float = SAFE_FORCE_N) -> TrialResult:
+              policy_name: str = "policy", safe_force_n: float = SAFE_FORCE_N, marks=None) -> TrialResult:
     """One episode of `agent` on anatomy `seed`. `recorder` (model.policy.recording.TrialRecorder or any
-    object with begin/log_step/end) writes it as a Rerun recording."""
+    object with begin/log_step/end) writes it as a Rerun recording. `marks` (observation -> observation, e.g.
+    hardware.sim.operator_marks.OperatorMarks) replaces the simulator's exact marks before the agent and the
+    recorder see them. An agent that refuses (common.agent.AgentRefusal) ends the trial as a failure, with
+    reason "refused: <why>"."""
     start = time.monotonic()
-    obs = env.reset(seed=seed, target=target, wire=wire)
+    observe = marks or (lambda o: o)
+    obs = observe(env.reset(seed=seed, target=target, wire=wire))
     agent.reset(target, wire)
     if recorder is not None:
         recorder.begin(trial, policy=policy_name, target=target, seed=seed, wire=wire)
     forces = []
-    info = None
     step = 0
     while True:
-        action = agent.act(obs)
+        try:
+            action = agent.act(obs)
+        except AgentRefusal as why:
+            reason = f"refused: {why}"
+            break
         if recorder is not None:
             recorder.log_step(step, float(obs.time_s), obs, action, getattr(agent, "last", None))
         obs, done, info = env.step(action)
+        obs = observe(obs)
         forces.append(info.tip_force_n)
         step += 1
         if done:
+            reason = info.reason
             break
+    success = reason == "success"
     if recorder is not None:
-        recorder.end(success=bool(info.success), steps=int(info.step), time_s=float(info.time_s))
+        recorder.end(success=success, steps=env.steps, time_s=float(obs.time_s))
     path = env.tip_path_mm
     length = float(np.linalg.norm(np.diff(path, axis=0), axis=1).sum()) if len(path) > 1 else 0.0
     forces_arr = np.asarray(forces)
@@ -62,10 +73,10 @@ def run_trial(env: NavigationEnv, agent, seed: int, target: str, wire: str, *, r
         seed=seed,
         target=target,
         wire=wire,
-        success=bool(info.success),
-        reason=info.reason,
-        time_s=float(info.time_s),
-        steps=int(info.step),
+        success=success,
+        reason=reason,
+        time_s=float(obs.time_s),
+        steps=env.steps,
         path_length_mm=length,
         max_force_n=float(forces_arr.max()) if len(forces_arr) else 0.0,
         safe_steps=float(np.mean(forces_arr <= safe_force_n)) if len(forces_arr) else 1.0,
@@ -114,6 +125,7 @@ def format_table(summary: dict) -> str:
         ("policy", summary["policy"]),
         ("target", summary["target"]),
         ("wire", summary["wire"]),
+        ("marks", summary.get("marks", "simulator")),
         ("trials", str(summary["trials"])),
         ("success", f"{100.0 * summary['success_rate']:.1f} % ({summary['successes']}/{summary['trials']})"),
         ("time to target (s, simulated)", pm(summary["time_s"], ".1f")),

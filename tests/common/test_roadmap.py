@@ -110,6 +110,17 @@ def test_simulator_roadmap_goes_to_the_policy_exactly_and_becomes_waypoints_on_t
     assert np.allclose(edited.views["ap"].route_px[-1], route[-1])
 
 
+def test_a_simulator_roadmap_starting_below_the_frame_saves_loads_and_edits_inside_the_frame(tmp_path):
+    route = np.stack([np.linspace(120, 200, 200), np.linspace(315, 30, 200)], axis=1)  # the access below 256 px
+    r = roadmap_from_simulator({"ap": np.array([205.0, 25.0])}, {"ap": route}, {"ap": (256, 256)})
+    r.save(tmp_path / "sim.json")
+    assert Roadmap.load(tmp_path / "sim.json") == r
+    waypoints = np.asarray(r.as_operator().views["ap"].route_px)
+    assert len(waypoints) == MAX_WAYPOINTS and waypoints[:, 1].max() <= 256.0 and np.allclose(waypoints[-1], route[-1])
+    r.as_operator().save(tmp_path / "edited.json")
+    assert Roadmap.load(tmp_path / "edited.json").origin == "operator"
+
+
 def test_dense_route_keeps_both_ends():
     points = dense_route([(0, 0), (10, 0), (10, 10)], 5)
     assert np.allclose(points, [(0, 0), (5, 0), (10, 0), (10, 5), (10, 10)])

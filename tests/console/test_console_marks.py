@@ -126,11 +126,15 @@ def test_operator_marks_in_the_browser_drive_the_policy_are_saved_loaded_and_rec
         operator.click("Save marks")
         wait_for(path.exists, 10, "the marks file")
         saved = Roadmap.load(path)
-        assert saved == app.marks.roadmap and json.loads(path.read_text())["views"]["ap"]["frame_size_px"] == [SIZE, SIZE]
+        assert saved.views["lat"].target_px is None and saved.views["lat"].route_px == ()  # every plane in the file
+        assert saved.views["ap"] == app.marks.roadmap.views["ap"] and json.loads(path.read_text())["views"]["ap"]["frame_size_px"] == [SIZE, SIZE]
         operator.set_value("Clear marks", "all")
         wait_for(lambda: not app.marks.roadmap.views, 10, "Clear all")
         operator.click("Load marks")
         wait_for(lambda: app.marks.roadmap == saved, 10, "Load")
+        wait_for(lambda: app.last_policy.action is not None
+                 and np.allclose(app.last_policy.action, (40.0 / SIZE, 60.0 / SIZE), atol=1e-3), 20,
+                 "the policy to act on the loaded marks")
         run = app.run_path
     finally:
         operator.close()

@@ -24,6 +24,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from common.polyline import cut_polyline_to_image  # noqa: F401 - here for its users in hardware.sim
 from hardware.sim.anatomy.vessels import VesselTree
 
 VIEW_NAMES = ("ap", "lat")
@@ -175,37 +176,3 @@ def arch_isocentre_mm(tree: VesselTree, *, below_arch_top_mm: float = 20.0) -> n
     arch = aorta[aorta[:, 2] >= top_z - 60.0]
     centre = 0.5 * (arch.min(axis=0) + arch.max(axis=0))
     return np.array([centre[0], centre[1], top_z - below_arch_top_mm])
-
-
-def cut_polyline_to_image(points_px: np.ndarray, size_px: tuple[int, int]) -> np.ndarray:
-    """Tip-first polyline (K, 2) -> the part from the tip up to where it first leaves [0, W] x [0, H]
-    (the exit point is interpolated on the border). If the tip itself is outside (or NaN), returns (0, 2)."""
-    pts = np.asarray(points_px, dtype=np.float64).reshape(-1, 2)
-    width, height = size_px
-    if len(pts) == 0:
-        return np.zeros((0, 2))
-    inside = (
-        np.isfinite(pts).all(axis=1)
-        & (pts[:, 0] >= 0) & (pts[:, 0] <= width) & (pts[:, 1] >= 0) & (pts[:, 1] <= height)
-    )
-    if not inside[0]:
-        return np.zeros((0, 2))
-    outside = np.flatnonzero(~inside)
-    if len(outside) == 0:
-        return pts.copy()
-    k = int(outside[0])  # first point outside; pts[k-1] is inside
-    a, b = pts[k - 1], pts[k]
-    if not np.isfinite(b).all():
-        return pts[:k].copy()
-    # Largest s in [0, 1] with a + s (b - a) inside the box.
-    s = 1.0
-    d = b - a
-    for axis, limit in ((0, width), (1, height)):
-        if d[axis] > 0 and b[axis] > limit:
-            s = min(s, (limit - a[axis]) / d[axis])
-        elif d[axis] < 0 and b[axis] < 0:
-            s = min(s, (0.0 - a[axis]) / d[axis])
-    exit_point = a + max(0.0, s) * d
-    exit_point[0] = min(max(exit_point[0], 0.0), float(width))
-    exit_point[1] = min(max(exit_point[1], 0.0), float(height))
-    return np.vstack([pts[:k], exit_point[None, :]])
