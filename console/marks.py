@@ -19,6 +19,7 @@ from common.roadmap import Roadmap, RoadmapError
 from console.gui.main_view import Layout
 
 MARK_TOOLS = ("off", "target", "add waypoint", "move waypoint", "delete waypoint")
+EDGE_SLACK = 0.01  # of the plane's height: a click this far beside a plane lands on its edge
 PICK_RADIUS = 0.04  # a click this far (fraction of the frame's width) from a waypoint picks it
 
 
@@ -41,14 +42,15 @@ def click_on_plane(screen_pos: tuple[float, float], canvas_px: tuple[int, int],
     x = (float(screen_pos[0]) * cw - (cw - iw * scale) / 2.0) / scale  # encoded-image pixels
     y = (float(screen_pos[1]) * ch - (ch - ih * scale) / 2.0) / scale
     plane_h = float(shown.layout.plane_h_px)
-    if not 0.0 <= y <= plane_h:
+    edge = EDGE_SLACK * plane_h  # a click on a plane's very edge (the mouse's pixel rounding) still counts
+    if not -edge <= y <= plane_h + edge:
         return None
     for i, (plane, left) in enumerate(zip(shown.planes, shown.layout.plane_x_px, strict=False)):
         w_px, h_px = shown.frame_sizes_px[i]
         width = plane_h * w_px / float(h_px)
-        if left <= x <= left + width:
+        if left - edge <= x <= left + width + edge:
             k = h_px / plane_h  # source pixels per encoded pixel
-            return plane, ((x - left) * k, y * k)
+            return plane, (min(max((x - left) * k, 0.0), float(w_px)), min(max(y * k, 0.0), float(h_px)))
     return None
 
 

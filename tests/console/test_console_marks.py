@@ -9,8 +9,9 @@ import time
 
 import numpy as np
 import pytest
-from chromium_page import chromium_missing, chromium_page
+from chromium_page import chromium_missing
 from console_standins import SIZE, TOY_FACTORIES, make_marked_target_policy, wait_for
+from marking_page import click_plane, controlling_page, screen_pos_of
 
 from common.roadmap import Roadmap
 from console.app import ConsoleApp, ConsoleConfig
@@ -22,18 +23,6 @@ from console.viser_wire import ViserWireClient
 pytestmark = pytest.mark.filterwarnings("ignore:Queued a GuiUpdateMessage on a closed connection")
 
 
-def screen_pos_of(plane: str, xy_px, canvas_px, shown: Shown) -> tuple[float, float]:
-    """Where on the canvas (0..1) a plane's source pixel is shown: the inverse of click_on_plane."""
-    cw, ch = canvas_px
-    iw, ih = shown.layout.image_px
-    scale = min(cw / iw, ch / ih)
-    i = shown.planes.index(plane)
-    k = shown.layout.plane_h_px / shown.frame_sizes_px[i][1]
-    x = (shown.layout.plane_x_px[i] + xy_px[0] * k) * scale + (cw - iw * scale) / 2
-    y = xy_px[1] * k * scale + (ch - ih * scale) / 2
-    return x / cw, y / ch
-
-
 @pytest.mark.parametrize("canvas", [(1000, 900), (1600, 500), (700, 900)])
 def test_a_click_lands_on_the_plane_pixel_under_it_whatever_the_canvas_shape(canvas):
     shapes = [(1024, 1024), (512, 512)]  # (H, W): AP at 1024, LAT at 512
@@ -42,7 +31,10 @@ def test_a_click_lands_on_the_plane_pixel_under_it_whatever_the_canvas_shape(can
         hit = click_on_plane(screen_pos_of(plane, xy, canvas, shown), canvas, shown)
         assert hit is not None and hit[0] == plane, (plane, xy, hit)
         assert np.allclose(hit[1], xy, atol=1e-6)
-    assert click_on_plane((0.5, 0.999), (1600, 500), shown) is None or (1600, 500) != canvas  # beside the planes
+    below = screen_pos_of("ap", (500.0, 1024.0 * 1.005), canvas, shown)  # the mouse's rounding past the edge
+    plane, xy = click_on_plane(below, canvas, shown)
+    assert plane == "ap" and np.allclose(xy, (500.0, 1024.0))
+    assert click_on_plane(screen_pos_of("ap", (500.0, 1024.0 * 1.05), canvas, shown), canvas, shown) is None
     wide = (3000, 400)  # the planes in the middle, grey margins left and right
     assert click_on_plane((0.01, 0.5), wide, Shown(layout_for(shapes, wide, 256), ("ap", "lat"), shown.frame_sizes_px)) is None
 
@@ -157,18 +149,10 @@ def test_a_click_on_the_plane_in_chromium_marks_the_target_where_it_was_clicked(
         pytest.skip(chromium_missing())
     app = marking_console
     app.marks.replace(Roadmap())
-    before = set(app.browsers.sessions)
-    with chromium_page(f"http://127.0.0.1:{app.port}") as page:
-        page.locator("#sf-frame").first.wait_for(timeout=60000)
-        wait_for(lambda: set(app.browsers.sessions) - before, 20, "the page's session")
-        session = app.browsers.sessions[max(set(app.browsers.sessions) - before)]
-        wait_for(lambda: session.shown is not None and app.browsers.may_control(session), 20, "control")
+    with controlling_page(app) as (page, session):
         session.widgets.mark_tool.value = "target"
-        box = page.evaluate("() => { const r = document.querySelector('img[src^=\"blob:\"]')"
-                            ".getBoundingClientRect(); return [r.width, r.height]; }")
         for plane, xy in (("ap", (30.0, 90.0)), ("lat", (100.0, 20.0))):
-            sx, sy = screen_pos_of(plane, xy, box, session.shown)
-            page.mouse.click(sx * box[0], sy * box[1])
+            click_plane(page, session, plane, xy)
             wait_for(lambda plane=plane: plane in app.marks.roadmap.views, 20, f"the click on {plane}")
             assert np.allclose(app.marks.roadmap.views[plane].target_px, xy, atol=1.5), app.marks.roadmap
 
