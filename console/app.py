@@ -302,7 +302,7 @@ class ConsoleApp:
         if self.config.marks_mode == "simulator":  # the new anatomy's own roadmap, once its first frame is seen
             self._put(self.inference_channels.commands, SetRoadmap(None))
         elif self.marks.roadmap.views:
-            self._marks_changed(self.marks.replace(Roadmap()), "new anatomy: marks cleared (mark target and route again)")
+            self.marks_set(Roadmap(), "new anatomy: marks cleared (mark target and route again)")
 
     def set_target(self, target: str) -> None:
         target = target.lower()
@@ -445,7 +445,7 @@ class ConsoleApp:
         if why:
             self._warn(f"marks not loaded: {why}")
             return
-        self._marks_changed(self.marks.replace(roadmap), f"marks loaded from {path}")
+        self.marks_set(roadmap, f"marks loaded from {path}")
 
     def roadmap_fits(self, frame) -> None:
         """--roadmap: on the first frame, marks that do not fit the source's planes are dropped, with the reason."""
@@ -454,8 +454,12 @@ class ConsoleApp:
         self._roadmap_checked = True
         why = self.marks.roadmap.mismatch(_frame_sizes(frame), self.config.roadmap)
         if why:
-            self._marks_changed(self.marks.replace(Roadmap()), f"marks not loaded: {why}")
+            self.marks_set(Roadmap(), f"marks not loaded: {why}")
             self._warn(f"marks not loaded: {why}")
+
+    def marks_set(self, roadmap: Roadmap, what: str) -> None:
+        """Replace the marks as a whole (as Load does, without a file)."""
+        self._marks_changed(self.marks.replace(roadmap), what)
 
     def _marks_edit(self, change, what: str) -> None:
         try:

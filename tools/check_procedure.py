@@ -1,9 +1,12 @@
 """A whole procedure on the console, scripted: teleop, then autonomy to the target, then the run read back.
 
-    python -m tools.check_procedure [--teleop-mm 60] [--autonomy-s 240] [--seed S] [--target bca] [--json]
+    python -m tools.check_procedure [--teleop-mm 60] [--autonomy-s 240] [--seed S] [--target bca]
+                                    [--marks simulator|operator] [--json]
 
 What an operator does with `splineformer console` on the simulator, done through the same ConsoleApp the
 browser drives (no browser, so the two CPU cores go to the simulator, the model and the policy):
+0. with `--marks operator` the console gets no simulator target or route: the simulated operator's marks
+   (hardware.sim.operator_marks) are set as the Marks panel would set them;
 1. TELEOP: push the wire up the descending aorta (operator moves, as the jog buttons send them) until it is
    `--teleop-mm` deeper;
 2. AUTONOMOUS: the shipped policy drives from there, on its own predictions, until the target is reached or
@@ -28,7 +31,7 @@ from console.ports import free_local_port
 
 def run(*, teleop_mm: float = 60.0, autonomy_s: float = 240.0, seed: int | None = None, target: str = "bca",
         checkpoint: str | None = None, policy_checkpoint: str | None = None, runs_dir: Path | None = None,
-        factories: dict | None = None) -> dict:
+        factories: dict | None = None, marks: str = "simulator") -> dict:
     from console.app import ConsoleApp, ConsoleConfig
     from console.modes import Mode
     from console.rrd_reader import any_values, read_columns
@@ -37,14 +40,18 @@ def run(*, teleop_mm: float = 60.0, autonomy_s: float = 240.0, seed: int | None 
     runs = Path(runs_dir) if keep_runs else Path(tempfile.mkdtemp(prefix="check-procedure-"))
     extra = {} if seed is None else {"seed": seed}
     app = ConsoleApp(ConsoleConfig(http_port=free_local_port(), runs_dir=runs, checkpoint=checkpoint,
-                                   policy_checkpoint=policy_checkpoint, target=target,
+                                   policy_checkpoint=policy_checkpoint, target=target, marks=marks,
                                    control_factories=factories or {}, **extra))
     with contextlib.redirect_stdout(sys.stderr):  # the web server's banner: keep stdout for the result
         app.start()
-    out: dict = {"seed": app.seed, "target": target}
+    out: dict = {"seed": app.seed, "target": target, "marks": marks}
     try:
         if not app.wait_ready(timeout_s=300):
             raise RuntimeError("the console never processed a frame")
+        if marks == "operator":
+            from hardware.sim.operator_marks import operator_roadmap_for
+
+            app.marks_set(operator_roadmap_for(app.seed, target), "marks of the simulated operator")
         start = app.latest_status
         # --- 1. teleop: straight pushes, ten a second ---------------------------------------------------
         app.modes.request_teleop()
@@ -109,10 +116,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--checkpoint", default=None, help="shape model (default: static/)")
     parser.add_argument("--policy-checkpoint", default=None, help="policy (default: static/)")
     parser.add_argument("--runs-dir", type=Path, default=None, help="keep the recording here (default: thrown away)")
+    parser.add_argument("--marks", choices=("simulator", "operator"), default="simulator",
+                        help="the simulator's own roadmap, or a simulated operator's marks (no simulator marks)")
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args(argv)
     out = run(teleop_mm=args.teleop_mm, autonomy_s=args.autonomy_s, seed=args.seed, target=args.target,
-              checkpoint=args.checkpoint, policy_checkpoint=args.policy_checkpoint, runs_dir=args.runs_dir)
+              checkpoint=args.checkpoint, policy_checkpoint=args.policy_checkpoint, runs_dir=args.runs_dir,
+              marks=args.marks)
     print(json.dumps(out, indent=None if args.json else 2))
     recorded = out["recorded_frames"] and min(out["recorded_frames"].values()) > 0
     return 0 if out["target_reached"] and recorded else 1

@@ -101,3 +101,15 @@ class OperatorMarks:
         target_px, route_px = self._marks
         return replace(obs, target_px=target_px, route_px=route_px)
 
+
+def operator_roadmap_for(seed: int, target: str, model: OperatorModel = OperatorModel()) -> Roadmap:
+    """The marks the simulated operator clicks on the console's simulator frames of anatomy `seed` (the
+    console's `--marks operator` world: the tests and tools.check_procedure play the operator with it)."""
+    from hardware.sim.env import EnvConfig, NavigationEnv
+
+    env = NavigationEnv(EnvConfig(render=False))
+    obs = env.reset(seed=seed, target=target)
+    size = int(env.config.image_size_px)
+    rng = np.random.default_rng(np.random.SeedSequence([int(seed), MARKS_SEED_TAG]))
+    return simulated_operator_roadmap(obs.target_px, obs.route_px, {v: (size, size) for v in obs.target_px}, rng,
+                                      model)

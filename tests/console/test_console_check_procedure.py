@@ -8,8 +8,9 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from console_standins import TOY_FACTORIES
+from console_standins import TOY_FACTORIES, make_marked_target_policy
 
+from console.rrd_reader import read_columns
 from tools.check_procedure import run
 
 
@@ -22,3 +23,11 @@ def test_procedure_records_the_operator_then_the_policy(tmp_path):
     assert set(out["recorded_frames"]) == {"ap", "lat"}
     assert 0 < min(out["recorded_frames"].values()) <= out["frames_processed"] + 1
     assert Path(out["recording"]).parent == tmp_path and Path(out["recording"]).exists()
+
+
+def test_procedure_with_operator_marks_sets_them_and_the_policy_acts_on_them(tmp_path):
+    factories = {**TOY_FACTORIES, "policy": make_marked_target_policy}  # refuses unless a target is marked
+    out = run(teleop_mm=5.0, autonomy_s=2.0, runs_dir=tmp_path, factories=factories, marks="operator")
+    assert out["marks"] == "operator" and out["recorded_moves"]["policy"] >= 1
+    marks = read_columns(Path(out["recording"]))["/marks"]["TextLog:text"]
+    assert len(marks) == 1 and "simulated operator" in marks[0][0] and '"origin": "operator"' in marks[0][0]

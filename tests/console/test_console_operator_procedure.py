@@ -24,6 +24,7 @@ from console.app import ConsoleApp, ConsoleConfig
 from console.modes import Mode
 from console.ports import free_local_port
 from console.rrd_reader import read_columns
+from hardware.sim.operator_marks import OperatorModel, operator_roadmap_for
 
 pytestmark = [pytest.mark.filterwarnings("ignore:Queued a GuiUpdateMessage on a closed connection"),
               pytest.mark.skipif(bool(chromium_missing()), reason=str(chromium_missing()))]
@@ -34,21 +35,8 @@ POLICY_MM = 15.0  # the policy pushes the wire this much further on the operator
 AUTONOMY_S = 120.0
 
 
-def operator_roadmap(seed: int, target: str):
-    """The marks the simulated operator clicks for this anatomy (4-6 waypoints a plane)."""
-    from hardware.sim.env import EnvConfig, NavigationEnv
-    from hardware.sim.operator_marks import OperatorModel, simulated_operator_roadmap
-
-    env = NavigationEnv(EnvConfig(render=False))
-    obs = env.reset(seed=seed, target=target)
-    size = int(env.config.image_size_px)
-    rng = np.random.default_rng(seed)
-    return simulated_operator_roadmap(obs.target_px, obs.route_px, {v: (size, size) for v in obs.target_px}, rng,
-                                      OperatorModel(min_waypoints=4, max_waypoints=6))
-
-
 def test_operator_marks_jogs_in_and_autonomy_reaches_the_target_with_no_simulator_marks(tmp_path):
-    roadmap = operator_roadmap(SEED, "bca")
+    roadmap = operator_roadmap_for(SEED, "bca", OperatorModel(min_waypoints=4, max_waypoints=6))
     app = ConsoleApp(ConsoleConfig(http_port=free_local_port(), runs_dir=tmp_path, marks="operator", seed=SEED,
                                    target="bca", stale_frame_s=1.0))  # a loaded CI machine's frame gaps
     app.start()
