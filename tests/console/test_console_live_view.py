@@ -18,6 +18,7 @@ from console.gui.frame_view import OVERLAY_DIM_AFTER_S, compose, frame_info_html
 from console.gui.main_view import layout_for
 from console.live_feed import LiveFeed
 from console.live_frames import SCREEN_MAX_PX, screen_copy
+from console.marks import MarksBook
 from console.messages import FrameMsg, InferenceResult, LiveFrame, PlanePrediction
 from console.overlay import OverlayOptions
 from console.sessions import ClientSession
@@ -70,7 +71,7 @@ class _Browser:
 def _feed(browsers: list[_Browser]) -> LiveFeed:
     app = SimpleNamespace(config=ConsoleConfig(), target="bca", timings=FrameTimings(),
                           browsers=SimpleNamespace(watching=lambda: [b.session for b in browsers]),
-                          _stopping=threading.Event())
+                          marks=MarksBook(), _stopping=threading.Event())
     return LiveFeed(app)
 
 
