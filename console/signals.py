@@ -140,11 +140,21 @@ def leave_on_signals(shutdown: SharedFlag) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)
 
 
+# A worker's copies of these queues drop what is unsent when it exits: frames and results are newest-only
+# anyway, and a worker whose GUI died (killed, crashed) hung in exit on a full frames pipe, orphaned. Its events
+# (the "error" that says why it died) still flush.
+LATEST_ONLY_QUEUES = ("frames", "display_frames", "results", "status")
+
+
 def run_worker(run: Callable[[], None], channels, source: str, failure: str) -> None:
     """The body of a worker process (spawn): `run()` until shutdown. SIGTERM ends it the clean way; any
     failure is reported on `channels.events` as `WorkerEvent(source, "error", "<failure>: <why>")` before
     the process exits with status 1, so the GUI learns why the worker died."""
     leave_on_signals(channels.shutdown)
+    for name in LATEST_ONLY_QUEUES:  # never wait at exit to flush these to a GUI that may be gone
+        queue = getattr(channels, name, None)
+        if queue is not None:
+            queue.cancel_join_thread()
     try:
         run()
     except BaseException as error:  # noqa: BLE001 - reported, then the process exits

@@ -44,6 +44,12 @@ def register(subparsers) -> None:
     p.add_argument("--route", action="store_true",
                    help="spline policy: also read where the tip is relative to the planned route (needs the route "
                         "in each episode's meta or a simulator seed; the console gets it from the source)")
+    p.add_argument("--marks", choices=("simulator", "operator", "both"), default="simulator",
+                   help="spline policy with --route: train on the episodes' own (simulator) marks, on a simulated "
+                   "operator's marks instead (hardware/sim/operator_marks.py, --operator-copies per episode), or on "
+                   "both (default simulator)")
+    p.add_argument("--operator-copies", type=int, default=2, metavar="N",
+                   help="with --marks operator|both: each episode N times, each with its own operator's marks")
     p.add_argument("--progress", action="store_true",
                    help="spline policy: also read how long since the wire last got deeper (robot encoders), so a "
                         "stalled approach can be told from a fresh one")
@@ -136,6 +142,7 @@ def _train_spline(args, train, log) -> dict:
     overrides = {k: getattr(args, k) for k in ("hidden", "layers", "dropout") if getattr(args, k, None) is not None}
     config = PolicyConfig(pooled_dim=pooled_dim, route_features=bool(getattr(args, "route", False)),
                           progress_features=bool(getattr(args, "progress", False)), **overrides)
+    records = _with_marks(args, records, states)
     drop = args.drop_unfollowed_retreats
     left_out = [unfollowed_retreat_steps(r, drop) for r in records]  # (empty sets when drop < 1)
     arrays = build_policy_arrays(records, states, config, stride=args.frame_stride, leave_out=left_out)
@@ -173,6 +180,28 @@ def load_shape_model(checkpoint: Path | None):
     return predictor, shape_checkpoint_id(predictor, checkpoint)
 
 
+def _with_marks(args, records: list, states: dict) -> list:
+    """The episodes as --marks asks: their own marks, a simulated operator's, or both."""
+    marks = getattr(args, "marks", "simulator")
+    if marks == "simulator":
+        return records
+    if not getattr(args, "route", False):
+        raise ValueError("--marks operator|both trains on routes an operator drew: it needs --route")
+    if args.operator_copies < 1:
+        raise ValueError("--operator-copies must be >= 1")
+    from hardware.sim.operator_marks import with_operator_marks
+
+    def sizes(record) -> dict:
+        fs = states[record.folder]
+        first = record.steps[0].frame_names
+        return {v: tuple(int(n) for n in fs.sizes[fs.index[name]]) for v, name in first.items()}
+
+    operator = with_operator_marks(records, sizes, args.operator_copies)
+    if not operator:
+        raise ValueError("--marks operator: no episode has a planned route in every plane to click along")
+    return operator if marks == "operator" else records + operator
+
+
 def _meta(args, records, checkpoint_id) -> dict:
     seeds = sorted({r.seed for r in records if r.seed is not None})
     sources: dict[str, int] = {}
@@ -194,6 +223,7 @@ def _meta(args, records, checkpoint_id) -> dict:
         "epochs": args.epochs,
         "frame_stride": getattr(args, "frame_stride", 1),
         "mix_gt": bool(getattr(args, "mix_gt", False)),
+        "marks": getattr(args, "marks", "simulator"),
     }
 
 

@@ -113,3 +113,24 @@ def operator_roadmap_for(seed: int, target: str, model: OperatorModel = Operator
     rng = np.random.default_rng(np.random.SeedSequence([int(seed), MARKS_SEED_TAG]))
     return simulated_operator_roadmap(obs.target_px, obs.route_px, {v: (size, size) for v in obs.target_px}, rng,
                                       model)
+
+
+def with_operator_marks(records: list, frame_sizes_px, copies: int = 1, model: OperatorModel = OperatorModel()) -> list:
+    """Each demonstration episode (model.policy.episodes.EpisodeRecord) again `copies` times, its target site and
+    route replaced by what the simulated operator clicks (seeded by the episode's anatomy seed and the copy), as
+    the policy reads them (Roadmap.policy_marks): a policy trained on them learns to act on an operator's marks.
+    `frame_sizes_px(record)` -> view -> (W, H). An episode without a route, or whose route ends out of view in a
+    plane, gets no copy."""
+    out = []
+    for record in records:
+        if record.route_px is None:
+            continue
+        sizes = frame_sizes_px(record)
+        for copy in range(copies):
+            rng = np.random.default_rng(np.random.SeedSequence([int(record.seed or 0), MARKS_SEED_TAG, copy + 1]))
+            roadmap = simulated_operator_roadmap(record.target_px, record.route_px, sizes, rng, model)
+            target_px, route_px = roadmap.policy_marks(sizes)
+            if set(route_px) == set(sizes) and set(target_px) == set(sizes):
+                out.append(replace(record, target_px=target_px, route_px=route_px,
+                                   source=f"{record.source}+operator"))
+    return out

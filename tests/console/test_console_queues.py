@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 import textwrap
@@ -32,3 +33,34 @@ def test_process_exits_with_unread_frames_on_its_worker_queues():
                           text=True, timeout=120)  # before the fix: never returned (TimeoutExpired)
     assert done.returncode == 0, done.stderr[-2000:]
     assert "exiting" in done.stdout
+
+
+WORKER_WHOSE_GUI_STOPPED_READING = textwrap.dedent("""
+    import multiprocessing as mp, sys
+    import numpy as np
+    from console.control.channels import make_channels
+    from console.signals import run_worker
+
+    def worker(channels):
+        def run():
+            channels.frames.put(np.zeros((1024, 1024), np.uint8))  # nobody reads it: the GUI is gone
+            channels.display_frames.put(np.zeros((1024, 1024), np.uint8))
+        run_worker(run, channels, "control", "failed")
+
+    if __name__ == "__main__":
+        ctx = mp.get_context("spawn")
+        channels = make_channels(ctx)
+        child = ctx.Process(target=worker, args=(channels,))
+        child.start()
+        child.join(timeout=60)
+        print("worker exited" if not child.is_alive() else "worker still alive", flush=True)
+        child.kill()
+""")
+
+
+def test_a_worker_leaves_even_when_its_frames_were_never_read(tmp_path):
+    script = tmp_path / "worker.py"
+    script.write_text(WORKER_WHOSE_GUI_STOPPED_READING)
+    done = subprocess.run([sys.executable, str(script)], cwd=ROOT, capture_output=True, text=True, timeout=120,
+                          env={**os.environ, "PYTHONPATH": str(ROOT)})
+    assert "worker exited" in done.stdout, (done.stdout, done.stderr[-2000:])

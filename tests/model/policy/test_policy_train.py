@@ -30,7 +30,10 @@ def _rule(tip: np.ndarray) -> tuple[float, float]:
     return float(np.clip(d[0], -1, 1)), float(np.clip(d[1], -1, 1))
 
 
-def make_dataset(folder: Path, episodes: int = 24, steps: int = 8, seed: int = 0) -> Path:
+ROUTE = np.stack([np.full(60, 40.0), np.linspace(70.0, 8.0, 60)], axis=1)  # from below the frame up to the target
+
+
+def make_dataset(folder: Path, episodes: int = 24, steps: int = 8, seed: int = 0, route: bool = False) -> Path:
     rng = np.random.default_rng(seed)
     annotations = []
     for e in range(episodes):
@@ -49,8 +52,10 @@ def make_dataset(folder: Path, episodes: int = 24, steps: int = 8, seed: int = 0
                 annotations.append(Annotation(name, SIZE, SIZE, points, f"0-bca-angled-{e}-{view}"))
                 frames[view] = name
             demo_steps.append(DemoStep(k * 0.2, frames, _rule(np.floor(tip)), 2.0 * k, 0.0))
-        write_episode(folder, DemoEpisode(e, "bca", "angled", True, demo_steps, seed=1000 + e,
-                                          meta={"target_px": {"ap": TARGET.tolist(), "lat": TARGET.tolist()}}))
+        meta = {"target_px": {"ap": TARGET.tolist(), "lat": TARGET.tolist()}}
+        if route:
+            meta["route_px"] = {"ap": ROUTE.tolist(), "lat": ROUTE.tolist()}
+        write_episode(folder, DemoEpisode(e, "bca", "angled", True, demo_steps, seed=1000 + e, meta=meta))
     write_cvat(folder / "annotations.xml", annotations)
     return folder
 
@@ -211,3 +216,36 @@ def test_train_policy_cli_leaves_out_the_unfollowed_pull_backs(tmp_path, capsys,
     assert summary["train_steps"] == 4  # the first step of each episode
     meta = json.loads((tmp_path / "d" / "policy.json").read_text())["meta"]
     assert (meta["drop_unfollowed_retreats"], meta["dropped_labels"]) == (1, 4 * 7)
+
+
+def test_operator_copies_of_the_episodes_carry_clicked_marks_near_the_true_route(tmp_path):
+    from hardware.sim.operator_marks import with_operator_marks
+
+    records = load_episode_records([make_dataset(tmp_path, episodes=3, steps=2, route=True)], ("ap", "lat"))
+    sizes = lambda record: {"ap": (SIZE, SIZE), "lat": (SIZE, SIZE)}  # noqa: E731
+    copies = with_operator_marks(records, sizes, copies=2)
+    assert len(copies) == 6 and {c.source for c in copies} == {f"{records[0].source}+operator"}
+    assert [c.steps for c in copies[:2]] == [records[0].steps] * 2  # the same steps, other marks
+    again = with_operator_marks(records, sizes, copies=2)
+    assert all(np.array_equal(a.route_px["ap"], b.route_px["ap"]) for a, b in zip(copies, again, strict=True))
+    assert not np.array_equal(copies[0].route_px["ap"], copies[1].route_px["ap"])  # each copy its own operator
+    for copy in copies:
+        route = copy.route_px["ap"]
+        assert len(route) == len(copy.route_px["lat"]) and route[:, 1].max() <= SIZE  # clicked in the frame
+        assert np.abs(route[:, 0] - 40.0).max() < 3.0  # a few px of click error off the true (vertical) route
+        assert 0.5 < np.linalg.norm(copy.target_px["ap"] - TARGET) < 6.0  # near, not on, the site
+    assert with_operator_marks([r.__class__(**{**r.__dict__, "route_px": None}) for r in records], sizes) == []
+
+
+def test_train_policy_on_simulator_and_operator_marks(tmp_path, capsys):
+    data = make_dataset(tmp_path / "data", episodes=6, steps=4, route=True)
+    code = main(["train-policy", "--data", str(data), "--out", str(tmp_path / "both"), "--state", "gt", "--route",
+                 "--marks", "both", "--operator-copies", "2", "--epochs", "2", "--val-fraction", "0", "--json"])
+    assert code == 0
+    meta = json.loads((tmp_path / "both" / "policy.json").read_text())["meta"]
+    assert meta["marks"] == "both" and meta["episodes"] == 6 * 3
+    assert sum(n for source, n in meta["episode_sources"].items() if source.endswith("+operator")) == 12
+    capsys.readouterr()
+    code = main(["train-policy", "--data", str(data), "--out", str(tmp_path / "o"), "--state", "gt", "--marks",
+                 "operator", "--epochs", "1"])
+    assert code == 2 and "needs --route" in capsys.readouterr().err
