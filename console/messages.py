@@ -133,7 +133,7 @@ class FrameMsg:
     """A frame travelling from its source through the model to the GUI."""
 
     frame_id: int
-    acquired_s: float  # monotonic time the frame was produced
+    acquired_s: float  # monotonic time the frame was acquired (the simulator: when its rendering began)
     images: dict[str, np.ndarray]  # plane -> (H, W) uint8
     target: str | None = None
     target_px: dict[str, np.ndarray] = field(default_factory=dict)  # plane -> (2,)

@@ -167,6 +167,7 @@ class SimPlant(SafetyPlant):
     def render_frame(self, for_model: bool = True) -> FrameMsg:
         """The next frame: the env's own frame of a new step once for the model (and once for the screen
         only, `for_model` False), else the same wire state rendered again with fresh noise and dose."""
+        acquired_s = time.monotonic()  # the exposure: rendering is the imager's readout, after it
         snap = self.snapshot
         key = (self._episode, snap.step_index)
         if key != (self._published_step if for_model else self._displayed_step) and snap.step_images:
@@ -183,7 +184,7 @@ class SimPlant(SafetyPlant):
         truth = self.config.ground_truth_out
         return FrameMsg(
             frame_id=self._frame_id,
-            acquired_s=time.monotonic(),
+            acquired_s=acquired_s,
             images=images,
             target=snap.target,
             target_px=target_px if truth else {},

@@ -120,7 +120,7 @@ def test_the_screen_gets_frames_at_the_frame_rate_while_the_model_asks_for_none(
     assert all(isinstance(item, LiveFrame) and set(item.frame.images) == {"ap", "lat"} for item in shown)
     assert len(shown) >= 5, len(shown)  # frames keep coming for the screen (20/s here; >= 5 on a loaded machine)
     acquired = [item.frame.acquired_s for item in shown]
-    gaps = np.diff(acquired)  # paced from each acquisition's start: a slow render delays one stamp, not the rate
+    gaps = np.diff(acquired)  # stamped at each acquisition's start, paced from it: a slow render delays no stamp
     assert np.mean(gaps) >= 1.0 / FPS - 0.002 and np.all(gaps >= 0.5 / FPS), gaps  # never faster than the imager
     assert len({item.frame.frame_id for item in shown}) == len(shown)  # each a new acquisition
     with pytest.raises(queue.Empty):
