@@ -14,6 +14,7 @@ from common.roadmap import (
     ViewMarks,
     dense_route,
     roadmap_from_simulator,
+    route_length_mm,
 )
 
 
@@ -85,10 +86,23 @@ def test_policy_marks_are_dense_along_the_clicked_segments_with_equal_counts_per
     assert len(routes["ap"]) == len(routes["lat"])
     ap = routes["ap"]
     assert np.allclose(ap[0], (128, 250)) and np.allclose(ap[-1], (200, 60))
-    length_mm = (130 + np.hypot(72, 60)) * 150.0 / 256  # the longer view, at the simulator's 150 mm field
-    assert abs(len(ap) - (np.ceil(length_mm) + 1)) <= 1  # about 1 mm apart
+    assert abs(len(ap) - (np.ceil(route_length_mm(r.views)) + 1)) <= 1  # about 1 mm apart
     steps = np.hypot(*np.diff(ap, axis=0).T)
     assert np.allclose(np.median(steps), steps.max()) and steps.min() > 0.5 * steps.max()  # even (a corner: a chord)
+
+
+def test_the_route_length_comes_from_both_planes_together():
+    t = np.linspace(0.0, 1.0, 400)
+    route_mm = np.stack([40 * t, 30 * np.sin(3 * t), -120 * t], axis=1)  # x (AP), y (LAT depth), z (up)
+    true_mm = np.linalg.norm(np.diff(route_mm[::40], axis=0), axis=1).sum()  # of the clicked waypoints' polyline
+    px = 256 / 150.0  # px per mm at the simulator's 150 mm field
+    ap = np.stack([128 + route_mm[:, 0] * px, 250 + route_mm[:, 2] * px], axis=1)  # image y = -z
+    lat = np.stack([128 - route_mm[:, 1] * px, 250 + route_mm[:, 2] * px], axis=1)
+    views = {"ap": ViewMarks((256, 256), route_px=tuple(map(tuple, ap[::40]))),
+             "lat": ViewMarks((256, 256), route_px=tuple(map(tuple, lat[::40])))}
+    both = route_length_mm(views)
+    one = route_length_mm({"ap": views["ap"]})
+    assert abs(both - true_mm) < 0.03 * true_mm < abs(one - true_mm)  # a projection alone is shorter
 
 
 def test_a_route_of_fewer_than_three_waypoints_is_not_drawn():
