@@ -5,7 +5,7 @@ on those marks (pressed again whenever autonomy stops on a doubt); the run's .rr
 
 Not asserted: that the wire reaches the target. On the simulator the shipped shape model is wrong on about a
 quarter of the frames deep in the arch, the image check rightly calls them invalid, and autonomy stops on them
-(docs/results.md, section 1), so the console's run to the target waits for a better shape model (issue 18).
+(docs/results.md, section 1a), so the console's run to the target waits for a better shape model (issue 18).
 
 The test plays the operator: it knows where to click from the simulator's own target and route (as an
 operator knows the anatomy from the angiogram), clicked by hardware.sim.operator_marks' seeded operator."""
