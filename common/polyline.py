@@ -1,8 +1,29 @@
-"""Polylines on a frame: the part of a curve inside the image."""
+"""Polylines in frame pixels: lengths, points spread along them, the part of a curve inside the image."""
 
 from __future__ import annotations
 
 import numpy as np
+
+
+def arc_lengths(points: np.ndarray) -> np.ndarray:
+    """(N,) distance along the polyline (N, 2) from its first point to each point."""
+    points = np.asarray(points, dtype=np.float64).reshape(-1, 2)
+    return np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(points, axis=0), axis=1))])
+
+
+def points_at_fractions(points: np.ndarray, fractions) -> np.ndarray:
+    """(K, 2) the points at these fractions (0 = first point, 1 = last) of the polyline's length."""
+    points = np.asarray(points, dtype=np.float64).reshape(-1, 2)
+    if points.shape[0] == 1:
+        return np.repeat(points, len(fractions), axis=0)
+    cum = arc_lengths(points)
+    s = np.asarray(fractions, dtype=np.float64) * cum[-1]
+    return np.stack([np.interp(s, cum, points[:, 0]), np.interp(s, cum, points[:, 1])], axis=1)
+
+
+def resample_even(points: np.ndarray, count: int) -> np.ndarray:
+    """(count, 2) points spread evenly by arc length over the whole polyline, its ends included."""
+    return points_at_fractions(points, np.linspace(0.0, 1.0, count))
 
 
 def cut_polyline_to_image(points_px: np.ndarray, size_px: tuple[int, int]) -> np.ndarray:

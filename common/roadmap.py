@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
-from common.polyline import cut_polyline_to_image
+from common.polyline import arc_lengths, cut_polyline_to_image, resample_even
 
 ROADMAP_FORMAT = "splineformer-roadmap/1"
 MIN_WAYPOINTS = 3  # fewer: the route counts as not drawn
@@ -161,8 +161,9 @@ class Roadmap:
         """(target_px, route_px) per view on frames of these sizes, as the policy reads them: each route a dense
         polyline along the clicked straight segments, every view with the same number of points spread evenly
         along its own length (the k-th point of each view at the same fraction of the route), as many as the
-        route's length in mm (route_length_mm) over `spacing_mm`; a view with fewer than MIN_WAYPOINTS has no route. The simulator's own routes go as they are (already dense
-        and index-aligned: the same 3-D point at the same index). Views without marks are left out."""
+        route's length in mm (route_length_mm) over `spacing_mm`; a view with fewer than MIN_WAYPOINTS has no
+        route. The simulator's own routes go as they are (already dense and index-aligned: the same 3-D point at
+        the same index). Views without marks are left out."""
         scaled = {v: self.views[v].scaled_to(size) for v, size in frame_sizes_px.items() if v in self.views}
         targets = {v: np.asarray(m.target_px, float) for v, m in scaled.items() if m.target_px is not None}
         drawn = {v: m for v, m in scaled.items() if len(m.route_px) >= MIN_WAYPOINTS}
@@ -172,7 +173,7 @@ class Roadmap:
             return targets, {v: np.asarray(m.route_px, float) for v, m in drawn.items()}
         length_mm = route_length_mm(drawn)
         count = max(2, int(math.ceil(length_mm / spacing_mm)) + 1)
-        return targets, {v: dense_route(m.route_px, count) for v, m in drawn.items()}
+        return targets, {v: resample_even(m.route_px, count) for v, m in drawn.items()}
 
     # ------------------------------------------------------------------------------------------- JSON
     def to_json(self) -> dict:
@@ -216,28 +217,15 @@ class Roadmap:
         return Roadmap.from_json(data, str(path))
 
 
-def dense_route(route_px, count: int) -> np.ndarray:
-    """(count, 2) points evenly spaced along the polyline through `route_px` (its ends included)."""
-    points = np.asarray(route_px, float).reshape(-1, 2)
-    cum = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(points, axis=0).T))])  # (R,)
-    s = np.linspace(0.0, cum[-1], count)
-    return np.stack([np.interp(s, cum, points[:, k]) for k in range(2)], axis=1)
-
-
 def route_length_mm(views: dict[str, ViewMarks], samples: int = 200) -> float:
     """The drawn route's length in mm. With both the AP and the lateral plane drawn, from the two together: they
     share the patient's head-foot axis (image y), AP shows left-right and LAT front-back, so points at the same
     fraction of each plane's route give the 3-D steps. Else the longest plane's own (a projection: shorter)."""
     if {"ap", "lat"} <= set(views):
-        ap = np.diff(dense_route(views["ap"].route_px, samples) * views["ap"].pixel_mm, axis=0)  # (samples-1, 2)
-        lat = np.diff(dense_route(views["lat"].route_px, samples) * views["lat"].pixel_mm, axis=0)
+        ap = np.diff(resample_even(views["ap"].route_px, samples) * views["ap"].pixel_mm, axis=0)  # (samples-1, 2)
+        lat = np.diff(resample_even(views["lat"].route_px, samples) * views["lat"].pixel_mm, axis=0)
         return float(np.sqrt(ap[:, 0] ** 2 + lat[:, 0] ** 2 + (0.5 * (ap[:, 1] + lat[:, 1])) ** 2).sum())
-    return max(_length_px(m.route_px) * m.pixel_mm for m in views.values())
-
-
-def _length_px(route_px) -> float:
-    points = np.asarray(route_px, float).reshape(-1, 2)
-    return float(np.hypot(*np.diff(points, axis=0).T).sum())
+    return max(arc_lengths(m.route_px)[-1] * m.pixel_mm for m in views.values())
 
 
 def _point(xy, view: str, name: str) -> tuple[float, float]:
@@ -299,7 +287,7 @@ def visible_part(route_px, frame_size_px) -> np.ndarray:
 def _waypoints_along(route_px) -> tuple[tuple[float, float], ...]:
     if len(route_px) <= MAX_WAYPOINTS:
         return tuple((float(x), float(y)) for x, y in route_px)
-    return tuple((float(x), float(y)) for x, y in dense_route(route_px, MAX_WAYPOINTS))
+    return tuple((float(x), float(y)) for x, y in resample_even(route_px, MAX_WAYPOINTS))
 
 
 def roadmap_from_simulator(target_px: dict, route_px: dict, frame_sizes_px: dict) -> Roadmap:

@@ -12,6 +12,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
+from common.polyline import points_at_fractions
 from common.roadmap import MAX_WAYPOINTS, MIN_WAYPOINTS, Roadmap, ViewMarks, visible_part
 
 MARKS_SEED_TAG = 0x0FE7  # keeps the marks' random stream apart from the environment's (seed, 0xE17)
@@ -68,9 +69,7 @@ def _waypoints(route: np.ndarray, rng: np.random.Generator, model: OperatorModel
     spacing = 1.0 / (n - 1)
     fractions = np.arange(n) * spacing
     fractions[1:-1] += rng.uniform(-model.spacing_jitter, model.spacing_jitter, n - 2) * spacing
-    cum = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(route, axis=0).T))])  # (R,)
-    s = fractions * cum[-1]
-    return np.stack([np.interp(s, cum, route[:, k]) for k in range(2)], axis=1)
+    return points_at_fractions(route, fractions)
 
 
 def _click(points, w: int, h: int, rng: np.random.Generator, model: OperatorModel) -> list[tuple[float, float]]:

@@ -11,6 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from common.polyline import resample_even
 from hardware.sim.anatomy.route import ROUTE_SPACING_MM
 from model.policy.config import PolicyConfig
 
@@ -56,17 +57,6 @@ def resample_from_tip(curve_px: np.ndarray, spacing_px: float, count: int) -> np
     seg = np.linalg.norm(np.diff(curve, axis=0), axis=1)
     cum = np.concatenate([[0.0], np.cumsum(seg)])
     s = np.minimum(np.arange(count) * spacing_px, cum[-1])
-    return np.stack([np.interp(s, cum, curve[:, 0]), np.interp(s, cum, curve[:, 1])], axis=1)  # (count, 2)
-
-
-def resample_even(curve_px: np.ndarray, count: int) -> np.ndarray:
-    """`count` points spread evenly by arc length over the whole curve, tip first."""
-    curve = np.asarray(curve_px, dtype=np.float64).reshape(-1, 2)
-    if curve.shape[0] == 1:
-        return np.repeat(curve, count, axis=0)
-    seg = np.linalg.norm(np.diff(curve, axis=0), axis=1)
-    cum = np.concatenate([[0.0], np.cumsum(seg)])
-    s = np.linspace(0.0, cum[-1], count)
     return np.stack([np.interp(s, cum, curve[:, 0]), np.interp(s, cum, curve[:, 1])], axis=1)  # (count, 2)
 
 

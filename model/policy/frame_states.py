@@ -14,8 +14,9 @@ from pathlib import Path
 import numpy as np
 
 from common.formats.cvat import read_cvat
+from common.polyline import resample_even
 from model.policy.episodes import EpisodeRecord, read_grey, used_steps
-from model.policy.features import ViewState, resample_even
+from model.policy.features import ViewState
 
 CURVE_CACHE_POINTS = 64  # predicted curves are stored resampled to this many points, tip first
 

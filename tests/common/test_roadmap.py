@@ -7,12 +7,12 @@ import json
 import numpy as np
 import pytest
 
+from common.polyline import resample_even
 from common.roadmap import (
     MAX_WAYPOINTS,
     Roadmap,
     RoadmapError,
     ViewMarks,
-    dense_route,
     roadmap_from_simulator,
     route_length_mm,
 )
@@ -135,8 +135,8 @@ def test_a_simulator_roadmap_starting_below_the_frame_saves_loads_and_edits_insi
     assert Roadmap.load(tmp_path / "edited.json").origin == "operator"
 
 
-def test_dense_route_keeps_both_ends():
-    points = dense_route([(0, 0), (10, 0), (10, 10)], 5)
+def test_resample_even_keeps_both_ends():
+    points = resample_even([(0, 0), (10, 0), (10, 10)], 5)
     assert np.allclose(points, [(0, 0), (5, 0), (10, 0), (10, 5), (10, 10)])
 
 
