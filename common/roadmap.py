@@ -217,6 +217,11 @@ class Roadmap:
         return Roadmap.from_json(data, str(path))
 
 
+def frame_sizes_px(images: dict) -> dict[str, tuple[int, int]]:
+    """view -> (W, H) of a frame's images (view -> (H, W) array), the sizes marks are kept and read at."""
+    return {view: (int(image.shape[1]), int(image.shape[0])) for view, image in images.items()}
+
+
 def route_length_mm(views: dict[str, ViewMarks], samples: int = 200) -> float:
     """The drawn route's length in mm. With both the AP and the lateral plane drawn, from the two together: they
     share the patient's head-foot axis (image y), AP shows left-right and LAT front-back, so points at the same

@@ -27,11 +27,12 @@ import time
 from collections import Counter, deque
 from pathlib import Path
 
-from common.roadmap import Roadmap, RoadmapError, roadmap_from_simulator
+from common.roadmap import Roadmap, RoadmapError, frame_sizes_px, roadmap_from_simulator
 from console import result_feed, robot_faults, status_feed, supervisor
 from console.autonomy import AutonomyGuard, PolicyAnswer
 from console.config import TARGETS, ConsoleConfig
 from console.gui.client import build_client_gui
+from console.gui.main_view import canvas_px
 from console.gui.mode_panel import refresh_mode
 from console.gui.status_panel import refresh_status
 from console.inference_worker import AttentionWanted, PolicyDriving, PolicyPoke, PolicyTarget, SetRoadmap
@@ -386,8 +387,8 @@ class ConsoleApp:
         if (self.config.marks_mode != "simulator" or frame.episode_seed is None or not frame.target_px
                 or frame.episode_seed != self.seed or self.marks.seeded_for == self.seed):
             return
-        roadmap = self.marks.replace(roadmap_from_simulator(frame.target_px, frame.route_px, _frame_sizes(frame)),
-                                     seeded_for=self.seed)
+        drawn = roadmap_from_simulator(frame.target_px, frame.route_px, frame_sizes_px(frame.images))
+        roadmap = self.marks.replace(drawn, seeded_for=self.seed)
         self._marks_changed(roadmap, f"the simulator's roadmap of anatomy {self.seed} loaded (as if drawn)")
 
     def _on_scene_click(self, event) -> None:
@@ -402,8 +403,6 @@ class ConsoleApp:
         shown = session.shown
         if tool == "off" or shown is None:
             return
-        from console.gui.main_view import canvas_px
-
         hit = click_on_plane(event.screen_pos, canvas_px(session), shown)
         if hit is None:
             self._marks_note(session, "the click was beside the planes")
@@ -426,7 +425,7 @@ class ConsoleApp:
         """Save the marks, with an entry for every plane of the source (the file then fits it again)."""
         roadmap = self.marks.roadmap
         if self.latest_result is not None:
-            roadmap = roadmap.with_views(_frame_sizes(self.latest_result.frame))
+            roadmap = roadmap.with_views(frame_sizes_px(self.latest_result.frame.images))
         try:
             roadmap.save(Path(path))
         except OSError as error:
@@ -441,7 +440,7 @@ class ConsoleApp:
             self._warn(f"marks not loaded: {error}")
             return
         frame = self.latest_result.frame if self.latest_result is not None else None
-        why = None if frame is None else roadmap.mismatch(_frame_sizes(frame), path)
+        why = None if frame is None else roadmap.mismatch(frame_sizes_px(frame.images), path)
         if why:
             self._warn(f"marks not loaded: {why}")
             return
@@ -452,7 +451,7 @@ class ConsoleApp:
         if self._roadmap_checked or not self.config.roadmap:
             return
         self._roadmap_checked = True
-        why = self.marks.roadmap.mismatch(_frame_sizes(frame), self.config.roadmap)
+        why = self.marks.roadmap.mismatch(frame_sizes_px(frame.images), self.config.roadmap)
         if why:
             self.marks_set(Roadmap(), f"marks not loaded: {why}")
             self._warn(f"marks not loaded: {why}")
@@ -567,8 +566,3 @@ class ConsoleApp:
     def status_snapshot(self) -> dict:
         """The numbers on the status panel (also used by tests and the benchmark)."""
         return status_snapshot(self)
-
-
-def _frame_sizes(frame) -> dict[str, tuple[int, int]]:
-    """plane -> (W, H) of a frame's images."""
-    return {plane: (image.shape[1], image.shape[0]) for plane, image in frame.images.items()}

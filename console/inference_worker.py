@@ -20,6 +20,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from common.agent import AgentRefusal, Observation
+from common.roadmap import frame_sizes_px
 from console.control.channels import worker_queue
 from console.live_frames import screen_copy
 from console.messages import FrameMsg, InferenceResult, PlanePrediction, WorkerEvent, to_frame_msg
@@ -189,8 +190,7 @@ def observation_of(frame: FrameMsg, raw: dict, position: tuple[float, float] | N
     rotation = frame.rotation_deg if frame.rotation_deg is not None else (position[1] if position else None)
     target_px, route_px = dict(frame.target_px), dict(frame.route_px)
     if roadmap is not None:
-        sizes = {plane: (image.shape[1], image.shape[0]) for plane, image in frame.images.items()}
-        target_px, route_px = roadmap.policy_marks(sizes)
+        target_px, route_px = roadmap.policy_marks(frame_sizes_px(frame.images))
     return Observation(images=dict(frame.images), target_px=target_px, route_px=route_px, inserted_mm=inserted,
                        rotation_deg=rotation, predictions=raw)
 

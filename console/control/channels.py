@@ -33,7 +33,8 @@ def worker_queue(ctx, maxsize: int):
     A process exits only after its queues' feeder threads have written everything put; a frame larger than the
     pipe's buffer, put on a queue whose reader is gone, holds the exit forever (CI's pytest hung after its summary
     on such a queue). The creator is the GUI or a test: what it had not sent when it exits has no one to read it.
-    Each worker gets its own copy on spawn, which flushes as usual (its last events still arrive)."""
+    Each worker gets its own copy on spawn, which flushes at exit unless console.signals.run_worker cancels it
+    (LATEST_ONLY_QUEUES): its events, the last of them saying why it stopped, still arrive."""
     q = ctx.Queue(maxsize=maxsize)
     q.cancel_join_thread()
     return q

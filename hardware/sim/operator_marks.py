@@ -13,7 +13,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from common.polyline import points_at_fractions
-from common.roadmap import MAX_WAYPOINTS, MIN_WAYPOINTS, Roadmap, ViewMarks, visible_part
+from common.roadmap import MAX_WAYPOINTS, MIN_WAYPOINTS, Roadmap, ViewMarks, frame_sizes_px, visible_part
 
 MARKS_SEED_TAG = 0x0FE7  # keeps the marks' random stream apart from the environment's (seed, 0xE17)
 
@@ -93,7 +93,7 @@ class OperatorMarks:
 
     def __call__(self, obs):
         if self.roadmap is None:
-            sizes = {v: (int(image.shape[1]), int(image.shape[0])) for v, image in obs.images.items()}
+            sizes = frame_sizes_px(obs.images)
             self.roadmap = simulated_operator_roadmap(obs.target_px, obs.route_px, sizes, self.rng, self.model,
                                                       target_only=self.target_only)
             self._marks = self.roadmap.policy_marks(sizes)
