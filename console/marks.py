@@ -7,7 +7,7 @@ side, scaled to fit the canvas (`object-fit: contain`), as the browser's last `S
 `click_on_plane` undoes that to a plane and a point in the source frame's pixels.
 
 Only the controlling browser edits (console.gui.marks_panel checks). Every change goes to the inference
-worker, the recording and every browser's overlay (ConsoleApp.marks_changed).
+worker, the recording and every browser's overlay (ConsoleApp._marks_changed).
 """
 
 from __future__ import annotations
@@ -65,10 +65,13 @@ class MarksBook:
         self._picked: dict[int, tuple[str, int]] = {}  # client id -> (plane, waypoint) picked to move
 
     def replace(self, roadmap: Roadmap, seeded_for: int | None = None) -> Roadmap:
+        """The roadmap as a whole; `seeded_for`: it is the simulator's own for that anatomy (else the anatomy it
+        was seeded for stays: marks loaded over the simulator's are not replaced by them again)."""
         with self._lock:
             self.roadmap = roadmap
             self.version += 1
-            self.seeded_for = seeded_for
+            if seeded_for is not None:
+                self.seeded_for = seeded_for
             self._picked.clear()
             return roadmap
 

@@ -167,6 +167,11 @@ def test_simulator_marks_are_its_own_roadmap_until_edited_and_come_back_with_eac
         assert app.marks.roadmap.views["ap"].target_px == (SIZE / 2, 5.0)
         app.marks_clear("ap")
         assert app.marks.roadmap.origin == "operator" and app.marks.roadmap.views["ap"].target_px is None
+        loaded = Roadmap().with_target("ap", (7.0, 9.0), (SIZE, SIZE)).with_target("lat", (7.0, 9.0), (SIZE, SIZE))
+        app.marks_set(loaded, "marks loaded")  # as Load does
+        processed = app.frames_processed
+        wait_for(lambda: app.frames_processed >= processed + 5, 20, "more frames of the same anatomy")
+        assert app.marks.roadmap == loaded  # not replaced by the simulator's again
         first = app.seed
         app.new_episode()
         wait_for(lambda: app.marks.seeded_for == first + 1, 20, "the new anatomy's roadmap")
