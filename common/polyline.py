@@ -14,9 +14,9 @@ def arc_lengths(points: np.ndarray) -> np.ndarray:
 def points_at_fractions(points: np.ndarray, fractions) -> np.ndarray:
     """(K, 2) the points at these fractions (0 = first point, 1 = last) of the polyline's length."""
     points = np.asarray(points, dtype=np.float64).reshape(-1, 2)
-    if points.shape[0] == 1:
-        return np.repeat(points, len(fractions), axis=0)
     cum = arc_lengths(points)
+    if cum[-1] <= 0:  # one point, or all at one place
+        return np.repeat(points[:1], len(fractions), axis=0)
     s = np.asarray(fractions, dtype=np.float64) * cum[-1]
     return np.stack([np.interp(s, cum, points[:, 0]), np.interp(s, cum, points[:, 1])], axis=1)
 

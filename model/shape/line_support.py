@@ -15,6 +15,7 @@ import cv2
 import numpy as np
 from scipy.ndimage import uniform_filter1d
 
+from common.polyline import resample_even
 from model.shape.refine import RefineConfig, sample_bilinear
 
 # ---------------------------------------------------------------- measures (model-frame pixels)
@@ -46,12 +47,7 @@ class CurveEvidence:
 
 def resample_by_length(points: np.ndarray, num: int = SUPPORT_SAMPLES) -> np.ndarray:
     """(M, 2) polyline -> (num, 2) points evenly spaced along its length."""
-    points = np.asarray(points, dtype=np.float64)
-    arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(points, axis=0), axis=1))])
-    if arc[-1] <= 0:
-        return np.repeat(points[:1], num, axis=0)
-    s = np.linspace(0.0, arc[-1], num)
-    return np.stack([np.interp(s, arc, points[:, 0]), np.interp(s, arc, points[:, 1])], axis=1)
+    return resample_even(points, num)
 
 
 def _normals(points: np.ndarray) -> np.ndarray:

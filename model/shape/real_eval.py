@@ -30,6 +30,7 @@ import cv2
 import numpy as np
 from scipy.spatial import cKDTree
 
+from common.polyline import resample_even
 from model.shape.real_truth import WireTruth, mask_pixels, wire_truth
 
 CURVE_SAMPLES = 200
@@ -66,12 +67,7 @@ def resample_polyline(points_px: np.ndarray, num: int = CURVE_SAMPLES) -> np.nda
     points = np.asarray(points_px, dtype=np.float64).reshape(-1, 2)
     if len(points) == 0:
         raise ValueError("polyline is empty")
-    steps = np.linalg.norm(np.diff(points, axis=0), axis=1)
-    arc = np.concatenate([[0.0], np.cumsum(steps)])
-    if arc[-1] <= 0:
-        return np.repeat(points[:1], num, axis=0)
-    where = np.linspace(0.0, arc[-1], num)
-    return np.column_stack([np.interp(where, arc, points[:, 0]), np.interp(where, arc, points[:, 1])])
+    return resample_even(points, num)
 
 
 def _densify(points: np.ndarray, spacing_px: float = 0.25) -> np.ndarray:
