@@ -38,6 +38,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--augment", choices=["auto", "none", "photometric", "real"], default=None,
                         help="frame augmentation: photometric (gain, offset, noise), real (also gamma, blur, 90-degree "
                         "rotations and flips), none; auto (default) = real for a model with a wire head")
+    parser.add_argument("--parts", choices=["all", "wire"], default=None,
+                        help="all (default): the whole network; wire: the tip CNN alone (tip heatmap and wire map of "
+                        "the real preset, about half the time a step)")
+    parser.add_argument("--loss", action="append", default=[], metavar="FIELD=VALUE",
+                        help="override a loss weight (model/shape/loss.py LossWeights), e.g. --loss lambda_wire=5")
+    parser.add_argument("--grad-clip", type=float, default=None, help="gradient norm clip (default 1)")
     parser.add_argument("--resume", action="store_true", help="continue from RUN_DIR/last.safetensors")
     parser.add_argument("--init", metavar="CKPT", help="start from these weights (fine-tuning; new schedule)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -48,7 +54,7 @@ def _parse_overrides(items: list[str]) -> dict:
     overrides = {}
     for item in items:
         if "=" not in item:
-            raise ValueError(f"--set expects FIELD=VALUE, got {item!r}")
+            raise ValueError(f"--set and --loss expect FIELD=VALUE, got {item!r}")
         key, value = item.split("=", 1)
         try:
             overrides[key] = json.loads(value)
@@ -75,17 +81,19 @@ def run(args: argparse.Namespace) -> int:
         "model": args.model if not base else base.get("model", args.model),
         "preset": args.config if not base else base.get("preset", args.config),
         "overrides": {**base.get("overrides", {}), **_parse_overrides(args.set)},
+        "loss": {**base.get("loss", {}), **_parse_overrides(args.loss)},
     }
     for name, arg in (("epochs", args.epochs), ("batch_size", args.batch_size), ("lr", args.lr), ("seed", args.seed),
                       ("warmup_steps", args.warmup_steps),
                       ("val_fraction", args.val_fraction), ("save_every_min", args.save_every_min),
                       ("num_threads", args.threads), ("token_noise_px", args.token_noise_px),
-                      ("control_spacing_px", args.control_spacing_px), ("augment", args.augment)):
+                      ("control_spacing_px", args.control_spacing_px), ("augment", args.augment),
+                      ("parts", args.parts), ("grad_clip", args.grad_clip)):
         if arg is not None:
             values[name] = arg
         elif name in base:
             values[name] = base[name]
-    for name in ("weight_decay", "grad_clip", "val_frames"):
+    for name in ("weight_decay", "val_frames"):
         if name in base:
             values[name] = base[name]
     for folder in values["data_dirs"]:

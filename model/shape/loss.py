@@ -179,6 +179,30 @@ def spline_loss(
     return total, parts
 
 
+def tip_and_wire_loss(
+    first: torch.Tensor,  # (B, 3) the tip predictor's first token
+    heatmap: torch.Tensor,  # (B, h, w) tip heatmap probabilities
+    wire_logits: torch.Tensor,  # (B, h, w)
+    tokens: torch.Tensor,  # (B, L, 3) ground truth; row 0 holds the tip
+    has_wire: torch.Tensor,  # (B,) bool
+    wire_target: torch.Tensor,  # (B, h, w) wire_target_maps
+    weights: LossWeights | None = None,
+) -> tuple[torch.Tensor, dict[str, float]]:
+    """The loss of the CNN alone (training `parts="wire"`): the tip terms over the frames with a wire plus the
+    wire-map terms over every frame, weighted as in spline_loss."""
+    weights = weights or LossWeights()
+    wire_bce, wire_dice = wire_segmentation_loss(wire_logits.float(), wire_target.float(), weights.wire_pos_weight)
+    rows = has_wire.nonzero()[:, 0]
+    if len(rows):
+        tip_l1 = (first[rows, 1:].float() - tokens[rows, 0, 1:].float()).abs().mean()
+        tip_ce = heatmap_cross_entropy(heatmap[rows].float(), tokens[rows, 0, 1:].float(), weights.heatmap_sigma_cells)
+    else:
+        tip_l1 = tip_ce = (first.float().sum() + heatmap.float().sum()) * 0.0
+    total = weights.lambda_tip * (100.0 * tip_l1 + tip_ce) + weights.lambda_wire * (wire_bce + wire_dice)
+    return total, {"loss": float(total.detach()), "tip_l1": float(tip_l1.detach()), "tip_ce": float(tip_ce.detach()),
+                   "wire_bce": float(wire_bce.detach()), "wire_dice": float(wire_dice.detach()), "wire_frames": len(rows)}
+
+
 def _token_loss(
     outputs: dict[str, torch.Tensor], tokens: torch.Tensor, eos: torch.Tensor, mask: torch.Tensor, weights: LossWeights
 ) -> tuple[torch.Tensor, dict[str, float]]:

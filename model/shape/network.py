@@ -42,6 +42,7 @@ from model.shape.tip_predictor import TipPredictor
 
 TOKEN_DIM = 3  # (t, x, y)
 STEMS = ("patch", "conv")
+CURVE_SOURCES = ("decoder", "wire_map")
 MIN_TOKENS = 4  # a cubic B-spline needs at least 4 control points
 
 
@@ -64,6 +65,8 @@ class SplineFormerConfig:
     stem: str = "patch"  # "patch": linear patch embedding; "conv": strided CNN to the patch grid (layers.ConvStem)
     stem_channels: int = 8  # conv stem width: stages of 2, 4, 8, 8, ... times this (layers.ConvStem); unused by "patch"
     wire_head: bool = False  # also predict wire_logits (B, S/4, S/4) and presence_logit (B,)
+    curve_source: str = "decoder"  # predictor's curve: "decoder" (the token decoder), or "wire_map" (traced on
+    #                                the wire head's map, model/shape/wire_trace.py; presence from the map too)
 
     def __post_init__(self) -> None:
         if self.image_size_px % self.patch_size_px:
@@ -82,6 +85,10 @@ class SplineFormerConfig:
             raise ValueError(f"stem 'conv' needs a power-of-2 patch_size_px (stride-2 stages), got {self.patch_size_px}")
         if not isinstance(self.wire_head, bool):
             raise ValueError(f"wire_head must be true or false, got {self.wire_head!r}")
+        if self.curve_source not in CURVE_SOURCES:
+            raise ValueError(f"curve_source must be one of {CURVE_SOURCES}, got {self.curve_source!r}")
+        if self.curve_source == "wire_map" and not self.wire_head:
+            raise ValueError("curve_source 'wire_map' needs wire_head true")
         if not 0.0 <= self.dropout < 1.0:
             raise ValueError(f"dropout must be in [0, 1), got {self.dropout}")
         if self.min_tokens < MIN_TOKENS or self.max_tokens < self.min_tokens:
@@ -123,10 +130,10 @@ def paper_config() -> SplineFormerConfig:
 def real_config() -> SplineFormerConfig:
     """Real X-ray frames: 512 px (a 2-4 px wire of a 1024 px frame keeps 1-2 px), patch 32 (16 x 16 = 256
     tokens, as small), conv stem (16, 32, 64, 64 channels, layers.ConvStem), d 128, 4 heads, 3 + 3 layers,
-    FFN 256, tip CNN 16 wide, wire head. About 1.3 times the small model's encoder + tip CPU time (same decoder)."""
+    FFN 256, tip CNN 16 wide, wire head, the curve traced on the wire map. About 1.3 times the small model's encoder + tip CPU time (same decoder)."""
     return SplineFormerConfig(
         image_size_px=512, patch_size_px=32, d_model=128, num_heads=4, encoder_layers=3, decoder_layers=3,
-        ffn_dim=256, tip_channels=16, stem="conv", stem_channels=8, wire_head=True,
+        ffn_dim=256, tip_channels=16, stem="conv", stem_channels=8, wire_head=True, curve_source="wire_map",
     )
 
 

@@ -15,6 +15,12 @@ of the frame long, tip inside), and the image evidence of model/shape/validity.p
 dark line under most of the curve without a long gap, no second line about as strong beside it, a refinement
 that did not jump onto another line (then the network's own curve is returned, invalid), and, for a network
 with a wire head, its presence probability and wire map agreeing. `reason` says which rule failed.
+
+A network whose curve comes from its wire map (`curve_source="wire_map"`, the real preset) runs no token
+decoder: its tokens are the B-spline fitted to the map's traced wire (model/shape/wire_trace.py), refined and
+checked as above; its presence is the map's mean probability along that wire, `eos_confidence` the same
+number, and its attention rows are the tip heatmap (row 0) and the wire map (every other control point).
+A map with no wire long enough gives `valid: false`, "no wire in the wire map".
 """
 
 from __future__ import annotations
@@ -39,7 +45,9 @@ from model.shape.attention import (
 from model.shape.bspline import tokens_to_curve
 from model.shape.fast_path import fast_model
 from model.shape.refine import RefineConfig, refine_tokens
+from model.shape.network import Generation
 from model.shape.validity import judge, sigmoid, to_frame, wire_probability_map
+from model.shape.wire_trace import trace_wire
 
 DEFAULT_REFINE = RefineConfig()  # frozen: safe to share
 
@@ -159,7 +167,8 @@ class ShapePredictor:
             return []
         start = time.perf_counter()
         batch = torch.stack([self.preprocess(image) for image in images]).to(self.device)
-        generation = self.model.generate(batch, need_weights=attention)
+        traced = getattr(self.config, "curve_source", "decoder") == "wire_map"
+        generation = self._map_generation(batch, attention) if traced else self.model.generate(batch, need_weights=attention)
         pooled = self.model.pooled_features(generation.memory).float().cpu().numpy()
         tokens = generation.tokens.float().cpu().numpy()
         lengths = generation.lengths.cpu().numpy()
@@ -172,13 +181,35 @@ class ShapePredictor:
             n = int(lengths[i])
             presence = None if presence_logits is None else float(sigmoid(float(presence_logits[i])))
             wire_grid = None if wire_logits is None else wire_probability_map(wire_logits[i])
-            own, checked = self._refine_and_check(batch[i, 0].cpu().numpy(), tokens[i, :n], presence, wire_grid)
-            prediction = self._one(own, float(eos[i, n - 1]), (height, width), pooled[i], generation, i, attention,
-                                   checked)
+            network, eos_confidence = tokens[i, :n], float(eos[i, n - 1])
+            if traced:
+                trace = trace_wire(wire_grid, generation.tip_heatmap[i].float().cpu().numpy(), self.image_size_px,
+                                   self.config.max_tokens)
+                if trace is None:  # a point at the CNN's tip stands for the curve
+                    presence = eos_confidence = float(wire_grid.max())
+                    own = np.repeat(network[:1], 4, axis=0)
+                    own[:, 0] = np.linspace(0.25, 1.0, 4)
+                    checked = (False, f"no wire in the wire map (peak {presence:.2f})", None, True)
+                else:
+                    network, presence = trace.tokens, trace.mean_probability
+                    eos_confidence = presence
+                    own, checked = self._refine_and_check(batch[i, 0].cpu().numpy(), network, presence, wire_grid)
+            else:
+                own, checked = self._refine_and_check(batch[i, 0].cpu().numpy(), network, presence, wire_grid)
+            prediction = self._one(own, eos_confidence, (height, width), pooled[i], generation, i, attention,
+                                   checked, wire_grid if traced else None)
             results.append(replace(prediction, presence=presence, wire_map=None if wire_grid is None
                                    else to_frame(wire_grid, (height, width))))
         elapsed_ms = (time.perf_counter() - start) * 1000.0 / len(images)
         return [_with_latency(r, elapsed_ms) for r in results]
+
+    def _map_generation(self, batch: torch.Tensor, attention: bool) -> Generation:
+        """Encoder and tip CNN, no token decoder (curve_source "wire_map"): tokens hold the tip alone."""
+        memory, encoder_weights = self.model.encode(batch, need_weights=attention)
+        first, heatmap, wire = self.model.tip.predict(batch)
+        ones = torch.ones(len(batch), 1, device=batch.device)
+        return Generation(first[:, None, :].to(memory.dtype), ones[:, 0].long(), ones, heatmap, memory, None,
+                          encoder_weights, None, wire)
 
     def _refine_and_check(self, gray: np.ndarray, network: np.ndarray, presence: float | None,
                           wire_grid: np.ndarray | None) -> tuple[np.ndarray, tuple[bool, str, float | None] | None]:
@@ -197,15 +228,20 @@ class ShapePredictor:
         keep_refined = refined is not None and judgement.refinement is not None and judgement.refinement.accepted
         return (refined if keep_refined else network), (judgement.valid, judgement.reason, judgement.support)
 
-    def _one(self, tokens, eos_confidence, frame_hw, pooled, generation, i, attention, checked) -> ShapePrediction:
+    def _one(self, tokens, eos_confidence, frame_hw, pooled, generation, i, attention, checked,
+             wire_grid: np.ndarray | None = None) -> ShapePrediction:
+        """`wire_grid`: the wire map of a curve_source "wire_map" model (no decoder: no EOS rule, map rows)."""
         height, width = frame_hw
         curve = tokens_to_curve(tokens, (width, height))  # tokens are in [0, 1]: scale straight to the input
         knots = curve.knots / curve.knots[-1] if curve.knots[-1] > 0 else curve.knots
         points = curve.sample(CURVE_SAMPLES)
         valid, reason = True, ""
-        if not np.all(np.isfinite(points)):
+        if checked is not None and len(checked) > 3:  # a verdict that comes before the curve's own rules
+            valid, reason = checked[0], checked[1]
+        elif not np.all(np.isfinite(points)):
             valid, reason = False, "spline has non-finite points"
-        elif len(tokens) >= self.config.max_tokens and eos_confidence <= self.config.eos_threshold:
+        elif (wire_grid is None and len(tokens) >= self.config.max_tokens
+              and eos_confidence <= self.config.eos_threshold):
             valid, reason = False, f"no end of sequence within {self.config.max_tokens} tokens"
         elif np.linalg.norm(np.diff(points, axis=0), axis=1).sum() < 0.02 * max(width, height):
             valid, reason = False, "curve is shorter than 2% of the frame"
@@ -220,8 +256,11 @@ class ShapePredictor:
             grid = self.config.grid_size
             encoder_map = encoder_attention_map(generation.encoder_attention[i], grid, frame_hw, self.discard_ratio)
             n = len(tokens)
-            cross = cross_attention_maps(generation.cross_attention[i, :n], grid, frame_hw, self.discard_ratio)
             heat = generation.tip_heatmap[i].float().cpu().numpy()[None]  # token 0 comes from the tip CNN
+            if wire_grid is None:
+                cross = cross_attention_maps(generation.cross_attention[i, :n], grid, frame_hw, self.discard_ratio)
+            else:  # the map every control point was traced on
+                cross = np.repeat(grid_to_frame(wire_grid[None], frame_hw), n, axis=0)
             cross[0] = grid_to_frame(heat, frame_hw)[0]
             cross_maps = cross
         return ShapePrediction(

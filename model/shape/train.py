@@ -15,6 +15,10 @@ with one, plus the presence accuracy and the wire maps' Dice over all validation
 (`augment`): "photometric" (gain, offset, noise: today's `True`), "real" (also gamma, blur and the 8
 rotations by multiples of 90 degrees and flips, applied to the frame, its tokens and its polyline alike),
 "none"; "auto" is "real" for a model with a wire head and "photometric" otherwise.
+
+`parts="wire"` trains the tip CNN alone (tip heatmap and wire map of a wire-head model; the transformer is
+neither run nor changed): about half the time a step, the first stage of the real preset, whose curve comes
+from the wire map (model/shape/wire_trace.py). It is validated on the wire maps' Dice and the CNN's tip.
 """
 
 from __future__ import annotations
@@ -36,7 +40,7 @@ from model.checkpoint import load_checkpoint, save_checkpoint
 from model.shape.augment import AUGMENT_MODES, augment_images, augment_mode, augment_real, noisy_tokens
 from model.shape.evaluate import evaluate_model
 from model.shape.frame_cache import FrameCache, load_frame_cache, split_videos
-from model.shape.loss import LossWeights, spline_loss, wire_target_maps
+from model.shape.loss import LossWeights, spline_loss, tip_and_wire_loss, wire_target_maps
 from model.shape.network import CONFIGS, SplineFormer
 from model.shape.unet import UNet, UNetConfig, segmentation_loss, target_masks
 
@@ -63,6 +67,8 @@ class TrainConfig:
     control_spacing_px: float | None = None  # spline targets: one control point per this much arc length
     overrides: dict = field(default_factory=dict)  # SplineFormerConfig / UNetConfig fields to change
     tip: str = "first"  # which polyline end is the tip in the CVAT files: "first", "last" or "auto"
+    parts: str = "all"  # "all": the whole network; "wire": the tip CNN alone (wire-head models; see the module doc)
+    loss: dict = field(default_factory=dict)  # LossWeights fields to change, e.g. {"lambda_wire": 5}
 
     def __post_init__(self) -> None:
         if not self.data_dirs:
@@ -77,6 +83,13 @@ class TrainConfig:
             raise ValueError(f"val_fraction must be in (0, 1), got {self.val_fraction}")
         if self.tip not in ("first", "last", "auto"):
             raise ValueError(f"tip must be 'first', 'last' or 'auto', got {self.tip!r}")
+        if self.parts not in ("all", "wire"):
+            raise ValueError(f"parts must be 'all' or 'wire', got {self.parts!r}")
+        if self.parts == "wire" and self.model != "splineformer":
+            raise ValueError("parts 'wire' trains a SplineFormer's tip CNN; the U-Net has no such part")
+        LossWeights(**self.loss)  # unknown or bad fields fail here, not at the first step
+        if self.grad_clip <= 0:
+            raise ValueError(f"grad_clip must be > 0, got {self.grad_clip}")
         if not isinstance(self.augment, bool) and self.augment not in AUGMENT_MODES:
             raise ValueError(f"augment must be one of {AUGMENT_MODES} (or true/false), got {self.augment!r}")
 
@@ -121,10 +134,12 @@ def setup_distributed() -> Dist:
 
 def batch_loss(
     model: nn.Module, cache: FrameCache, index: np.ndarray, device, generator, augment: bool | str, kind: str,
-    token_noise_px: float = 0.0,
+    token_noise_px: float = 0.0, weights: LossWeights | None = None, parts: str = "all",
 ):
-    """Loss and its parts for the frames `index`; `augment`: "none", "photometric", "real" (or True / False)."""
-    mode = augment_mode(augment, model_config(model))
+    """Loss and its parts for the frames `index`; `augment`: "none", "photometric", "real" (or True / False).
+    With parts="wire", `model` is the tip CNN (TipPredictor, or its DDP wrapper) and `kind` "wire"."""
+    weights = weights or LossWeights()
+    mode = augment_mode(augment, model_config(model)) if parts == "all" else augment_mode(augment, _WIRE_HEAD)
     tindex = torch.from_numpy(index)
     images = cache.normalised_images(tindex)
     tokens, eos, mask = (t[tindex] for t in (cache.tokens, cache.eos, cache.mask))
@@ -144,16 +159,40 @@ def batch_loss(
         loss = segmentation_loss(logits.float(), target.to(device))
         return loss, {"loss": float(loss.detach())}
     tokens, eos, mask = (t.to(device, non_blocking=True) for t in (tokens, eos, mask))
+    if parts == "wire":
+        with amp:
+            first, heatmap, wire = model(images)
+        target = wire_target_maps(polylines, wire.shape[-1], weights.wire_width_cells).to(device, non_blocking=True)
+        return tip_and_wire_loss(first, heatmap, wire, tokens, cache.has_wire[tindex].to(device), target, weights)
     inputs = tokens
     if token_noise_px > 0:
         inputs = noisy_tokens(tokens, mask, token_noise_px, size, generator)
     with amp:
         outputs = model(images, inputs)
     if "wire_logits" not in outputs:
-        return spline_loss(outputs, tokens, eos, mask)
+        return spline_loss(outputs, tokens, eos, mask, weights)
     cells = outputs["wire_logits"].shape[-1]
-    target = wire_target_maps(polylines, cells, LossWeights().wire_width_cells).to(device, non_blocking=True)
-    return spline_loss(outputs, tokens, eos, mask, has_wire=cache.has_wire[tindex].to(device), wire_target=target)
+    target = wire_target_maps(polylines, cells, weights.wire_width_cells).to(device, non_blocking=True)
+    return spline_loss(outputs, tokens, eos, mask, weights, has_wire=cache.has_wire[tindex].to(device),
+                       wire_target=target)
+
+
+class TipStage(nn.Module):
+    """The tip CNN of a SplineFormer as the module trained with parts="wire": images -> TipPredictor.predict."""
+
+    def __init__(self, tip: nn.Module) -> None:
+        super().__init__()
+        self.tip = tip
+
+    def forward(self, images: torch.Tensor):
+        return self.tip.predict(images)
+
+
+class _WireHead:  # stands in for a config in augment_mode: the tip CNN of a wire-head model
+    wire_head = True
+
+
+_WIRE_HEAD = _WireHead()
 
 
 def model_config(model: nn.Module):
@@ -207,8 +246,31 @@ def wire_head_metrics(net: nn.Module, cache: FrameCache, device, batch_size: int
             "no_wire_frames": int((~cache.has_wire).sum())}
 
 
+@torch.no_grad()
+def validate_wire_stage(net: nn.Module, cache: FrameCache, device, batch_size: int = 32) -> dict:
+    """The tip CNN alone: wire-map Dice over every frame (as wire_head_metrics) and the soft-argmax tip's
+    error (px at the model's size) on the frames with a wire."""
+    net.eval()
+    size = cache.image_size_px
+    errors = []
+    for start in range(0, len(cache), batch_size):
+        stop = min(start + batch_size, len(cache))
+        images = cache.normalised_images(slice(start, stop)).to(device)
+        first, _, _ = net.tip.predict(images)
+        wire = cache.has_wire[start:stop].numpy()
+        tips = cache.tokens[start:stop, 0, 1:].numpy()
+        errors += list(np.linalg.norm((first[:, 1:].cpu().numpy() - tips)[wire], axis=1) * size)
+    dice = wire_head_metrics(net, cache, device, batch_size)["wire_dice"]
+    net.train()
+    return {"frames": int(cache.has_wire.sum()), "wire_dice": dice,
+            "cnn_tip_error_px": {"median": float(np.median(errors)) if errors else float("nan"),
+                                 "mean": float(np.mean(errors)) if errors else float("nan")}}
+
+
 def score(summary: dict) -> float:
-    """Lower is better: median tip error + median curve distance (px)."""
+    """Lower is better: median tip error + median curve distance (px); for the tip CNN alone, 1 - wire Dice."""
+    if "cnn_tip_error_px" in summary:
+        return 1.0 - summary["wire_dice"]
     return summary["tip_error_px"]["median"] + summary["curve_distance_px"]["median"]
 
 
@@ -252,11 +314,19 @@ def train(config: TrainConfig, resume: bool = False, progress: bool = True, init
               f"augmentation {augment}", flush=True)
 
     model.to(env.device).train()
+    if config.parts == "wire" and not wire_head:
+        raise ValueError("parts 'wire' needs a model with a wire head (the real preset)")
+    trained = TipStage(model.tip) if config.parts == "wire" else model
     if env.world > 1:
         if env.device.type == "cuda":
-            model = nn.SyncBatchNorm.convert_sync_batchnorm(model)
-        model = nn.parallel.DistributedDataParallel(model, device_ids=[env.device.index] if env.device.type == "cuda" else None)
-    optimizer = torch.optim.AdamW(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
+            trained = nn.SyncBatchNorm.convert_sync_batchnorm(trained)
+        trained = nn.parallel.DistributedDataParallel(
+            trained, device_ids=[env.device.index] if env.device.type == "cuda" else None
+        )
+        if config.parts == "all":
+            model = trained
+    weights = LossWeights(**config.loss)
+    optimizer = torch.optim.AdamW(trained.parameters(), lr=config.lr, weight_decay=config.weight_decay)
     per_rank = len(train_idx) // env.world
     steps_per_epoch = max(1, per_rank // config.batch_size)
     total_steps = steps_per_epoch * config.epochs
@@ -294,11 +364,12 @@ def train(config: TrainConfig, resume: bool = False, progress: bool = True, init
             for group in optimizer.param_groups:
                 group["lr"] = learning_rate(state["step"], total_steps, config)
             loss, parts = batch_loss(
-                model, cache, index, env.device, generator, augment, config.model, config.token_noise_px
+                trained, cache, index, env.device, generator, augment, config.model, config.token_noise_px,
+                weights, config.parts,
             )
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
-            nn.utils.clip_grad_norm_(model.parameters(), config.grad_clip)
+            nn.utils.clip_grad_norm_(trained.parameters(), config.grad_clip)
             optimizer.step()
             state["step"] += 1
             state["batch"] = batch + 1
@@ -311,20 +382,27 @@ def train(config: TrainConfig, resume: bool = False, progress: bool = True, init
         state["epoch"] = epoch + 1
         state["batch"] = 0
         if env.main:
-            summary = validate(model, val_cache, env.device)
+            if config.parts == "wire":
+                summary = validate_wire_stage(getattr(model, "module", model), val_cache, env.device)
+            else:
+                summary = validate(model, val_cache, env.device)
             state["summary"] = summary
             line = {"epoch": epoch + 1, "step": state["step"], "elapsed_s": round(state["elapsed_s"], 1),
                     "loss": parts["loss"], "validation": summary}
             with open(out / "log.jsonl", "a") as log:
                 log.write(json.dumps(line) + "\n")
-            print(
-                f"epoch {epoch + 1}: tip median {summary['tip_error_px']['median']:.2f} px, "
-                f"curve median {summary['curve_distance_px']['median']:.2f} px, "
-                f"hausdorff median {summary['hausdorff_px']['median']:.2f} px"
-                + (f", presence accuracy {summary['presence_accuracy']:.3f}, wire Dice {summary['wire_dice']:.3f}"
-                   if "presence_accuracy" in summary else ""),
-                flush=True,
-            )
+            if config.parts == "wire":
+                print(f"epoch {epoch + 1}: wire Dice {summary['wire_dice']:.3f}, CNN tip median "
+                      f"{summary['cnn_tip_error_px']['median']:.2f} px", flush=True)
+            else:
+                print(
+                    f"epoch {epoch + 1}: tip median {summary['tip_error_px']['median']:.2f} px, "
+                    f"curve median {summary['curve_distance_px']['median']:.2f} px, "
+                    f"hausdorff median {summary['hausdorff_px']['median']:.2f} px"
+                    + (f", presence accuracy {summary['presence_accuracy']:.3f}, wire Dice {summary['wire_dice']:.3f}"
+                       if "presence_accuracy" in summary else ""),
+                    flush=True,
+                )
             if score(summary) < state["best"]:
                 state["best"] = score(summary)
                 save("best", summary)

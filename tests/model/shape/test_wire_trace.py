@@ -1,0 +1,161 @@
+"""The wire-map curve of the real preset (model/shape/wire_trace.py, curve_source "wire_map" in the predictor) and
+training its tip CNN alone (`splineformer train --parts wire`)."""
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from model.checkpoint import load_checkpoint
+from model.shape.bspline import tokens_to_curve
+from model.shape.network import SplineFormer, SplineFormerConfig
+from model.shape.predictor import ShapePredictor
+from model.shape.synthetic_curves import write_dataset
+from model.shape.wire_trace import trace_wire
+
+torch.set_num_threads(1)
+
+MAP_MODEL = SplineFormerConfig(
+    image_size_px=128, patch_size_px=16, d_model=32, num_heads=2, encoder_layers=1, decoder_layers=1, ffn_dim=32,
+    max_tokens=12, tip_channels=8, stem="conv", stem_channels=4, wire_head=True, curve_source="wire_map",
+)
+
+
+def _arc(size: float, n: int = 60) -> np.ndarray:
+    """A bent wire (x, y) from the left border into the frame; its tip (first point) well inside."""
+    t = np.linspace(0.0, 1.0, n)
+    return np.stack([0.7 * size - 0.7 * size * t, 0.35 * size + 0.25 * size * np.sin(np.pi * t)], axis=1)
+
+
+def _map_of(points: np.ndarray, cells: int, size: float) -> np.ndarray:
+    grid = np.zeros((cells, cells), np.uint8)
+    scaled = np.round(points * cells / size - 0.5).astype(np.int32).reshape(-1, 1, 2)
+    cv2.polylines(grid, [scaled], False, 1, 1)
+    return grid.astype(np.float32) * 0.9 + 0.02
+
+
+def _distance_to(points: np.ndarray, line: np.ndarray) -> np.ndarray:
+    dense = np.concatenate([np.linspace(a, b, 20, endpoint=False) for a, b in zip(line[:-1], line[1:], strict=True)])
+    return np.linalg.norm(points[:, None] - dense[None], axis=2).min(axis=1)
+
+
+def test_trace_follows_the_map_and_puts_the_tip_at_the_end_away_from_the_border():
+    wire = _arc(512)
+    trace = trace_wire(_map_of(wire, 128, 512), None, 512)
+    assert trace is not None and trace.tip_from == "border"
+    assert np.linalg.norm(trace.path_px[0] - wire[0]) < 8  # 2 cells of 4 px
+    curve = tokens_to_curve(trace.tokens, (512, 512)).sample(100)
+    assert np.median(_distance_to(curve, wire)) < 3.0
+    assert trace.length_px == pytest.approx(np.linalg.norm(np.diff(wire, axis=0), axis=1).sum(), rel=0.1)
+
+
+def test_the_tip_heatmap_overrules_the_border_rule_only_when_clearly_at_one_end():
+    wire = _arc(512)
+    heat = np.full((128, 128), 1e-6)
+    end = np.clip((wire[-1] / 4).astype(int), 0, 127)
+    heat[end[1], end[0]] = 1.0  # the network says the tip is at the border end
+    trace = trace_wire(_map_of(wire, 128, 512), heat / heat.sum(), 512)
+    assert trace.tip_from == "heatmap" and np.linalg.norm(trace.path_px[0] - wire[-1]) < 8
+    flat = np.full((128, 128), 1.0 / 128**2)
+    assert trace_wire(_map_of(wire, 128, 512), flat, 512).tip_from == "border"
+
+
+def test_an_empty_map_or_a_speck_is_no_trace():
+    assert trace_wire(np.full((128, 128), 0.1, np.float32), None, 512) is None
+    speck = np.zeros((128, 128), np.float32)
+    speck[60, 60:62] = 0.9
+    assert trace_wire(speck, None, 512) is None
+
+
+class _LineSegmenter(torch.nn.Module):
+    """Stands in for a trained tip CNN: the wire map marks the dark pixels of the frame (the tracing, fitting,
+    refinement and checks downstream are the real ones)."""
+
+    def __init__(self, tip):
+        super().__init__()
+        self.inner = tip
+
+    def predict(self, image):
+        first, heat, _ = self.inner.predict(image)
+        dark = (image < -0.2).float()  # (B, 1, S, S), the drawn wire
+        cells = heat.shape[-1]
+        share = torch.nn.functional.adaptive_max_pool2d(dark, cells)[:, 0]
+        return first, heat, share * 16 - 8  # logits: +8 on the wire, -8 elsewhere
+
+
+def _map_predictor() -> ShapePredictor:
+    torch.manual_seed(0)
+    model = SplineFormer(MAP_MODEL).eval()
+    model.tip = _LineSegmenter(model.tip)
+    return ShapePredictor(model)
+
+
+def _frame_with(points: np.ndarray, size: int = 256, seed: int = 0) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    frame = np.full((size, size), 170.0) + rng.normal(0, 3, (size, size))
+    if len(points):
+        canvas = np.zeros((size, size), np.uint8)
+        cv2.polylines(canvas, [np.round(points).astype(np.int32).reshape(-1, 1, 2)], False, 1, 2)
+        frame[canvas > 0] = 60
+    return np.clip(frame, 0, 255).astype(np.uint8)
+
+
+def test_map_model_reports_the_traced_wire_in_input_pixels_valid():
+    wire = _arc(256)
+    prediction = _map_predictor().predict(_frame_with(wire))
+    assert prediction.valid, prediction.reason
+    assert np.median(_distance_to(prediction.curve_px, wire)) < 1.5
+    assert np.linalg.norm(prediction.tip_px - wire[0]) < 6
+    assert prediction.presence > 0.5 and prediction.eos_confidence == prediction.presence
+    assert prediction.cross_attention.shape[0] == len(prediction.tokens)  # row 0 heatmap, others the map
+
+
+def test_map_model_calls_a_frame_without_wire_invalid_with_the_reason():
+    prediction = _map_predictor().predict(_frame_with(np.zeros((0, 2))))
+    assert not prediction.valid and prediction.reason.startswith("no wire in the wire map")
+    assert prediction.presence < 0.5
+
+
+def test_curve_source_wire_map_needs_a_wire_head():
+    with pytest.raises(ValueError, match="wire_head"):
+        SplineFormerConfig(curve_source="wire_map")
+    with pytest.raises(ValueError, match="curve_source"):
+        SplineFormerConfig(wire_head=True, curve_source="edges")
+
+
+def test_training_parts_wire_moves_the_tip_cnn_only(tmp_path, capsys):
+    from console.cli import main
+
+    data = write_dataset(tmp_path / "data", frames=16, size_px=64, seed=3, videos=4, no_wire=6)
+    run = tmp_path / "run"
+    init = tmp_path / "init.safetensors"
+    torch.manual_seed(1)
+    from model.checkpoint import save_checkpoint
+
+    config = SplineFormerConfig(**{**MAP_MODEL.to_dict(), "image_size_px": 64})
+    save_checkpoint(init, SplineFormer(config), {})
+    assert main(["train", "--config", "real", "--init", str(init), "--data", str(data), "--out", str(run),
+                 "--epochs", "1", "--batch-size", "8", "--val-fraction", "0.3", "--threads", "1", "--no-progress",
+                 "--parts", "wire", "--loss", "lambda_wire=3", "--grad-clip", "4"]) == 0
+    assert "wire Dice" in capsys.readouterr().out
+    before, _ = load_checkpoint(init)
+    after, document = load_checkpoint(run / "last.safetensors")
+    old, new = before.state_dict(), after.state_dict()
+    moved = {k for k in old if not torch.equal(old[k], new[k])}
+    assert moved and all(k.startswith("tip.") for k in moved)
+    assert any(k.startswith("tip.wire") for k in moved)
+    meta = document["meta"]
+    assert meta["train_config"]["parts"] == "wire" and meta["train_config"]["loss"] == {"lambda_wire": 3}
+    assert meta["train_config"]["grad_clip"] == 4
+    assert set(meta["validation"]) >= {"wire_dice", "cnn_tip_error_px"}
+
+
+def test_bad_parts_and_loss_fields_are_refused_before_training(tmp_path):
+    from model.shape.train import TrainConfig
+
+    with pytest.raises(ValueError, match="parts"):
+        TrainConfig(data_dirs=("d",), out_dir="o", parts="decoder")
+    with pytest.raises(ValueError, match="U-Net"):
+        TrainConfig(data_dirs=("d",), out_dir="o", parts="wire", model="unet")
+    with pytest.raises(TypeError, match="lambda_wires"):
+        TrainConfig(data_dirs=("d",), out_dir="o", loss={"lambda_wires": 1})
