@@ -44,8 +44,8 @@ from model.shape.attention import (
 )
 from model.shape.bspline import tokens_to_curve
 from model.shape.fast_path import fast_model
-from model.shape.refine import RefineConfig, refine_tokens
 from model.shape.network import Generation
+from model.shape.refine import RefineConfig, refine_tokens
 from model.shape.validity import judge, sigmoid, to_frame, wire_probability_map
 from model.shape.wire_trace import trace_wire
 
