@@ -1,6 +1,7 @@
 """The curve of a wire-map model (`curve_source="wire_map"`, the real preset): the wire head's map, traced.
 
-The map (S/4 x S/4 probabilities over the model frame) is thresholded at THRESHOLD; its skeleton's longest
+The map (S/4 x S/4 probabilities over the model frame) is thresholded at THRESHOLD, pieces of under
+MIN_PIECE_CELLS cells dropped; its skeleton's longest
 path, bridging gaps up to BRIDGE_FRACTION of the frame (model/shape/real_truth.py, the rule the real frames'
 ground truth uses), is the wire. Its tip is the end where the tip heatmap holds clearly more mass
 (TIP_MASS_RATIO), else the end farther from the frame's border (the wire leaves the field of view at its far
@@ -13,6 +14,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 
 from model.shape.bspline import MAX_CONTROL_POINTS, SplineFitError, curve_to_tokens, fit_polyline
@@ -23,6 +25,7 @@ BRIDGE_FRACTION = 0.04  # gaps bridged on the map (share of the frame side): a f
 MIN_LENGTH_FRACTION = 0.03  # a shorter path is a speck, not a wire
 TIP_MASS_RATIO = 2.0  # the heatmap picks the tip end only when it holds this much more mass there
 TIP_RADIUS_CELLS = 3  # heatmap mass counted within this radius of each end
+MIN_PIECE_CELLS = 3  # smaller pieces of the thresholded map are dropped before tracing
 CONTROL_SPACING_FRACTION = 48 / 512  # one control point per this share of the frame side along the wire
 
 
@@ -43,7 +46,7 @@ def trace_wire(wire_probability: np.ndarray, tip_heatmap: np.ndarray | None, siz
     when the map holds no wire long enough."""
     probability = np.asarray(wire_probability, np.float32)
     cells = probability.shape[1]
-    mask = probability > THRESHOLD
+    mask = _without_specks(probability > THRESHOLD)
     if int(mask.sum()) < 2:
         return None
     try:
@@ -74,6 +77,15 @@ def trace_wire(wire_probability: np.ndarray, tip_heatmap: np.ndarray | None, siz
     return WireTrace(path_px=path_px, tokens=curve_to_tokens(fit.curve, (size_px, size_px)).astype(np.float32),
                      length_px=length_cells * scale, tip_from=tip_from,
                      mean_probability=float(probability[rows, cols].mean()))
+
+
+def _without_specks(mask: np.ndarray) -> np.ndarray:
+    """The mask without 8-connected pieces of fewer than MIN_PIECE_CELLS cells: each one would be a bridging
+    candidate of its own (the trace's cost grows with the number of pieces), and none is a wire."""
+    count, labels, stats, _ = cv2.connectedComponentsWithStats(mask.astype(np.uint8), connectivity=8)
+    keep = stats[:, cv2.CC_STAT_AREA] >= MIN_PIECE_CELLS
+    keep[0] = False  # the background
+    return keep[labels] if count > 1 else mask
 
 
 def _mass_near(heatmap: np.ndarray, point_cells: np.ndarray) -> float:

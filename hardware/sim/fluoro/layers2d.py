@@ -105,6 +105,24 @@ def add_line(att: np.ndarray, points_px: np.ndarray, width_px: float, attenuatio
     att[y0:y1, x0:x1] += patch.astype(np.float32) * np.float32(attenuation * coverage / 255.0)
 
 
+def dashed(points_px: np.ndarray, dash_px: float, gap_px: float, phase_px: float) -> list[np.ndarray]:
+    """The visible pieces of a polyline (K, 2) shown in dashes: `dash_px` shown, `gap_px` hidden, repeating,
+    the pattern shifted by `phase_px` along the line."""
+    pts = np.asarray(points_px, float)
+    arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))])
+    period = dash_px + gap_px
+    pieces = []
+    start = -(phase_px % period)
+    while start < arc[-1]:
+        lo, hi = max(0.0, start), min(arc[-1], start + dash_px)
+        if hi - lo > 0.5:
+            inner = (arc > lo) & (arc < hi)
+            ends = np.column_stack([np.interp([lo, hi], arc, pts[:, 0]), np.interp([lo, hi], arc, pts[:, 1])])
+            pieces.append(np.concatenate([ends[:1], pts[inner], ends[1:]]))
+        start += period
+    return pieces
+
+
 def add_disc(att: np.ndarray, centre_px, radius_px: float, attenuation: float, ring: bool = False) -> None:
     """A bead, marker or electrode: a solid disc, or a ring (electrode snap) when `ring`."""
     height, width = att.shape

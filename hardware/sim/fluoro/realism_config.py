@@ -46,6 +46,14 @@ class RealismConfig:
     tip_ratio: Range = (1.0, 2.2)  # radiopaque tip / shaft attenuation
     tip_opaque_mm: float = 30.0
     no_wire_probability: float = 0.12  # frames drawn without the wire (ground truth: no wire)
+    wire_gap_probability: float = 0.3  # views whose wire shows in dashes (hidden or burnt out in places); the
+    #                                    ground truth stays the whole wire
+    wire_dash_px: Range = (15.0, 120.0)  # visible stretch
+    wire_gap_px: Range = (4.0, 40.0)  # hidden stretch
+    # Burned-in display graphics (exported frames): bright straight lines with dark specks, and text.
+    overlay_probability: float = 0.3
+    overlay_lines: tuple[int, int] = (1, 3)
+    overlay_line_px: Range = (1.0, 4.0)
     # Imaging chain (per episode, jittered per frame).
     dose_photons: Range = (80.0, 2500.0)  # mean photons per pixel of a 1024 frame (log-uniform)
     electronic_sigma: Range = (0.5, 6.0)

@@ -14,7 +14,9 @@ round detector field, beside other thin dark lines. This renderer draws, per epi
   the lumen at times);
 - **distractors**: catheters and sheaths, ECG leads and electrodes, sternal wires, markers, calibration beads;
 - **imaging**: dose (quantum noise), electronic noise, blur, display window and gamma, vignetting, a round
-  detector field with black outside, 8/12/16-bit output, JPEG compression.
+  detector field with black outside, 8/12/16-bit output, JPEG compression;
+- **what real frames add**: a wire seen in dashes (hidden or burnt out in stretches; its ground truth stays
+  whole) and burned-in display graphics (bright straight lines with dark specks, text) of exported frames.
 
 Frames are rendered at `render_size_px` (1024, the size of a real capture) and reduced to the dataset size
 with the same area filter the shape model's preprocessing uses. A share of frames has no wire at all (the
@@ -36,6 +38,7 @@ from hardware.sim.fluoro.background import background_attenuation
 from hardware.sim.fluoro.projection import VIEW_NAMES, ViewGeometry, arch_isocentre_mm
 from hardware.sim.fluoro.realism_config import RealismConfig
 from hardware.sim.fluoro.realistic_scene import (
+    burned_in_overlay,
     distractors,
     phantom_layers,
     posed_view,
@@ -56,6 +59,7 @@ class _ViewScene:
     field_gain: np.ndarray | None = None  # (S, S) float32 vignetting x soft-edged detector field
     inside_sample: tuple | None = None  # indices of ~20k pixels inside the detector field (display window)
     median_attenuation: float = 0.0
+    overlay: tuple[np.ndarray, np.ndarray] | None = None  # burned-in graphics: (brightness floor, speck gain), (S, S)
 
 
 def _inside_field(p: np.ndarray, size_px: int, circle: tuple[float, float, float] | None) -> np.ndarray:
@@ -172,7 +176,10 @@ class RealisticRenderer:
             "wire_width": uniform(rng, cfg.wire_width_px) * size / 1024,
             "wire_attenuation": uniform(rng, cfg.wire_attenuation),
             "tip_ratio": uniform(rng, cfg.tip_ratio),
+            "dashes": (uniform(rng, cfg.wire_dash_px) * size / 1024, uniform(rng, cfg.wire_gap_px) * size / 1024)
+            if rng.random() < cfg.wire_gap_probability else None,
         }
+        overlay = burned_in_overlay(size, rng, cfg) if rng.random() < cfg.overlay_probability else None
         yy, xx = np.mgrid[0:size, 0:size].astype(np.float32) + 0.5
         if circle is not None:
             cx, cy, r = circle
@@ -186,7 +193,7 @@ class RealisticRenderer:
         rows, cols = np.nonzero(dist <= r)
         pick = rng.choice(len(rows), size=min(len(rows), 20000), replace=False)
         return _ViewScene(view, scene, att, lumen, circle, imaging, gain.astype(np.float32),
-                          (rows[pick], cols[pick]), float(np.median(att[rows[pick], cols[pick]])))
+                          (rows[pick], cols[pick]), float(np.median(att[rows[pick], cols[pick]])), overlay)
 
     def render(self, wire_mm: np.ndarray, contrast: bool, rng: np.random.Generator, params=None,
                views: Sequence[str] | None = None) -> dict[str, RenderedView]:
@@ -213,9 +220,16 @@ class RealisticRenderer:
             arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(wire, axis=0), axis=1))])
             k = int(np.searchsorted(arc, cfg.tip_opaque_mm))
             value = im["wire_attenuation"] * float(np.exp(rng.normal(0, 0.05)))
-            layers2d.add_line(att, wire_px, im["wire_width"], value)
+            pieces = [wire_px]
+            if im["dashes"] is not None:
+                dash, gap = im["dashes"]
+                pieces = layers2d.dashed(wire_px, dash, gap, rng.uniform(0.0, dash + gap))
+            for piece in pieces:
+                layers2d.add_line(att, piece, im["wire_width"], value)
             if k >= 2 and im["tip_ratio"] > 1.0:
-                layers2d.add_line(att, wire_px[:k], im["wire_width"], value * (im["tip_ratio"] - 1.0))
+                tip = [wire_px[:k]] if im["dashes"] is None else layers2d.dashed(wire_px[:k], dash, gap, 0.0)
+                for piece in tip:
+                    layers2d.add_line(att, piece, im["wire_width"], value * (im["tip_ratio"] - 1.0))
         image = self._imaging(att, scene, rng)
         gt = _cut_to_field(wire_px, size, scene.circle) if draw_wire else np.zeros((0, 2))
         scale = self.size_px / size
@@ -242,6 +256,10 @@ class RealisticRenderer:
         np.clip(gray, 1e-6, 1.0, out=gray)
         gray = cv2.pow(gray, float(im["gamma"]))
         gray *= scene.field_gain
+        if scene.overlay is not None:
+            bright, specks = scene.overlay
+            np.maximum(gray, bright, out=gray)
+            gray *= specks
         bits = im["bits"]
         if bits == 8:
             out = np.round(gray * 255.0).astype(np.uint8)

@@ -3,6 +3,7 @@ thin-line distractors (hardware/sim/fluoro/realistic.py puts them together)."""
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 
 from hardware.sim.anatomy.vessels import VesselTree
@@ -128,3 +129,37 @@ def distractors(att: np.ndarray, scene: str, rng: np.random.Generator, config: R
     for _ in range(count(rng, config.markers)):
         layers2d.add_disc(att, rng.uniform(0.05, 0.95, size=2) * size, rng.uniform(1.5, 5.0) * k,
                           rng.uniform(0.4, 1.5))
+
+
+def burned_in_overlay(size: int, rng: np.random.Generator, config: RealismConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Display graphics burned into an exported frame: (brightness floor, speck gain), both (S, S) float32 on
+    the displayed gray values: straight bright lines across the frame (calipers, epipolar or reference lines,
+    some doubled), dark specks along them (where an overlay was erased), and a few lines of text."""
+    k = size / 1024
+    bright = np.zeros((size, size), np.float32)
+    specks = np.ones((size, size), np.float32)
+    for _ in range(count(rng, config.overlay_lines)):
+        centre = rng.uniform(0.2, 0.8, size=2) * size
+        angle = rng.uniform(0, np.pi)
+        direction = np.array([np.cos(angle), np.sin(angle)])
+        ends = [centre - 2 * size * direction, centre + 2 * size * direction]
+        width = max(1, int(round(uniform(rng, config.overlay_line_px) * k)))
+        level = float(rng.uniform(0.75, 1.0))
+        offsets = [0.0] if rng.random() < 0.6 else [-1.0, 1.0]
+        normal = np.array([-direction[1], direction[0]]) * rng.uniform(3, 8) * k
+        for off in offsets:
+            a, b = (np.round(e + off * normal).astype(int) for e in ends)
+            cv2.line(bright, tuple(int(v) for v in a), tuple(int(v) for v in b), level, width, cv2.LINE_AA)
+        for t in rng.uniform(-0.7, 0.7, size=int(rng.integers(0, 40))) * size:
+            x, y = np.round(centre + t * direction).astype(int)
+            cv2.circle(specks, (int(x), int(y)), max(1, int(rng.uniform(1, 4) * k)), float(rng.uniform(0.3, 0.8)), -1)
+    lines = int(rng.integers(0, 4))
+    if lines:
+        text_layer = np.zeros((size, size), np.uint8)  # cv2 draws text on 8-bit images only
+        for _ in range(lines):
+            text = "".join(rng.choice(list("ABCDEFGHKLMNPRSTUVXZ0123456789:./- "), size=int(rng.integers(4, 14))))
+            origin = (int(rng.uniform(0.02, 0.6) * size), int(rng.uniform(0.04, 0.98) * size))
+            cv2.putText(text_layer, text, origin, cv2.FONT_HERSHEY_SIMPLEX, rng.uniform(0.6, 1.4) * k * 1.5,
+                        int(rng.integers(200, 256)), max(1, int(round(2 * k))), cv2.LINE_AA)
+        np.maximum(bright, text_layer.astype(np.float32) / 255.0, out=bright)
+    return bright, specks

@@ -14,7 +14,8 @@ cv2.setNumThreads(1)
 # Small frames keep the tests quick; the knobs behave the same at 1024.
 QUIET = dict(render_size_px=256, phantom_tubes=(0, 0), tank_edges=(0, 0), screws=(0, 0), ruler_probability=0.0,
              catheters=(0, 0), leads=(0, 0), electrodes=(0, 0), sternal_wires=(0, 0), beads_probability=0.0,
-             markers=(0, 0), no_wire_probability=0.0, jpeg_probability=0.0, bit_depths=(8,))
+             markers=(0, 0), no_wire_probability=0.0, jpeg_probability=0.0, bit_depths=(8,),
+             wire_gap_probability=0.0, overlay_probability=0.0)
 STILL_POSE = dict(angulation_deg=0.0, roll_deg=(0.0, 0.0), mirror_probability=0.0, zoom=(1.0, 1.0), pan_mm=0.0)
 
 
@@ -155,3 +156,53 @@ def test_simulate_rejects_a_bad_realism_file_before_running(tmp_path):
     bad.write_text("{not json")
     with pytest.raises(ValueError, match=r"r\.json: not valid JSON"):
         SimulateConfig(out_dir=str(tmp_path / "d"), episodes=1, realism=str(bad))
+
+
+def test_dashed_keeps_the_dash_share_of_the_line_in_pieces_of_the_dash_length():
+    from hardware.sim.fluoro.layers2d import dashed
+
+    line = np.stack([np.linspace(0, 300, 31), np.full(31, 50.0)], axis=1)
+    pieces = dashed(line, 20.0, 10.0, 5.0)
+    lengths = [np.linalg.norm(np.diff(p, axis=0), axis=1).sum() for p in pieces]
+    assert sum(lengths) == pytest.approx(300 * 20 / 30, abs=20)
+    assert max(lengths) == pytest.approx(20.0, abs=1e-6)
+    starts = sorted(p[0, 0] for p in pieces)
+    assert np.allclose(np.diff(starts)[1:], 30.0)  # one period apart
+
+
+def _darkness_along(view):
+    gt = view.wire_px
+    seg = np.diff(gt, axis=0)
+    normal = np.stack([-seg[:, 1], seg[:, 0]], 1) / np.linalg.norm(seg, axis=1, keepdims=True)
+    mid = 0.5 * (gt[1:] + gt[:-1])
+    inside = (mid > 12).all(1) & (mid < 244).all(1)
+
+    def sample(points):
+        ij = np.clip(np.floor(points).astype(int), 0, 255)
+        return view.image[ij[:, 1], ij[:, 0]].astype(float)
+
+    return 0.5 * (sample(mid[inside] + 8 * normal[inside]) + sample(mid[inside] - 8 * normal[inside])) - sample(mid[inside])
+
+
+def test_a_dashed_wire_shows_gaps_but_keeps_its_whole_ground_truth(tree, wire):
+    fields = dict(**QUIET, wire_width_px=(3.0, 3.0), wire_attenuation=(0.6, 0.6), dose_photons=(1e5, 1e5),
+                  circle_probability=0.0, tip_ratio=(1.0, 1.0))
+    solid = _renderer(tree, **fields).render(wire, contrast=False, rng=np.random.default_rng(0))["ap"]
+    gaps = _renderer(tree, **{**fields, "wire_gap_probability": 1.0, "wire_dash_px": (40.0, 40.0),
+                              "wire_gap_px": (40.0, 40.0)}).render(wire, contrast=False, rng=np.random.default_rng(0))["ap"]
+    assert np.allclose(solid.wire_px, gaps.wire_px)
+    assert np.mean(_darkness_along(solid) > 10) > 0.95
+    assert 0.25 < np.mean(_darkness_along(gaps) > 10) < 0.75  # half shown, half hidden
+
+
+def test_burned_in_overlay_draws_bright_lines_and_dark_specks(tree, wire):
+    from hardware.sim.fluoro.realistic_scene import burned_in_overlay
+
+    config = RealismConfig(overlay_lines=(2, 2))
+    bright, specks = burned_in_overlay(256, np.random.default_rng(4), config)
+    assert bright.shape == specks.shape == (256, 256)
+    assert bright.max() >= 0.75 and 0.01 < np.mean(bright > 0.5) < 0.3  # lines (and text), not a flood
+    assert specks.max() == 1.0 and 0.2 < specks.min() < 1.0
+    r = _renderer(tree, **{**QUIET, "overlay_probability": 1.0, "circle_probability": 0.0})
+    view = r.render(wire, contrast=False, rng=np.random.default_rng(0))["ap"]
+    assert np.percentile(view.image, 99.5) >= 0.7 * 255
