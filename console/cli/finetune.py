@@ -18,7 +18,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
             "Fine-tune a shape checkpoint (default: the shipped one) on annotated frames in Guide3D's layout: a "
             "CVAT for images 1.1 file (label 'guidewire', one polyline per frame; given as the file or as a "
             "folder holding annotations.xml) and the images it names, relative to the file's folder (any size, "
-            "8 or 16 bit; images without a polyline count as frames without a wire). The network keeps its architecture; whole videos (CVAT tasks without the camera suffix) are "
+            "8 or 16 bit; images without a polyline count as frames without a wire). The network keeps its architecture "
+            "and trains the parts it uses (a model that traces its wire map: the CNN alone); whole videos (CVAT tasks "
+            "without the camera suffix) are "
             "held out for validation. Writes RUN_DIR/best.safetensors and last.safetensors (+ JSON); use them "
             "with --checkpoint in predict, evaluate and console."
         ),
@@ -43,7 +45,7 @@ def run(args: argparse.Namespace) -> int:
     from model.shape.train import TrainConfig, train
 
     checkpoint = Path(args.checkpoint) if args.checkpoint else SHAPE_CHECKPOINT
-    _, document = load_checkpoint(checkpoint)  # a missing or corrupt file fails here, naming it
+    model, document = load_checkpoint(checkpoint)  # a missing or corrupt file fails here, naming it
     for folder in map(Path, args.data):
         xml = folder if folder.suffix.lower() == ".xml" else folder / "annotations.xml"
         if not xml.is_file():
@@ -56,6 +58,9 @@ def run(args: argparse.Namespace) -> int:
         token_noise_px=float(trained_with.get("token_noise_px", 0.0)),
         control_spacing_px=trained_with.get("control_spacing_px"), tip=args.tip,
         save_every_min=3.0,
+        # A model whose curve is traced on its wire map trains what it uses: the tip CNN (wire map and tip).
+        parts="wire" if getattr(model.config, "curve_source", "decoder") == "wire_map" else "all",
+        loss=dict(trained_with.get("loss", {})), grad_clip=float(trained_with.get("grad_clip", 1.0)),
     )
     summary = train(config, progress=not args.no_progress, init=str(checkpoint))
     print_summary(summary)

@@ -63,3 +63,28 @@ def test_finetune_names_a_missing_annotation_file(tmp_path, capsys):
     code = main(["finetune", "--data", str(tmp_path), "--out", str(tmp_path / "run")])
     err = capsys.readouterr().err
     assert code == 2 and "annotations.xml" in err and str(tmp_path) in err
+
+
+def test_finetune_of_a_wire_map_model_trains_its_cnn_alone(lab_set, tmp_path, capsys):
+    import torch
+
+    from model.checkpoint import save_checkpoint
+    from model.shape.network import SplineFormer, SplineFormerConfig
+
+    torch.manual_seed(0)
+    config = SplineFormerConfig(image_size_px=64, patch_size_px=16, d_model=32, num_heads=2, encoder_layers=1,
+                                decoder_layers=1, ffn_dim=32, max_tokens=10, tip_channels=8, stem="conv",
+                                stem_channels=4, wire_head=True, curve_source="wire_map")
+    start = tmp_path / "map.safetensors"
+    save_checkpoint(start, SplineFormer(config), {"train_config": {"preset": "real", "loss": {"lambda_wire": 4}}})
+    out = tmp_path / "run"
+    assert main(["finetune", "--data", str(lab_set / "cvat.xml"), "--out", str(out), "--checkpoint", str(start),
+                 "--epochs", "1", "--batch-size", "4", "--threads", "1", "--val-fraction", "0.4",
+                 "--no-progress"]) == 0
+    capsys.readouterr()
+    before, _ = load_checkpoint(start)
+    after, document = load_checkpoint(out / "last.safetensors")
+    moved = [k for k, v in before.state_dict().items() if not torch.equal(v, after.state_dict()[k])]
+    assert moved and all(k.startswith("tip.") for k in moved)
+    assert document["meta"]["train_config"]["parts"] == "wire"
+    assert document["meta"]["train_config"]["loss"] == {"lambda_wire": 4}
