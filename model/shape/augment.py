@@ -12,6 +12,7 @@ import math
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 
 AUGMENT_MODES = ("auto", "none", "photometric", "real")
 
@@ -131,3 +132,35 @@ def noisy_tokens(tokens: torch.Tensor, mask: torch.Tensor, noise_px: float, size
     keep = (torch.rand(batch, 1, 1, generator=generator) < 0.75).float()
     offset = (steps.cumsum(dim=1) + jitter) * keep * mask[..., None].float().cpu()
     return tokens + torch.cat([torch.zeros(batch, length, 1), offset], dim=-1).to(tokens.device, tokens.dtype)
+
+
+def zoom_crops(
+    images: torch.Tensor, tips: torch.Tensor, has_wire: torch.Tensor, polylines: list[np.ndarray],
+    generator: torch.Generator, probability: float = 0.4, max_zoom: float = 2.5,
+) -> tuple[torch.Tensor, torch.Tensor, list[np.ndarray]]:
+    """A random zoom on a share of the frames: a square crop 1/z of the frame (z uniform in [1, max_zoom]) holding
+    the tip, scaled back up to the full size, so the wire looks up to max_zoom times wider, as in a small frame
+    that the predictor enlarges (a 263 px capture holds a 2 px wire at about 4 px of the 512 px model frame).
+
+    images (B, 1, S, S) in [-1, 1]; tips (B, 2) and polylines (K, 2) in normalised image coordinates, moved
+    with the crop (polyline points outside the crop stay outside [0, 1]); has_wire (B,) bool."""
+    batch, _, size, _ = images.shape
+    out, tips, polylines = images.clone(), tips.clone(), list(polylines)
+    chosen = torch.rand(batch, generator=generator) < probability
+    for b in torch.nonzero(chosen)[:, 0].tolist():
+        zoom = 1.0 + float(torch.rand(1, generator=generator)) * (max_zoom - 1.0)
+        crop = max(8, int(round(size / zoom)))
+        span = (size - crop) / size  # room for the crop's corner, normalised
+        corner = torch.rand(2, generator=generator).numpy() * span
+        if bool(has_wire[b]):  # keep the tip inside, a tenth of the crop away from its border
+            lo = np.clip(tips[b].numpy() - 0.9 * crop / size, 0.0, span)
+            hi = np.clip(tips[b].numpy() - 0.1 * crop / size, 0.0, span)
+            corner = lo + (hi - lo) * torch.rand(2, generator=generator).numpy()
+        x0, y0 = (int(round(v * size)) for v in corner)
+        window = images[b : b + 1, :, y0 : y0 + crop, x0 : x0 + crop]
+        out[b] = F.interpolate(window, size=(size, size), mode="bilinear", align_corners=False)[0]
+        scale = size / crop
+        origin = np.array([x0, y0], np.float64) / size
+        tips[b] = torch.from_numpy(((tips[b].numpy() - origin) * scale).astype(np.float32))
+        polylines[b] = (np.asarray(polylines[b], np.float64) - origin) * scale
+    return out, tips, polylines

@@ -17,7 +17,8 @@ rotations by multiples of 90 degrees and flips, applied to the frame, its tokens
 "none"; "auto" is "real" for a model with a wire head and "photometric" otherwise.
 
 `parts="wire"` trains the tip CNN alone (tip heatmap and wire map of a wire-head model; the transformer is
-neither run nor changed): about half the time a step, the first stage of the real preset, whose curve comes
+neither run nor changed; the "real" augmentation also zooms into 40 % of the frames, augment.zoom_crops): about
+half the time a step, the first stage of the real preset, whose curve comes
 from the wire map (model/shape/wire_trace.py). It is validated on the wire maps' Dice and the CNN's tip.
 """
 
@@ -37,7 +38,14 @@ import torch.distributed as dist
 from torch import nn
 
 from model.checkpoint import load_checkpoint, save_checkpoint
-from model.shape.augment import AUGMENT_MODES, augment_images, augment_mode, augment_real, noisy_tokens
+from model.shape.augment import (
+    AUGMENT_MODES,
+    augment_images,
+    augment_mode,
+    augment_real,
+    noisy_tokens,
+    zoom_crops,
+)
 from model.shape.evaluate import evaluate_model
 from model.shape.frame_cache import FrameCache, load_frame_cache, split_videos
 from model.shape.loss import LossWeights, spline_loss, tip_and_wire_loss, wire_target_maps
@@ -160,6 +168,12 @@ def batch_loss(
         return loss, {"loss": float(loss.detach())}
     tokens, eos, mask = (t.to(device, non_blocking=True) for t in (tokens, eos, mask))
     if parts == "wire":
+        if mode == "real":  # the spline terms would need whole curves inside the crop; the tip CNN does not
+            tips = tokens[:, 0, 1:].cpu()
+            images, tips, polylines = zoom_crops(images.cpu(), tips, cache.has_wire[tindex], polylines, generator)
+            images = images.to(device, non_blocking=True)
+            tokens = tokens.clone()
+            tokens[:, 0, 1:] = tips.to(device)
         with amp:
             first, heatmap, wire = model(images)
         target = wire_target_maps(polylines, wire.shape[-1], weights.wire_width_cells).to(device, non_blocking=True)

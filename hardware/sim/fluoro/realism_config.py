@@ -55,7 +55,9 @@ class RealismConfig:
     overlay_lines: tuple[int, int] = (1, 3)
     overlay_line_px: Range = (1.0, 4.0)
     # Imaging chain (per episode, jittered per frame).
-    dose_photons: Range = (80.0, 2500.0)  # mean photons per pixel of a 1024 frame (log-uniform)
+    dose_photons: Range = (80.0, 10000.0)  # mean photons per pixel of a 1024 frame (log-uniform)
+    noise_reduction_probability: float = 0.4  # the system's spatial noise filter: smooth, low-noise frames
+    noise_reduction_px: Range = (0.6, 1.8)  # its Gaussian sigma, applied after the noise
     electronic_sigma: Range = (0.5, 6.0)
     blur_px: Range = (0.4, 2.2)
     gamma: Range = (0.65, 1.5)

@@ -13,7 +13,7 @@ round detector field, beside other thin dark lines. This renderer draws, per epi
   edges, screws, a ruler) or "patient" (spine, ribs, heart, lungs, diaphragm from background.py, contrast in
   the lumen at times);
 - **distractors**: catheters and sheaths, ECG leads and electrodes, sternal wires, markers, calibration beads;
-- **imaging**: dose (quantum noise), electronic noise, blur, display window and gamma, vignetting, a round
+- **imaging**: dose (quantum noise), electronic noise, blur, the system's noise filter, display window and gamma, vignetting, a round
   detector field with black outside, 8/12/16-bit output, JPEG compression;
 - **what real frames add**: a wire seen in dashes (hidden or burnt out in stretches; its ground truth stays
   whole) and burned-in display graphics (bright straight lines with dark specks, text) of exported frames.
@@ -176,6 +176,8 @@ class RealisticRenderer:
             "wire_width": uniform(rng, cfg.wire_width_px) * size / 1024,
             "wire_attenuation": uniform(rng, cfg.wire_attenuation),
             "tip_ratio": uniform(rng, cfg.tip_ratio),
+            "noise_reduction": uniform(rng, cfg.noise_reduction_px) * size / 1024
+            if rng.random() < cfg.noise_reduction_probability else 0.0,
             "dashes": (uniform(rng, cfg.wire_dash_px) * size / 1024, uniform(rng, cfg.wire_gap_px) * size / 1024)
             if rng.random() < cfg.wire_gap_probability else None,
         }
@@ -249,6 +251,8 @@ class RealisticRenderer:
         sigma = cv2.sqrt(photons + np.float32(im["electronic"] ** 2))
         photons += sigma * rng.standard_normal(photons.shape, dtype=np.float32)
         np.maximum(photons, 0.5, out=photons)
+        if im["noise_reduction"] > 0:
+            photons = cv2.GaussianBlur(photons, (0, 0), im["noise_reduction"])
         log = cv2.log(photons)
         sample = log[scene.inside_sample]
         low, high = np.percentile(sample, [im["low"], im["high"]])

@@ -159,3 +159,22 @@ def test_bad_parts_and_loss_fields_are_refused_before_training(tmp_path):
         TrainConfig(data_dirs=("d",), out_dir="o", parts="wire", model="unet")
     with pytest.raises(TypeError, match="lambda_wires"):
         TrainConfig(data_dirs=("d",), out_dir="o", loss={"lambda_wires": 1})
+
+
+def test_zoom_crops_keep_the_tip_in_view_and_move_it_with_the_frame():
+    from model.shape.augment import zoom_crops
+
+    size = 64
+    images = torch.full((6, 1, size, size), -1.0)
+    tips = torch.tensor([[0.3, 0.7]] * 6)
+    for b in range(6):
+        images[b, 0, int(0.7 * size), int(0.3 * size)] = 1.0  # a bright pixel at the tip
+    lines = [np.array([[0.3, 0.7], [0.9, 0.9]])] * 6
+    out, moved, polylines = zoom_crops(images, tips, torch.ones(6, dtype=torch.bool), lines,
+                                       torch.Generator().manual_seed(2), probability=1.0, max_zoom=2.5)
+    for b in range(6):
+        assert (0.0 <= moved[b]).all() and (moved[b] <= 1.0).all()
+        peak = np.unravel_index(int(out[b, 0].argmax()), (size, size))  # (row, col)
+        assert abs(peak[1] + 0.5 - moved[b, 0] * size) <= 2.5 and abs(peak[0] + 0.5 - moved[b, 1] * size) <= 2.5
+        assert np.allclose(polylines[b][0], moved[b].numpy(), atol=1e-5)
+    assert not torch.equal(out, images)

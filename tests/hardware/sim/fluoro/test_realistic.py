@@ -15,7 +15,7 @@ cv2.setNumThreads(1)
 QUIET = dict(render_size_px=256, phantom_tubes=(0, 0), tank_edges=(0, 0), screws=(0, 0), ruler_probability=0.0,
              catheters=(0, 0), leads=(0, 0), electrodes=(0, 0), sternal_wires=(0, 0), beads_probability=0.0,
              markers=(0, 0), no_wire_probability=0.0, jpeg_probability=0.0, bit_depths=(8,),
-             wire_gap_probability=0.0, overlay_probability=0.0)
+             wire_gap_probability=0.0, overlay_probability=0.0, noise_reduction_probability=0.0)
 STILL_POSE = dict(angulation_deg=0.0, roll_deg=(0.0, 0.0), mirror_probability=0.0, zoom=(1.0, 1.0), pan_mm=0.0)
 
 
@@ -206,3 +206,18 @@ def test_burned_in_overlay_draws_bright_lines_and_dark_specks(tree, wire):
     r = _renderer(tree, **{**QUIET, "overlay_probability": 1.0, "circle_probability": 0.0})
     view = r.render(wire, contrast=False, rng=np.random.default_rng(0))["ap"]
     assert np.percentile(view.image, 99.5) >= 0.7 * 255
+
+
+def test_noise_reduction_lowers_the_noise_of_a_flat_frame(tree, wire):
+    fields = {**QUIET, "circle_probability": 0.0, "vignette": (0.0, 0.0), "dose_photons": (2000.0, 2000.0),
+              "no_wire_probability": 1.0, "phantom_probability": 1.0, "blur_px": (0.4, 0.4), "tank_edges": (3, 3),
+              "window_low_pct": (0.0, 0.0), "window_high_pct": (100.0, 100.0)}  # the edges set the window
+
+    def noise(**extra):  # the same scene twice with other noise: their difference is the noise alone
+        renderer = _renderer(tree, **{**fields, **extra})
+        a, b = (renderer.render(wire, contrast=False, rng=np.random.default_rng(seed))["ap"].image.astype(float)
+                for seed in (0, 1))
+        return float(np.std(a - b))
+
+    # sigma 6 px of a 1024 frame is 1.5 px of these 256 px frames
+    assert noise(noise_reduction_probability=1.0, noise_reduction_px=(6.0, 6.0)) < 0.6 * noise()
