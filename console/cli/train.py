@@ -44,6 +44,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser.add_argument("--loss", action="append", default=[], metavar="FIELD=VALUE",
                         help="override a loss weight (model/shape/loss.py LossWeights), e.g. --loss lambda_wire=5")
     parser.add_argument("--grad-clip", type=float, default=None, help="gradient norm clip (default 1)")
+    parser.add_argument("--stop-after", type=int, default=None, metavar="N",
+                        help="end after N epochs of the --epochs schedule (--resume goes on with it)")
     parser.add_argument("--resume", action="store_true", help="continue from RUN_DIR/last.safetensors")
     parser.add_argument("--init", metavar="CKPT", help="start from these weights (fine-tuning; new schedule)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
@@ -101,7 +103,10 @@ def run(args: argparse.Namespace) -> int:
             raise FileNotFoundError(f"dataset folder {folder} not found")
     if args.init and args.resume:
         raise ValueError("--init and --resume exclude each other")
-    summary = train(TrainConfig(**values), resume=args.resume, progress=not args.no_progress, init=args.init)
+    if args.stop_after is not None and args.stop_after < 1:
+        raise ValueError(f"--stop-after must be >= 1, got {args.stop_after}")
+    summary = train(TrainConfig(**values), resume=args.resume, progress=not args.no_progress, init=args.init,
+                    stop_after_epochs=args.stop_after)
     print_summary(summary)
     return 0
 

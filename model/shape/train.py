@@ -291,8 +291,10 @@ def score(summary: dict) -> float:
 # ---------------------------------------------------------------- the loop
 
 
-def train(config: TrainConfig, resume: bool = False, progress: bool = True, init: str | None = None) -> dict:
-    """Run (or continue) training; returns the last validation summary."""
+def train(config: TrainConfig, resume: bool = False, progress: bool = True, init: str | None = None,
+          stop_after_epochs: int | None = None) -> dict:
+    """Run (or continue) training; returns the last validation summary. `stop_after_epochs`: end after that
+    many epochs of the schedule (a later --resume goes on with the same schedule)."""
     from tqdm import tqdm
 
     env = setup_distributed()
@@ -368,7 +370,7 @@ def train(config: TrainConfig, resume: bool = False, progress: bool = True, init
 
     last_save = time.monotonic()
     started = time.monotonic() - state["elapsed_s"]
-    while state["epoch"] < config.epochs:
+    while state["epoch"] < min(config.epochs, stop_after_epochs or config.epochs):
         epoch = state["epoch"]
         perm = np.random.default_rng(config.seed * 1000 + epoch).permutation(train_idx)[env.rank :: env.world]
         bar = tqdm(range(state["batch"], steps_per_epoch), desc=f"epoch {epoch + 1}/{config.epochs}",

@@ -123,7 +123,7 @@ def test_curve_source_wire_map_needs_a_wire_head():
         SplineFormerConfig(wire_head=True, curve_source="edges")
 
 
-def test_training_parts_wire_moves_the_tip_cnn_only(tmp_path, capsys):
+def test_training_parts_wire_moves_the_tip_cnn_only_and_stops_where_asked(tmp_path, capsys):
     from console.cli import main
 
     data = write_dataset(tmp_path / "data", frames=16, size_px=64, seed=3, videos=4, no_wire=6)
@@ -135,8 +135,8 @@ def test_training_parts_wire_moves_the_tip_cnn_only(tmp_path, capsys):
     config = SplineFormerConfig(**{**MAP_MODEL.to_dict(), "image_size_px": 64})
     save_checkpoint(init, SplineFormer(config), {})
     assert main(["train", "--config", "real", "--init", str(init), "--data", str(data), "--out", str(run),
-                 "--epochs", "1", "--batch-size", "8", "--val-fraction", "0.3", "--threads", "1", "--no-progress",
-                 "--parts", "wire", "--loss", "lambda_wire=3", "--grad-clip", "4"]) == 0
+                 "--epochs", "3", "--stop-after", "1", "--batch-size", "8", "--val-fraction", "0.3", "--threads", "1",
+                 "--no-progress", "--parts", "wire", "--loss", "lambda_wire=3", "--grad-clip", "4"]) == 0
     assert "wire Dice" in capsys.readouterr().out
     before, _ = load_checkpoint(init)
     after, document = load_checkpoint(run / "last.safetensors")
@@ -148,6 +148,7 @@ def test_training_parts_wire_moves_the_tip_cnn_only(tmp_path, capsys):
     assert meta["train_config"]["parts"] == "wire" and meta["train_config"]["loss"] == {"lambda_wire": 3}
     assert meta["train_config"]["grad_clip"] == 4
     assert set(meta["validation"]) >= {"wire_dice", "cnn_tip_error_px"}
+    assert meta["epoch"] == 1 and meta["train_config"]["epochs"] == 3  # one epoch of a 3-epoch schedule
 
 
 def test_bad_parts_and_loss_fields_are_refused_before_training(tmp_path):
