@@ -27,5 +27,5 @@ EOF
     --loss lambda_wire=4 --loss lambda_tip=0.5 --no-progress
 # Run 2: from run 1, on every set (the simulator's own frames too), with zoomed crops.
 run train --init wire1/last.safetensors --data real_a real_c real_d sim_b --out wire2 --config real --parts wire \
-    --epochs 5 --batch-size 8 --lr 1e-3 --warmup-steps 200 --grad-clip 5 \
+    --epochs 4 --batch-size 8 --lr 1e-3 --warmup-steps 200 --grad-clip 5 \
     --loss lambda_wire=4 --loss lambda_tip=0.5 --no-progress

@@ -13,6 +13,7 @@ from torch import nn
 from model.shape.bspline import tokens_to_curve
 from model.shape.frame_cache import FrameCache
 from model.shape.metrics import SIM_FIELD_OF_VIEW_MM, compare_curves, pixel_spacing_mm, summarize
+from model.shape.predictor import ShapePredictor
 from model.shape.refine import RefineConfig, refine_tokens
 from model.shape.unet import UNet, mask_to_polyline
 
@@ -51,6 +52,12 @@ def predict_polylines(
                 line = result.polyline_px if len(result.polyline_px) else np.array([[size / 2, size / 2]])
                 polylines.append(line)
                 fragments.append(result.fragments)
+        elif getattr(model.config, "curve_source", "decoder") == "wire_map":  # traced as the predictor does
+            predictor = ShapePredictor(model, device=str(device), refine=refine, image_check=False)
+            frames = [frame.numpy() for frame in cache.images[start : start + batch_size]]
+            for prediction in predictor.predict_batch(frames, attention=False):
+                polylines.append(prediction.curve_px)
+                fragments.append(1)
         else:
             generation = model.generate(images)
             tokens = generation.tokens.float().cpu().numpy()

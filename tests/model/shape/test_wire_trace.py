@@ -179,3 +179,22 @@ def test_zoom_crops_keep_the_tip_in_view_and_move_it_with_the_frame():
         assert abs(peak[1] + 0.5 - moved[b, 0] * size) <= 2.5 and abs(peak[0] + 0.5 - moved[b, 1] * size) <= 2.5
         assert np.allclose(polylines[b][0], moved[b].numpy(), atol=1e-5)
     assert not torch.equal(out, images)
+
+
+def test_evaluate_scores_a_wire_map_model_on_its_traced_curve(tmp_path):
+    from model.shape.evaluate import evaluate_model
+    from model.shape.frame_cache import load_frame_cache
+
+    wire = _arc(128)
+    data = tmp_path / "data"
+    (data / "images").mkdir(parents=True)
+    from common.formats.cvat import Annotation, write_cvat
+
+    cv2.imwrite(str(data / "images" / "0.png"), _frame_with(wire * 2, size=256))  # a 256 frame, the model at 128
+    write_cvat(data / "annotations.xml", [Annotation(name="images/0.png", width=256, height=256, points_px=wire * 2,
+                                                     task="0-bca-angled-0-ap")])
+    predictor = _map_predictor()
+    cache = load_frame_cache([str(data)], 128, MAP_MODEL.max_tokens)
+    summary = evaluate_model(predictor.model, cache)
+    assert summary["curve_distance_px"]["median"] < 2.0  # px of the 256 frame
+    assert summary["tip_error_px"]["median"] < 8.0
