@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# How static/splineformer_real.* was made: the data, then the tip CNN trained in two runs (model card).
+# How the real-frame shape model in progress was made (docs/results.md 2b): the data, then its tip CNN in two runs.
 # Usage: scripts/train_real_shape.sh WORK_DIR   (about 2 h on 2 CPU cores; a CUDA GPU is used when present)
 # Every dataset is seeded; the first two were drawn before the renderer learnt dashed wires, burned-in
 # graphics and the noise filter, and their JSON files switch those off again so the data comes out the same.
@@ -25,7 +25,7 @@ EOF
 [ -f wire1/last.safetensors ] || run train --data real_a --out wire1 --config real --parts wire \
     --set tip_channels=24 --epochs 10 --stop-after 3 --batch-size 8 --lr 2e-3 --warmup-steps 300 --grad-clip 5 \
     --loss lambda_wire=4 --loss lambda_tip=0.5 --no-progress
-# Run 2: from run 1, on every set (the simulator's own frames too), with zoomed crops.
+# Run 2: from run 1, on every set (the simulator's own frames too), with zoomed crops; 3 epochs of a 4-epoch schedule.
 run train --init wire1/last.safetensors --data real_a real_c real_d sim_b --out wire2 --config real --parts wire \
-    --epochs 4 --batch-size 8 --lr 1e-3 --warmup-steps 200 --grad-clip 5 \
+    --epochs 4 --stop-after 3 --batch-size 8 --lr 1e-3 --warmup-steps 200 --grad-clip 5 \
     --loss lambda_wire=4 --loss lambda_tip=0.5 --no-progress
