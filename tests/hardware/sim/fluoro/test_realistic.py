@@ -49,12 +49,9 @@ def test_config_loads_a_json_subset_and_names_unknown_fields(tmp_path):
         RealismConfig.load(tmp_path / "missing.json")
 
 
-def test_wire_is_drawn_along_its_ground_truth(tree, wire):
-    r = _renderer(tree, **QUIET, wire_width_px=(3.0, 3.0), wire_attenuation=(0.6, 0.6), dose_photons=(1e5, 1e5),
-                  circle_probability=0.0)
-    view = r.render(wire, contrast=False, rng=np.random.default_rng(0))["ap"]
+def _darkness_along(view):
+    """How much darker the frame is on its true wire than 8 px to either side, at each segment's middle."""
     gt = view.wire_px
-    assert len(gt) > 5 and view.tip_in_view and view.wire_visible
     seg = np.diff(gt, axis=0)
     normal = np.stack([-seg[:, 1], seg[:, 0]], 1) / np.linalg.norm(seg, axis=1, keepdims=True)
     mid = 0.5 * (gt[1:] + gt[:-1])
@@ -64,9 +61,15 @@ def test_wire_is_drawn_along_its_ground_truth(tree, wire):
         ij = np.clip(np.floor(points).astype(int), 0, 255)
         return view.image[ij[:, 1], ij[:, 0]].astype(float)
 
-    on = sample(mid[inside])
-    off = 0.5 * (sample(mid[inside] + 8 * normal[inside]) + sample(mid[inside] - 8 * normal[inside]))
-    assert np.median(off - on) > 10  # the wire is darker than the frame beside it, all along
+    return 0.5 * (sample(mid[inside] + 8 * normal[inside]) + sample(mid[inside] - 8 * normal[inside])) - sample(mid[inside])
+
+
+def test_wire_is_drawn_along_its_ground_truth(tree, wire):
+    r = _renderer(tree, **QUIET, wire_width_px=(3.0, 3.0), wire_attenuation=(0.6, 0.6), dose_photons=(1e5, 1e5),
+                  circle_probability=0.0)
+    view = r.render(wire, contrast=False, rng=np.random.default_rng(0))["ap"]
+    assert len(view.wire_px) > 5 and view.tip_in_view and view.wire_visible
+    assert np.median(_darkness_along(view)) > 10  # the wire is darker than the frame beside it, all along
 
 
 def test_roll_rotates_the_projection_about_the_frame_centre(tree, wire):
@@ -168,20 +171,6 @@ def test_dashed_keeps_the_dash_share_of_the_line_in_pieces_of_the_dash_length():
     assert max(lengths) == pytest.approx(20.0, abs=1e-6)
     starts = sorted(p[0, 0] for p in pieces)
     assert np.allclose(np.diff(starts)[1:], 30.0)  # one period apart
-
-
-def _darkness_along(view):
-    gt = view.wire_px
-    seg = np.diff(gt, axis=0)
-    normal = np.stack([-seg[:, 1], seg[:, 0]], 1) / np.linalg.norm(seg, axis=1, keepdims=True)
-    mid = 0.5 * (gt[1:] + gt[:-1])
-    inside = (mid > 12).all(1) & (mid < 244).all(1)
-
-    def sample(points):
-        ij = np.clip(np.floor(points).astype(int), 0, 255)
-        return view.image[ij[:, 1], ij[:, 0]].astype(float)
-
-    return 0.5 * (sample(mid[inside] + 8 * normal[inside]) + sample(mid[inside] - 8 * normal[inside])) - sample(mid[inside])
 
 
 def test_a_dashed_wire_shows_gaps_but_keeps_its_whole_ground_truth(tree, wire):
