@@ -11,6 +11,8 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
+from common.polyline import arc_lengths
+
 _SHIFT = 4  # cv2 fixed-point bits for sub-pixel polylines
 _ONE = 1 << _SHIFT
 
@@ -109,7 +111,7 @@ def dashed(points_px: np.ndarray, dash_px: float, gap_px: float, phase_px: float
     """The visible pieces of a polyline (K, 2) shown in dashes: `dash_px` shown, `gap_px` hidden, repeating,
     the pattern shifted by `phase_px` along the line."""
     pts = np.asarray(points_px, float)
-    arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))])
+    arc = arc_lengths(pts)
     period = dash_px + gap_px
     pieces = []
     start = -(phase_px % period)

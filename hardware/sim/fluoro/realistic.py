@@ -222,15 +222,16 @@ class RealisticRenderer:
             arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(wire, axis=0), axis=1))])
             k = int(np.searchsorted(arc, cfg.tip_opaque_mm))
             value = im["wire_attenuation"] * float(np.exp(rng.normal(0, 0.05)))
-            pieces = [wire_px]
-            if im["dashes"] is not None:
-                dash, gap = im["dashes"]
-                pieces = layers2d.dashed(wire_px, dash, gap, rng.uniform(0.0, dash + gap))
-            for piece in pieces:
+            dashes = im["dashes"]
+            phase = rng.uniform(0.0, sum(dashes)) if dashes is not None else 0.0
+
+            def shown(points: np.ndarray) -> list[np.ndarray]:  # shaft and tip start together: the same gaps
+                return [points] if dashes is None else layers2d.dashed(points, *dashes, phase)
+
+            for piece in shown(wire_px):
                 layers2d.add_line(att, piece, im["wire_width"], value)
             if k >= 2 and im["tip_ratio"] > 1.0:
-                tip = [wire_px[:k]] if im["dashes"] is None else layers2d.dashed(wire_px[:k], dash, gap, 0.0)
-                for piece in tip:
+                for piece in shown(wire_px[:k]):
                     layers2d.add_line(att, piece, im["wire_width"], value * (im["tip_ratio"] - 1.0))
         image = self._imaging(att, scene, rng)
         gt = _cut_to_field(wire_px, size, scene.circle) if draw_wire else np.zeros((0, 2))

@@ -210,3 +210,17 @@ def test_noise_reduction_lowers_the_noise_of_a_flat_frame(tree, wire):
 
     # sigma 6 px of a 1024 frame is 1.5 px of these 256 px frames
     assert noise(noise_reduction_probability=1.0, noise_reduction_px=(6.0, 6.0)) < 0.6 * noise()
+
+
+def test_a_dashed_wires_opaque_tip_has_the_shafts_gaps(tree, wire):
+    fields = {**QUIET, "wire_width_px": (3.0, 3.0), "wire_attenuation": (0.3, 0.3), "dose_photons": (1e5, 1e5),
+              "circle_probability": 0.0, "wire_gap_probability": 1.0, "wire_dash_px": (30.0, 30.0),
+              "wire_gap_px": (30.0, 30.0)}
+    for seed in (1, 2, 3):  # each a random phase of the dashes
+        rng = np.random.default_rng
+        plain = _renderer(tree, **fields, tip_ratio=(1.0, 1.0)).render(wire, contrast=False, rng=rng(seed))["ap"]
+        opaque = _renderer(tree, **fields, tip_ratio=(2.0, 2.0)).render(wire, contrast=False, rng=rng(seed))["ap"]
+        hidden = _darkness_along(plain) < 5  # the gaps of the shaft
+        assert hidden.any()
+        # The opaque tip leaves them hidden (a wire drawn there is 70-100 darker; an edge's blur reaches ~12).
+        assert _darkness_along(opaque)[hidden].max() < 40
