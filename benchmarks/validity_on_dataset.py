@@ -18,6 +18,8 @@ from pathlib import Path
 
 import numpy as np
 
+from common.polyline import arc_lengths, resample_even
+
 GOOD_TIP_PX = 20.0
 GOOD_CURVE_PX = 5.0
 WRONG_CURVE_PX = 20.0
@@ -26,9 +28,7 @@ WRONG_CURVE_PX = 20.0
 def score(curve_px: np.ndarray, tip_px: np.ndarray, truth_px: np.ndarray) -> tuple[float, float]:
     """(tip error, median distance of the curve to the true wire), in the frame's px."""
     tip = float(np.linalg.norm(np.asarray(tip_px) - truth_px[0]))
-    steps = [np.linspace(a, b, max(1, int(np.ceil(np.linalg.norm(b - a)))), endpoint=False)  # about 1 px apart
-             for a, b in zip(truth_px[:-1], truth_px[1:], strict=True)]
-    dense = np.concatenate(steps + [truth_px[-1:]])
+    dense = resample_even(truth_px, int(np.ceil(arc_lengths(truth_px)[-1])) + 2)  # about 1 px apart
     d = np.min(np.linalg.norm(np.asarray(curve_px)[:, None] - dense[None], axis=2), axis=1)
     return tip, float(np.median(d))
 

@@ -41,6 +41,9 @@ def predict_polylines(
     """
     model.eval()
     size = cache.image_size_px
+    traced = None  # a wire-map model's curve is traced as the predictor does
+    if not isinstance(model, UNet) and getattr(model.config, "curve_source", "decoder") == "wire_map":
+        traced = ShapePredictor(model, device=str(device), refine=refine, image_check=False)
     polylines: list[np.ndarray] = []
     fragments: list[int] = []
     for start in range(0, len(cache), batch_size):
@@ -52,10 +55,9 @@ def predict_polylines(
                 line = result.polyline_px if len(result.polyline_px) else np.array([[size / 2, size / 2]])
                 polylines.append(line)
                 fragments.append(result.fragments)
-        elif getattr(model.config, "curve_source", "decoder") == "wire_map":  # traced as the predictor does
-            predictor = ShapePredictor(model, device=str(device), refine=refine, image_check=False)
+        elif traced is not None:
             frames = [frame.numpy() for frame in cache.images[start : start + batch_size]]
-            for prediction in predictor.predict_batch(frames, attention=False):
+            for prediction in traced.predict_batch(frames, attention=False):
                 polylines.append(prediction.curve_px)
                 fragments.append(1)
         else:

@@ -182,6 +182,7 @@ class ShapePredictor:
             presence = None if presence_logits is None else float(sigmoid(float(presence_logits[i])))
             wire_grid = None if wire_logits is None else wire_probability_map(wire_logits[i])
             network, eos_confidence = tokens[i, :n], float(eos[i, n - 1])
+            invalid_because = None  # a verdict that comes before the curve's own rules
             if traced:
                 trace = trace_wire(wire_grid, generation.tip_heatmap[i].float().cpu().numpy(), self.image_size_px,
                                    self.config.max_tokens)
@@ -189,7 +190,7 @@ class ShapePredictor:
                     presence = eos_confidence = float(wire_grid.max())
                     own = np.repeat(network[:1], 4, axis=0)
                     own[:, 0] = np.linspace(0.25, 1.0, 4)
-                    checked = (False, f"no wire in the wire map (peak {presence:.2f})", None, True)
+                    checked, invalid_because = None, f"no wire in the wire map (peak {presence:.2f})"
                 else:
                     network, presence = trace.tokens, trace.mean_probability
                     eos_confidence = presence
@@ -197,7 +198,7 @@ class ShapePredictor:
             else:
                 own, checked = self._refine_and_check(batch[i, 0].cpu().numpy(), network, presence, wire_grid)
             prediction = self._one(own, eos_confidence, (height, width), pooled[i], generation, i, attention,
-                                   checked, wire_grid if traced else None)
+                                   checked, wire_grid if traced else None, invalid_because)
             results.append(replace(prediction, presence=presence, wire_map=None if wire_grid is None
                                    else to_frame(wire_grid, (height, width))))
         elapsed_ms = (time.perf_counter() - start) * 1000.0 / len(images)
@@ -229,15 +230,16 @@ class ShapePredictor:
         return (refined if keep_refined else network), (judgement.valid, judgement.reason, judgement.support)
 
     def _one(self, tokens, eos_confidence, frame_hw, pooled, generation, i, attention, checked,
-             wire_grid: np.ndarray | None = None) -> ShapePrediction:
-        """`wire_grid`: the wire map of a curve_source "wire_map" model (no decoder: no EOS rule, map rows)."""
+             wire_grid: np.ndarray | None = None, invalid_because: str | None = None) -> ShapePrediction:
+        """`wire_grid`: the wire map of a curve_source "wire_map" model (no decoder: no EOS rule, map rows);
+        `invalid_because`: the prediction is invalid for this reason, whatever its curve."""
         height, width = frame_hw
         curve = tokens_to_curve(tokens, (width, height))  # tokens are in [0, 1]: scale straight to the input
         knots = curve.knots / curve.knots[-1] if curve.knots[-1] > 0 else curve.knots
         points = curve.sample(CURVE_SAMPLES)
         valid, reason = True, ""
-        if checked is not None and len(checked) > 3:  # a verdict that comes before the curve's own rules
-            valid, reason = checked[0], checked[1]
+        if invalid_because is not None:
+            valid, reason = False, invalid_because
         elif not np.all(np.isfinite(points)):
             valid, reason = False, "spline has non-finite points"
         elif (wire_grid is None and len(tokens) >= self.config.max_tokens

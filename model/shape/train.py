@@ -17,9 +17,9 @@ rotations by multiples of 90 degrees and flips, applied to the frame, its tokens
 "none"; "auto" is "real" for a model with a wire head and "photometric" otherwise.
 
 `parts="wire"` trains the tip CNN alone (tip heatmap and wire map of a wire-head model; the transformer is
-neither run nor changed; the "real" augmentation also zooms into 40 % of the frames, augment.zoom_crops): about
-half the time a step, the first stage of the real preset, whose curve comes
-from the wire map (model/shape/wire_trace.py). It is validated on the wire maps' Dice and the CNN's tip.
+neither run nor changed; the "real" augmentation also zooms into 40 % of the frames, augment.zoom_crops), about
+half the time a step: what the real preset needs, whose curve comes from the wire map
+(model/shape/wire_trace.py). It is validated on the wire maps' Dice and the CNN's tip.
 """
 
 from __future__ import annotations
@@ -145,9 +145,9 @@ def batch_loss(
     token_noise_px: float = 0.0, weights: LossWeights | None = None, parts: str = "all",
 ):
     """Loss and its parts for the frames `index`; `augment`: "none", "photometric", "real" (or True / False).
-    With parts="wire", `model` is the tip CNN (TipPredictor, or its DDP wrapper) and `kind` "wire"."""
+    With parts="wire", `model` is the tip CNN as a TipStage (or its DDP wrapper)."""
     weights = weights or LossWeights()
-    mode = augment_mode(augment, model_config(model)) if parts == "all" else augment_mode(augment, _WIRE_HEAD)
+    mode = augment_mode(augment, model_config(model))
     tindex = torch.from_numpy(index)
     images = cache.normalised_images(tindex)
     tokens, eos, mask = (t[tindex] for t in (cache.tokens, cache.eos, cache.mask))
@@ -194,19 +194,14 @@ def batch_loss(
 class TipStage(nn.Module):
     """The tip CNN of a SplineFormer as the module trained with parts="wire": images -> TipPredictor.predict."""
 
-    def __init__(self, tip: nn.Module) -> None:
+    def __init__(self, tip: nn.Module, config) -> None:
         super().__init__()
         self.tip = tip
+        self.config = config  # the whole network's: augment_mode and model_config read it
 
     def forward(self, images: torch.Tensor):
         return self.tip.predict(images)
 
-
-class _WireHead:  # stands in for a config in augment_mode: the tip CNN of a wire-head model
-    wire_head = True
-
-
-_WIRE_HEAD = _WireHead()
 
 
 def model_config(model: nn.Module):
@@ -250,14 +245,20 @@ def wire_head_metrics(net: nn.Module, cache: FrameCache, device, batch_size: int
         presence = net.presence_logits(memory).cpu() > 0
         correct += int((presence == cache.has_wire[start:stop]).sum())
         _, _, logits = net.tip.predict(images)
-        predicted = logits.cpu() > 0
-        polylines = [cache.points[i] / cache.frame_size_px[i].astype(np.float64) for i in range(start, stop)]
-        truth = wire_target_maps(polylines, logits.shape[-1], LossWeights().wire_width_cells) > 0.5
-        overlap = (predicted & truth).sum(dim=(1, 2)).float()
-        total = (predicted.sum(dim=(1, 2)) + truth.sum(dim=(1, 2))).float()
-        dice += torch.where(total > 0, 2 * overlap / total.clamp(min=1), torch.ones_like(total)).tolist()
+        dice += wire_dice(logits, cache, start, stop)
     return {"presence_accuracy": correct / max(1, len(cache)), "wire_dice": float(np.mean(dice)) if dice else 0.0,
             "no_wire_frames": int((~cache.has_wire).sum())}
+
+
+def wire_dice(logits: torch.Tensor, cache: FrameCache, start: int, stop: int) -> list[float]:
+    """Dice of each wire map (logits (B, h, w) > 0) against the rasterised polyline of frames start..stop of the
+    cache (> 0.5); a frame where both are empty counts 1."""
+    predicted = logits.cpu() > 0
+    polylines = [cache.points[i] / cache.frame_size_px[i].astype(np.float64) for i in range(start, stop)]
+    truth = wire_target_maps(polylines, logits.shape[-1], LossWeights().wire_width_cells) > 0.5
+    overlap = (predicted & truth).sum(dim=(1, 2)).float()
+    total = (predicted.sum(dim=(1, 2)) + truth.sum(dim=(1, 2))).float()
+    return torch.where(total > 0, 2 * overlap / total.clamp(min=1), torch.ones_like(total)).tolist()
 
 
 @torch.no_grad()
@@ -266,17 +267,17 @@ def validate_wire_stage(net: nn.Module, cache: FrameCache, device, batch_size: i
     error (px at the model's size) on the frames with a wire."""
     net.eval()
     size = cache.image_size_px
-    errors = []
+    errors, dice = [], []
     for start in range(0, len(cache), batch_size):
         stop = min(start + batch_size, len(cache))
         images = cache.normalised_images(slice(start, stop)).to(device)
-        first, _, _ = net.tip.predict(images)
+        first, _, logits = net.tip.predict(images)
         wire = cache.has_wire[start:stop].numpy()
         tips = cache.tokens[start:stop, 0, 1:].numpy()
         errors += list(np.linalg.norm((first[:, 1:].cpu().numpy() - tips)[wire], axis=1) * size)
-    dice = wire_head_metrics(net, cache, device, batch_size)["wire_dice"]
+        dice += wire_dice(logits, cache, start, stop)
     net.train()
-    return {"frames": int(cache.has_wire.sum()), "wire_dice": dice,
+    return {"frames": int(cache.has_wire.sum()), "wire_dice": float(np.mean(dice)) if dice else 0.0,
             "cnn_tip_error_px": {"median": float(np.median(errors)) if errors else float("nan"),
                                  "mean": float(np.mean(errors)) if errors else float("nan")}}
 
@@ -332,7 +333,7 @@ def train(config: TrainConfig, resume: bool = False, progress: bool = True, init
     model.to(env.device).train()
     if config.parts == "wire" and not wire_head:
         raise ValueError("parts 'wire' needs a model with a wire head (the real preset)")
-    trained = TipStage(model.tip) if config.parts == "wire" else model
+    trained = TipStage(model.tip, mcfg) if config.parts == "wire" else model
     if env.world > 1:
         if env.device.type == "cuda":
             trained = nn.SyncBatchNorm.convert_sync_batchnorm(trained)

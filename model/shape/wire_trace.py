@@ -17,6 +17,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from common.polyline import arc_lengths
 from model.shape.bspline import MAX_CONTROL_POINTS, SplineFitError, curve_to_tokens, fit_polyline
 from model.shape.real_truth import wire_truth
 
@@ -55,7 +56,7 @@ def trace_wire(wire_probability: np.ndarray, tip_heatmap: np.ndarray | None, siz
         return None
     scale = size_px / cells
     path_cells = truth.path_px  # (K, 2) cell units, centres at index + 0.5; tip = farther from the border
-    length_cells = float(np.linalg.norm(np.diff(path_cells, axis=0), axis=1).sum()) if len(path_cells) > 1 else 0.0
+    length_cells = float(arc_lengths(path_cells)[-1])
     if length_cells < MIN_LENGTH_FRACTION * cells:
         return None
     tip_from = "border"
