@@ -22,7 +22,7 @@ import numpy as np
 from common.agent import AgentRefusal, Observation
 from common.roadmap import frame_sizes_px
 from console.control.channels import worker_queue
-from console.live_frames import screen_copy
+from console.live_frames import screen_copy, screen_px
 from console.messages import FrameMsg, InferenceResult, PlanePrediction, WorkerEvent, to_frame_msg
 from console.signals import Heartbeat, SharedFlag, run_worker
 from hardware.frames import FrameSourceEnded
@@ -111,6 +111,7 @@ class InferenceChannels:
     frame_request: object = None  # console.signals.WakeFlag: set when the worker wants the next simulator frame
     heartbeat: object = None  # console.signals.Heartbeat: stamped by the main loop every frame (console.liveness)
     display_frames: object = None  # mp.Queue of LiveFrame to the GUI: a live source's every frame (latest only)
+    screen_px: object = None  # RawValue("i"): the plane height the browsers show (console.live_frames.screen_copy)
 
 
 def make_inference_channels(ctx, frames) -> InferenceChannels:
@@ -273,7 +274,7 @@ class _SourceReader(threading.Thread):
                 message = to_frame_msg(frame)
                 _put_latest(self.latest, message)
                 if self.channels.display_frames is not None:
-                    _put_latest(self.channels.display_frames, screen_copy(message))
+                    _put_latest(self.channels.display_frames, screen_copy(message, screen_px(self.channels.screen_px)))
 
     def get(self, timeout: float):
         return self.latest.get(timeout=timeout)
@@ -388,7 +389,8 @@ class InferenceLoop:
         try:
             batch = getattr(self.predictor, "predict_batch", None)
             if batch is not None:  # all planes in one batch: one encoder pass, one decoding loop
-                answers = batch([frame.images[p] for p in planes], attention=attention)
+                size = self.config.attention_size_px  # maps made at the size the GUI and the recorder keep
+                answers = batch([frame.images[p] for p in planes], attention=attention, attention_hw=(size, size))
             else:
                 answers = [self.predictor.predict(frame.images[p]) for p in planes]
             for plane, answer in zip(planes, answers, strict=True):

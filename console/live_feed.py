@@ -17,7 +17,7 @@ import time
 from typing import TYPE_CHECKING
 
 from console.gui.frame_view import compose, frame_info_html, plane_order
-from console.gui.main_view import canvas_px, layout_for, send_to_viewport
+from console.gui.main_view import Layout, canvas_px, layout_for, send_to_viewport
 from console.live_stats import LiveStats
 from console.marks import Shown
 from console.messages import InferenceResult, LiveFrame
@@ -117,15 +117,19 @@ class LiveFeed:
         shapes = [(round(h / live.image_scale), round(w / live.image_scale)) for h, w in shapes]  # source px
         roadmap = self.app.marks.roadmap
         info = frame_info_html(live, result, self.app.target, roadmap.origin)
-        sent = []
+        sent, shown_px = [], 0
         for options, members in groups.items():
             layout = max((layout_for(shapes, canvas_px(s), cfg.display_size_px) for s in members),
                          key=lambda lay: lay.plane_h_px)  # the largest any member shows
+            shown_px = max(shown_px, _longest_side_px(layout, shapes))
             jpeg = compose(live, result, options, layout, cfg.jpeg_quality, roadmap)
             shown = Shown(layout, planes, tuple((w, h) for h, w in shapes))
             for session in members:
                 session.shown = shown
                 sent.append((options, (session.client.client_id, self._push(session, jpeg, info))))
+        shared = self.app.channels.screen_px
+        if shared is not None and shown_px:
+            shared.value = shown_px  # the next live frames travel at this size (console.live_frames)
         return sent
 
     @staticmethod
@@ -143,3 +147,8 @@ class LiveFeed:
         except Exception:  # noqa: BLE001 - a browser that just left
             pass
         return n
+
+
+def _longest_side_px(layout: Layout, shapes: list[tuple[int, int]]) -> int:
+    """A plane's longer side as the layout encodes it (planes (H, W) in source px)."""
+    return max(round(layout.plane_h_px * max(1.0, w / float(h))) for h, w in shapes)

@@ -1,15 +1,23 @@
-"""A live source's frame made ready for the screen's own path (console.live_feed): a frame larger than
-any display shows travels downscaled (a 1024x1024 frame at 768x768: 56 % of the bytes through the pipe)."""
+"""A live source's frame made ready for the screen's own path (console.live_feed): a frame larger than the
+browsers show it travels downscaled, to the plane height the largest canvas shows (console.live_feed publishes
+it in a shared value; a 1024x1024 pair in a 1400x900 window travels at 497x497: a quarter of the bytes through
+the pipe, and the console draws it without resizing again)."""
 
 from __future__ import annotations
 
 from dataclasses import replace
 
-import cv2
-
 from console.messages import FrameMsg, LiveFrame
+from console.overlay import fast_downscale
 
-SCREEN_MAX_PX = 768  # a plane's longer side on its way to the screen (a 1400x900 window shows ~490 px per plane)
+SCREEN_MAX_PX = 768  # a plane's longer side on its way to the screen until a browser says what it shows
+SCREEN_MIN_PX = 128  # never smaller, whatever a tiny canvas asks
+
+
+def screen_px(shared) -> int:
+    """The size live frames travel at: the shared value (RawValue "i") within its bounds; SCREEN_MAX_PX without one."""
+    value = SCREEN_MAX_PX if shared is None else int(shared.value)
+    return max(SCREEN_MIN_PX, value)
 
 
 def screen_copy(frame: FrameMsg, max_px: int = SCREEN_MAX_PX) -> LiveFrame:
@@ -18,7 +26,6 @@ def screen_copy(frame: FrameMsg, max_px: int = SCREEN_MAX_PX) -> LiveFrame:
     if longest <= max_px:
         return LiveFrame(frame)
     scale = max_px / float(longest)
-    images = {plane: cv2.resize(image, (max(1, round(image.shape[1] * scale)), max(1, round(image.shape[0] * scale))),
-                                interpolation=cv2.INTER_AREA)
+    images = {plane: fast_downscale(image, (max(1, round(image.shape[1] * scale)), max(1, round(image.shape[0] * scale))))
               for plane, image in frame.images.items()}  # plane -> (h', w') uint8
     return LiveFrame(replace(frame, images=images), image_scale=scale)

@@ -33,6 +33,18 @@ class OverlayOptions:
     display_size_px: int = 384  # frames are scaled to this height for the browser
 
 
+def fast_downscale(image: np.ndarray, size_wh: tuple[int, int]) -> np.ndarray:
+    """`image` shrunk to (W, H): exact halvings (INTER_AREA: each pixel the mean of 2x2) while it is at least
+    twice the target, then bilinear for the rest (a factor under 2, where bilinear does not alias).
+    OpenCV's INTER_AREA at a factor like 4/3 takes 8.7 ms on a 1024 frame, bilinear 1.1 ms, a halving 0.2 ms."""
+    width, height = size_wh
+    while image.shape[1] >= 2 * width and image.shape[0] >= 2 * height:
+        image = cv2.resize(image, (image.shape[1] // 2, image.shape[0] // 2), interpolation=cv2.INTER_AREA)
+    if (image.shape[1], image.shape[0]) == (width, height):
+        return image
+    return cv2.resize(image, (width, height), interpolation=cv2.INTER_LINEAR)
+
+
 def attention_for(prediction: PlanePrediction, choice: str) -> np.ndarray | None:
     """The (h, w) uint8 map named by `choice`, or None when the model gave none."""
     if choice == "encoder":
@@ -97,7 +109,9 @@ def render_plane(
     out_h = int(size_px or options.display_size_px)
     scale = out_h / float(h)
     size = (max(1, int(round(w * scale))), out_h)
-    bgr = cv2.cvtColor(cv2.resize(image, size, interpolation=cv2.INTER_LINEAR), cv2.COLOR_GRAY2BGR)
+    shrink = size[0] < w and out_h < h
+    scaled = fast_downscale(image, size) if shrink else cv2.resize(image, size, interpolation=cv2.INTER_LINEAR)
+    bgr = cv2.cvtColor(scaled, cv2.COLOR_GRAY2BGR)
     fade = DIM_ALPHA if dim else 1.0
     if prediction is not None and options.show_attention:
         heat = attention_for(prediction, options.attention_map)

@@ -50,6 +50,7 @@ class WorkerProcesses:
         self.inference_channels = make_inference_channels(self.ctx, self.channels.frames)
         self.inference_channels.position = self.channels.position
         self.inference_channels.display_frames = self.channels.display_frames  # a live source's frames, too
+        self.inference_channels.screen_px = self.channels.screen_px
         if cfg.source == "sim":
             self.inference_channels.frame_request = self.channels.frame_request
         self._inference_config = InferenceConfig(

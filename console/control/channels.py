@@ -7,6 +7,7 @@ import multiprocessing as mp
 import queue
 from dataclasses import dataclass
 
+from console.live_frames import SCREEN_MAX_PX
 from console.signals import Heartbeat, SharedFlag, StopSignal, WakeFlag
 
 
@@ -25,6 +26,7 @@ class ControlChannels:
     frame_request: object = None  # console.signals.WakeFlag: the model wants the next frame (frames_on_demand)
     heartbeat: object = None  # console.signals.Heartbeat: stamped by the control loop every tick (console.liveness)
     display_frames: object = None  # mp.Queue of LiveFrame to the GUI: every frame, for the screen (latest only)
+    screen_px: object = None  # RawValue("i"): the plane height the browsers show (console.live_frames.screen_copy)
 
 
 def worker_queue(ctx, maxsize: int):
@@ -55,6 +57,7 @@ def make_channels(ctx=None, frame_queue_size: int = 2) -> ControlChannels:
         frame_request=WakeFlag(ctx),
         heartbeat=Heartbeat(ctx),
         display_frames=worker_queue(ctx, 2),
+        screen_px=ctx.RawValue("i", SCREEN_MAX_PX),
     )
 
 

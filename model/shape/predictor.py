@@ -161,8 +161,11 @@ class ShapePredictor:
         return self.predict_batch([image], attention=attention)[0]
 
     @torch.inference_mode()
-    def predict_batch(self, images: list[np.ndarray], attention: bool = True) -> list[ShapePrediction]:
-        """Batched prediction; each frame may have its own size."""
+    def predict_batch(self, images: list[np.ndarray], attention: bool = True,
+                      attention_hw: tuple[int, int] | None = None) -> list[ShapePrediction]:
+        """Batched prediction; each frame may have its own size. The attention maps cover the frame at its own
+        size, or at `attention_hw` (H, W) where given (the console's 64 x 64: maps of a 1024 frame made at full
+        size cost more than the model itself)."""
         if len(images) == 0:
             return []
         start = time.perf_counter()
@@ -198,7 +201,7 @@ class ShapePredictor:
             else:
                 own, checked = self._refine_and_check(batch[i, 0].cpu().numpy(), network, presence, wire_grid)
             prediction = self._one(own, eos_confidence, (height, width), pooled[i], generation, i, attention,
-                                   checked, wire_grid if traced else None, invalid_because)
+                                   checked, wire_grid if traced else None, invalid_because, attention_hw)
             results.append(replace(prediction, presence=presence, wire_map=None if wire_grid is None
                                    else to_frame(wire_grid, (height, width))))
         elapsed_ms = (time.perf_counter() - start) * 1000.0 / len(images)
@@ -230,7 +233,8 @@ class ShapePredictor:
         return (refined if keep_refined else network), (judgement.valid, judgement.reason, judgement.support)
 
     def _one(self, tokens, eos_confidence, frame_hw, pooled, generation, i, attention, checked,
-             wire_grid: np.ndarray | None = None, invalid_because: str | None = None) -> ShapePrediction:
+             wire_grid: np.ndarray | None = None, invalid_because: str | None = None,
+             attention_hw: tuple[int, int] | None = None) -> ShapePrediction:
         """`wire_grid`: the wire map of a curve_source "wire_map" model (no decoder: no EOS rule, map rows);
         `invalid_because`: the prediction is invalid for this reason, whatever its curve."""
         height, width = frame_hw
@@ -255,15 +259,15 @@ class ShapePredictor:
                 valid, reason = checked[0], checked[1]
         encoder_map = cross_maps = None
         if attention:
-            grid = self.config.grid_size
-            encoder_map = encoder_attention_map(generation.encoder_attention[i], grid, frame_hw, self.discard_ratio)
+            grid, maps_hw = self.config.grid_size, attention_hw or frame_hw
+            encoder_map = encoder_attention_map(generation.encoder_attention[i], grid, maps_hw, self.discard_ratio)
             n = len(tokens)
             heat = generation.tip_heatmap[i].float().cpu().numpy()[None]  # token 0 comes from the tip CNN
             if wire_grid is None:
-                cross = cross_attention_maps(generation.cross_attention[i, :n], grid, frame_hw, self.discard_ratio)
+                cross = cross_attention_maps(generation.cross_attention[i, :n], grid, maps_hw, self.discard_ratio)
             else:  # the map every control point was traced on
-                cross = np.repeat(grid_to_frame(wire_grid[None], frame_hw), n, axis=0)
-            cross[0] = grid_to_frame(heat, frame_hw)[0]
+                cross = np.repeat(grid_to_frame(wire_grid[None], maps_hw), n, axis=0)
+            cross[0] = grid_to_frame(heat, maps_hw)[0]
             cross_maps = cross
         return ShapePrediction(
             tokens=tokens.astype(np.float32),

@@ -11,7 +11,7 @@ SLOW_MODEL_S = 0.3  # per frame, all planes
 
 
 class SlowPredictor(ToyPredictor):
-    def predict_batch(self, images, attention=False):
+    def predict_batch(self, images, attention=False, attention_hw=None):
         time.sleep(SLOW_MODEL_S)
         return [self.predict(image) for image in images]
 

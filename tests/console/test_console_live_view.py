@@ -17,10 +17,10 @@ from console.config import ConsoleConfig
 from console.gui.frame_view import OVERLAY_DIM_AFTER_S, compose, frame_info_html
 from console.gui.main_view import layout_for
 from console.live_feed import LiveFeed
-from console.live_frames import SCREEN_MAX_PX, screen_copy
+from console.live_frames import SCREEN_MAX_PX, screen_copy, screen_px
 from console.marks import MarksBook
 from console.messages import FrameMsg, InferenceResult, LiveFrame, PlanePrediction
-from console.overlay import OverlayOptions
+from console.overlay import OverlayOptions, fast_downscale
 from console.sessions import ClientSession
 from console.timings import FrameTimings
 
@@ -70,6 +70,7 @@ class _Browser:
 
 def _feed(browsers: list[_Browser]) -> LiveFeed:
     app = SimpleNamespace(config=ConsoleConfig(), target="bca", timings=FrameTimings(),
+                          channels=SimpleNamespace(screen_px=SimpleNamespace(value=SCREEN_MAX_PX)),
                           browsers=SimpleNamespace(watching=lambda: [b.session for b in browsers]),
                           marks=MarksBook(), _stopping=threading.Event())
     return LiveFeed(app)
@@ -101,6 +102,22 @@ def test_a_large_live_frame_travels_downscaled_with_its_overlay_in_place():
     assert len(green[0]) > 100 and abs(np.median(green[0][:, 1]) - np.median(green[1][:, 1])) <= 1.0
 
 
+def test_fast_downscale_keeps_a_thin_wire_where_area_averaging_puts_it():
+    """Halvings then bilinear (console.overlay.fast_downscale) against OpenCV's area average, on a noisy frame
+    with a 1-px dark wire: the same brightness and the wire in the same column, at 768 (one bilinear step)
+    and at 490 (a halving first)."""
+    rng = np.random.default_rng(0)
+    image = rng.integers(100, 160, (1024, 1024)).astype(np.uint8)
+    image[:, 600] = 10  # the wire, one column
+    for side in (768, 490):
+        fast = fast_downscale(image, (side, side))
+        area = cv2.resize(image, (side, side), interpolation=cv2.INTER_AREA)
+        assert fast.shape == area.shape == (side, side)
+        assert abs(float(fast.mean()) - float(area.mean())) < 0.5
+        assert int(np.argmin(fast.mean(axis=0))) == int(np.argmin(area.mean(axis=0)))
+        assert fast.mean(axis=0).min() < image.mean() - 15  # still visibly darker than its surroundings
+
+
 def _is_green(image: np.ndarray) -> np.ndarray:
     b, g, r = (image[..., i].astype(int) for i in range(3))
     return (g > 150) & (g - r > 80) & (g - b > 80)
@@ -120,6 +137,25 @@ def test_two_browsers_with_the_same_overlay_share_one_encode():
     rates = feed.stats.bytes_per_s()
     assert set(rates) == {1, 2, 3, 4} and all(v > 0 for v in rates.values())
     assert feed.stats.bytes_sent[1] >= len(same[0].sent[-1])
+
+
+def test_live_frames_travel_at_the_largest_size_a_browser_shows_them():
+    """The feed publishes the plane size the largest canvas shows (console.live_frames.screen_copy reads it in
+    the worker): a 1024 pair in a 1400x900 window travels at 497 px, is drawn without resizing again, and grows
+    when a larger canvas joins."""
+    browsers = [_Browser(1, (1000, 900), OverlayOptions()), _Browser(2, (500, 400), OverlayOptions(show_spline=False))]
+    feed = _feed(browsers)
+    frame = _frame(1, 10.0, 1024)
+    feed.show(screen_copy(frame, screen_px(feed.app.channels.screen_px)))
+    assert feed.app.channels.screen_px.value == 497  # the larger canvas's plane height, not the smaller one's
+    live = screen_copy(replace(frame, frame_id=2, acquired_s=10.1), screen_px(feed.app.channels.screen_px))
+    assert live.frame.images["ap"].shape == (497, 497)
+    feed.show(live)
+    assert _decode(browsers[0].sent[-1]).shape[:2] == (497, 1000)
+    browsers.append(_Browser(3, (1800, 1000), OverlayOptions()))
+    feed.show(screen_copy(replace(frame, frame_id=3, acquired_s=10.2), screen_px(feed.app.channels.screen_px)))
+    assert feed.app.channels.screen_px.value > 800
+    assert screen_copy(frame, screen_px(feed.app.channels.screen_px)).frame.images["ap"].shape[0] > 800
 
 
 def test_the_overlay_on_a_newer_frame_shows_its_age_and_dims_past_the_limit():

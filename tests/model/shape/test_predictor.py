@@ -2,6 +2,7 @@
 
 import dataclasses
 
+import cv2
 import numpy as np
 import pytest
 import torch
@@ -53,6 +54,22 @@ def test_prediction_fields_and_frame_coordinates(predictor):
     assert p.valid or p.reason
     with pytest.raises(dataclasses.FrozenInstanceError):
         p.valid = True
+
+
+def test_attention_maps_made_at_a_requested_size_match_the_full_size_maps_shrunk():
+    """The console asks for 64 x 64 maps of a 1024 frame: made from the patch grid at that size, they show what
+    the full-size maps show, and the curve does not depend on the size asked for."""
+    torch.manual_seed(0)
+    predictor = ShapePredictor(SplineFormer(TINY))
+    frame = _frame(256)
+    full = predictor.predict_batch([frame])[0]
+    small = predictor.predict_batch([frame], attention_hw=(64, 48))[0]
+    assert small.encoder_attention.shape == (64, 48) and small.cross_attention.shape == (len(small.tokens), 64, 48)
+    np.testing.assert_allclose(small.curve_px, full.curve_px)
+    shrunk = cv2.resize(full.encoder_attention, (48, 64), interpolation=cv2.INTER_AREA)
+    assert np.abs(small.encoder_attention - shrunk).max() < 0.1
+    shrunk = cv2.resize(full.cross_attention[1], (48, 64), interpolation=cv2.INTER_AREA)
+    assert np.abs(small.cross_attention[1] - shrunk).max() < 0.1
 
 
 def test_channels_and_dtypes_give_the_same_result(predictor):
