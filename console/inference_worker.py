@@ -369,6 +369,8 @@ class InferenceLoop:
             frame, dropped = self._next_frame(reader)
             if frame is None:
                 continue
+            if reader is None and self.channels.frame_request is not None:
+                self.channels.frame_request.set()  # the next frame is acquired while the model works on this one
             _put_latest(self.channels.results, self.process(frame, dropped))
 
     def process(self, frame: FrameMsg, dropped: int) -> InferenceResult:

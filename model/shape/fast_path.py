@@ -3,13 +3,15 @@
     fast = fast_model(model)                      # a new module; `model` is left as it is
     ShapePredictor.load(fast=True)                # the same, inside the predictor
 
-Two changes, each measured against the float model in one run (model/shape/bench.py `stage_timings`):
+Three changes, each measured against the float model in one run (model/shape/bench.py `stage_timings`):
 1. Convolutions (the tip CNN and, for the "real" preset, the conv stem): every Conv2d + BatchNorm2d pair folded
    into one Conv2d (eval mode: the batch statistics are constants) and the weights and input in channels-last
    layout, where oneDNN's CPU kernels are faster; float32 throughout, so the outputs match to rounding.
 2. Encoder: int8 dynamic quantization of its Linear layers (torch.ao.quantization.quantize_dynamic: weights int8,
-   activations quantised per batch). The decoder stays float: its cached step reads the raw weights
-   (layers.StepWeights), and it is the smaller part.
+   activations quantised per batch).
+3. Decoder: the cached greedy loop in NumPy (model/shape/numpy_decoder.py), float32 from the same weights: a
+   token step is some fifty tiny products, where torch's per-op overhead is most of the cost. Frames whose
+   attention maps are wanted decode in torch, which returns the cross-attention weights.
 
 Rejected, measured on this 2-core machine: torch.compile (about 60 s to compile, no faster than 1.), ONNX Runtime
 (not installed; not added as a dependency). tests/model/shape/test_fast_path.py holds the tolerance: on fixed
@@ -19,11 +21,14 @@ simulator frames, tip within 0.5 px and curve within 1 px of the float model.
 from __future__ import annotations
 
 import copy
+import types
 import warnings
 
 import torch
 from torch import nn
 from torch.nn.utils.fusion import fuse_conv_bn_eval
+
+from model.shape.numpy_decoder import NumpyDecoder
 
 
 def fold_batch_norms(module: nn.Module) -> nn.Module:
@@ -75,5 +80,21 @@ def fast_model(model: nn.Module, quantize_encoder: bool = True) -> nn.Module:
         fast.conv_stem = ChannelsLast(fold_batch_norms(fast.conv_stem))
     if quantize_encoder:
         fast.encoder = nn.ModuleList(quantize_linears(layer) for layer in fast.encoder)
-    fast.fast_path = {"folded_channels_last": True, "int8_encoder": quantize_encoder}
+    use_numpy_decoder(fast)
+    fast.fast_path = {"folded_channels_last": True, "int8_encoder": quantize_encoder, "numpy_decoder": True}
     return fast
+
+
+def use_numpy_decoder(model: nn.Module) -> nn.Module:
+    """`model` (a SplineFormer in eval mode, changed in place) decodes without attention weights in NumPy."""
+    decoder = NumpyDecoder(model)
+    torch_loop = type(model)._generate_cached
+
+    def generate_cached(self, first: torch.Tensor, memory: torch.Tensor, need_weights: bool):
+        if need_weights:  # the cross-attention weights come from the torch loop
+            return torch_loop(self, first, memory, need_weights)
+        tokens, lengths, eos_prob = decoder.generate(first, memory, ignore_eos=getattr(self, "_ignore_eos", False))
+        return tokens, lengths, eos_prob, None
+
+    model._generate_cached = types.MethodType(generate_cached, model)
+    return model

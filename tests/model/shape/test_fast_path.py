@@ -104,7 +104,7 @@ def test_fast_path_works_for_the_larger_real_preset_with_conv_stem_and_wire_head
     fast = fast_model(model)
     with torch.inference_mode():
         want, got = model.generate(image), fast.generate(image)
-    assert fast.fast_path == {"folded_channels_last": True, "int8_encoder": True}
+    assert fast.fast_path == {"folded_channels_last": True, "int8_encoder": True, "numpy_decoder": True}
     assert torch.allclose(got.wire_logits, want.wire_logits, atol=1e-4)  # float convs
     assert torch.allclose(got.tokens[:, 0], want.tokens[:, 0], atol=1e-5)  # the tip CNN's first token
     assert (got.presence_logit - want.presence_logit).abs().max() < 0.2  # the int8 encoder's pooled output
