@@ -13,7 +13,9 @@ Chromium watching (1400 x 900) and measures, over the same `seconds`:
 - frame -> browser (p50, p95) for the live frame and for the overlay (acquisition of the frame the overlay was
   computed from -> the page showing it), and their server-side parts (-> handed to viser);
 - STOP -> control process latched and the robot's queued motion dropped (p50, p95, max), and -> motion ended;
-- the CPU left over: the idle share of all cores over the window (/proc/stat), and the load average.
+- the CPU left over: the idle share of all cores over the window (/proc/stat), and the load average;
+- where the CPU went: cores used over the window by the web server and live view (this process), the control
+  process, the inference worker and the browser (Chromium and Playwright's driver), from /proc/<pid>/stat.
 On the simulator the policy drives (AUTONOMOUS); on the videos the console watches (the model runs all the
 same). `splineformer bench`'s one-plane rate (model/shape/bench.py) and the model's per-stage times, float
 against the fast path (bench.stage_timings), are measured in the same run, before the consoles start.
@@ -92,6 +94,48 @@ def cpu_left(start: tuple[float, float] | None, end: tuple[float, float] | None)
         return {"cpu_idle_share": None, "cpu_idle_cores": None}
     share = (end[0] - start[0]) / (end[1] - start[1])
     return {"cpu_idle_share": share, "cpu_idle_cores": share * (os.cpu_count() or 1)}
+
+
+def process_cpu_s(roles: dict[int, str]) -> dict[str, float]:
+    """CPU seconds (user + system) used so far per role: the processes in `roles` (pid -> role) and, as "browser",
+    every other descendant of this process (Chromium and Playwright's driver); from /proc/<pid>/stat."""
+    ticks = float(os.sysconf("SC_CLK_TCK"))
+    parents, used = {}, {}
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            fields = (entry / "stat").read_text().rsplit(")", 1)[1].split()
+        except (OSError, IndexError):
+            continue  # gone meanwhile
+        pid = int(entry.name)
+        parents[pid], used[pid] = int(fields[1]), (int(fields[11]) + int(fields[12])) / ticks
+    out: dict[str, float] = {}
+    for pid, seconds in used.items():
+        role, ancestor = roles.get(pid), pid
+        while role is None and ancestor > 1:
+            ancestor = parents.get(ancestor, 1)
+            if ancestor == os.getpid():
+                role = "browser"
+        if role is not None:
+            out[role] = out.get(role, 0.0) + seconds
+    return out
+
+
+def cpu_by_role(start: dict[str, float], end: dict[str, float], seconds: float) -> dict[str, float]:
+    """Cores used per role between two process_cpu_s() readings `seconds` apart (a role that ended counts 0)."""
+    return {role: max(0.0, (end.get(role, 0.0) - start.get(role, 0.0)) / seconds) for role in sorted(end)}
+
+
+def console_roles(app) -> dict[int, str]:
+    """pid -> role of the console's own processes; the web server and live view run in this process."""
+    roles = {os.getpid(): "web server + live view"}
+    workers = getattr(app, "workers", None)
+    for attr, role in (("control_proc", "control (robot, simulator)"), ("inference_proc", "inference (model)")):
+        process = getattr(workers, attr, None)
+        if process is not None and process.pid is not None:
+            roles[process.pid] = role
+    return roles
 
 
 def live_counters(app) -> dict | None:
@@ -229,13 +273,16 @@ def run(seconds: float = 20.0, stops: int = 10, checkpoint: str | None = None, p
             time.sleep(2.0)
         timings = app.timings
         timings.clear_frame_stats()
+        roles = console_roles(app)
         counters0, id0, f0, cpu0 = live_counters(app), live_frame_id(app), app.frames_processed, cpu_times()
+        used0 = process_cpu_s(roles)
         t0, wall_t0_ms = time.monotonic(), time.time() * 1e3
         ticks0 = app.latest_status.tick if app.latest_status else 0
         out.update(_drive_or_watch(app, seconds, drive))
         elapsed = time.monotonic() - t0
         counters1, id1, frames, cpu1 = live_counters(app), live_frame_id(app), app.frames_processed - f0, cpu_times()
         out.update(cpu_left(cpu0, cpu1))
+        out["cpu_cores_by_role"] = cpu_by_role(used0, process_cpu_s(roles), elapsed)
         out["seconds"] = elapsed
         source_frames = (id1 - id0) if id0 is not None and id1 is not None else None
         out["source_frames"] = source_frames
@@ -443,6 +490,10 @@ def format_table(out: dict) -> str:
     lines.append("".ljust(width) + "".join(name.rjust(18) for name in names))
     for label, key, digits in TABLE_ROWS:
         lines.append(label.ljust(width) + "".join(_cell(out["scenarios"][n].get(key), digits).rjust(18) for n in names))
+    roles = sorted({role for n in names for role in out["scenarios"][n].get("cpu_cores_by_role", {})})
+    for role in roles:
+        lines.append(f"cores: {role}".ljust(width) + "".join(
+            _cell(out["scenarios"][n].get("cpu_cores_by_role", {}).get(role), 2).rjust(18) for n in names))
     missing = [n for n in names if out["scenarios"][n].get("live_counters") is None]
     if missing:
         lines.append(f"(no live-view counters in this console for {', '.join(missing)}: "

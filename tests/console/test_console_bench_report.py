@@ -31,6 +31,10 @@ def test_suite_reports_every_key_for_the_simulator_and_a_biplanar_video():
         assert result["frames"] > 0 and result["overlay_results_per_s"] > 0
         assert result["stop_to_control_process_ms"]["n"] == 1
         assert 0.0 <= result["cpu_idle_share"] <= 1.0
+        cores = result["cpu_cores_by_role"]  # where the CPU went, per process role
+        assert {"web server + live view", "control (robot, simulator)", "inference (model)"} <= set(cores)
+        assert cores["web server + live view"] > 0 and all(v >= 0 for v in cores.values())
+        assert sum(cores.values()) <= (os.cpu_count() or 1) * 1.1
         if result["live_counters"] is not None:  # the console's live view counts what it showed
             assert result["live_frames_shown"] >= 0 and "display_bytes_per_s_per_browser" in result
     video = out["scenarios"]["biplanar"]
@@ -38,6 +42,7 @@ def test_suite_reports_every_key_for_the_simulator_and_a_biplanar_video():
     assert video["source_frames"] > 0  # the looped video kept numbering its frames
     table = format_table(out)
     assert all(label in table for label, _, _ in TABLE_ROWS)
+    assert "cores: inference (model)" in table
     assert set(SCENARIOS) >= set(out["scenarios"])
 
 
