@@ -111,7 +111,7 @@ class InferenceChannels:
     frame_request: object = None  # console.signals.WakeFlag: set when the worker wants the next simulator frame
     heartbeat: object = None  # console.signals.Heartbeat: stamped by the main loop every frame (console.liveness)
     display_frames: object = None  # mp.Queue of LiveFrame to the GUI: a live source's every frame (latest only)
-    screen_px: object = None  # RawValue("i"): the plane height the browsers show (console.live_frames.screen_copy)
+    screen_px: object = None  # RawValue("i"): a plane's longer side as the browsers show it (live_frames.screen_copy)
 
 
 def make_inference_channels(ctx, frames) -> InferenceChannels:

@@ -1,5 +1,5 @@
 """A live source's frame made ready for the screen's own path (console.live_feed): a frame larger than the
-browsers show it travels downscaled, to the plane height the largest canvas shows (console.live_feed publishes
+browsers show it travels downscaled, to the plane size the largest canvas shows (console.live_feed publishes
 it in a shared value; a 1024x1024 pair in a 1400x900 window travels at 497x497: a quarter of the bytes through
 the pipe, and the console draws it without resizing again)."""
 

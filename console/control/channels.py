@@ -26,7 +26,7 @@ class ControlChannels:
     frame_request: object = None  # console.signals.WakeFlag: the model wants the next frame (frames_on_demand)
     heartbeat: object = None  # console.signals.Heartbeat: stamped by the control loop every tick (console.liveness)
     display_frames: object = None  # mp.Queue of LiveFrame to the GUI: every frame, for the screen (latest only)
-    screen_px: object = None  # RawValue("i"): the plane height the browsers show (console.live_frames.screen_copy)
+    screen_px: object = None  # RawValue("i"): a plane's longer side as the browsers show it (live_frames.screen_copy)
 
 
 def worker_queue(ctx, maxsize: int):

@@ -66,7 +66,7 @@ class ShapePrediction:
     eos_confidence: float  # sigmoid(EOS) after the last token
     valid: bool  # False when the spline should not be trusted (see reason)
     reason: str  # "" when valid, else why not
-    encoder_attention: np.ndarray | None  # (H, W) float32 in [0, 1]; None when attention=False
+    encoder_attention: np.ndarray | None  # (H, W) float32 in [0, 1] (or attention_hw); None when attention=False
     cross_attention: np.ndarray | None  # (n, H, W) float32 in [0, 1], row 0 = tip heatmap; None when attention=False
     pooled_features: np.ndarray  # (d,) float32 mean-pooled encoder output (policy input)
     latency_ms: float  # wall time of this prediction (share of the batch for predict_batch)
