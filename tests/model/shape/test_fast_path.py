@@ -7,6 +7,8 @@ import numpy as np
 import pytest
 import torch
 
+from model.checkpoint import load_checkpoint
+from model.defaults import SHAPE_CHECKPOINT
 from model.shape.fast_path import fast_model, fold_batch_norms
 from model.shape.network import SplineFormer, real_config
 from model.shape.predictor import ShapePredictor
@@ -76,7 +78,8 @@ def test_fast_path_gives_the_same_attention_maps_within_a_small_tolerance(simula
     want, got = reference.predict(simulator_pairs[-1][0]), fast.predict(simulator_pairs[-1][0])
     assert got.cross_attention.shape == want.cross_attention.shape
     assert np.abs(got.encoder_attention - want.encoder_attention).max() < 0.1
-    assert np.abs(got.cross_attention[0] - want.cross_attention[0]).max() < 1e-4  # the tip heatmap: float convs
+    heatmap_tolerance = 0.05 if fast.model.fast_path["bf16_tip_cnn"] else 1e-4  # bfloat16 or float32 convs
+    assert np.abs(got.cross_attention[0] - want.cross_attention[0]).max() < heatmap_tolerance  # the tip heatmap
 
 
 def test_folding_batch_norms_into_convolutions_keeps_the_tip_cnn_outputs():
@@ -101,10 +104,25 @@ def test_fast_path_works_for_the_larger_real_preset_with_conv_stem_and_wire_head
     torch.manual_seed(0)
     model = SplineFormer(real_config()).eval()
     image = torch.rand(2, 1, 512, 512) * 2 - 1
-    fast = fast_model(model)
+    fast = fast_model(model, bf16_tip=False)
     with torch.inference_mode():
         want, got = model.generate(image), fast.generate(image)
-    assert fast.fast_path == {"folded_channels_last": True, "int8_encoder": True, "numpy_decoder": True}
+    assert fast.fast_path == {"folded_channels_last": True, "int8_encoder": True, "numpy_decoder": True,
+                              "bf16_tip_cnn": False}
     assert torch.allclose(got.wire_logits, want.wire_logits, atol=1e-4)  # float convs
     assert torch.allclose(got.tokens[:, 0], want.tokens[:, 0], atol=1e-5)  # the tip CNN's first token
     assert (got.presence_logit - want.presence_logit).abs().max() < 0.2  # the int8 encoder's pooled output
+
+
+def test_bf16_tip_cnn_keeps_the_tip_within_half_a_pixel_on_every_frame(simulator_pairs):
+    """The tip CNN in bfloat16 (the fast path's choice on CPUs that run it natively; emulated here if not)."""
+    model, document = load_checkpoint(SHAPE_CHECKPOINT)
+    reference = ShapePredictor(model, document, refine=None, image_check=False)
+    bf16 = ShapePredictor(fast_model(model, bf16_tip=True), document, refine=None, image_check=False)
+    assert bf16.model.fast_path["bf16_tip_cnn"] and bf16.model.tip.dtype == torch.bfloat16
+    for pair in simulator_pairs:
+        for want, got in zip(reference.predict_batch(pair, attention=False), bf16.predict_batch(pair, attention=False),
+                             strict=True):
+            assert np.linalg.norm(got.tip_px - want.tip_px) <= TIP_TOLERANCE_PX
+            assert got.curve_px.dtype == want.curve_px.dtype
+
