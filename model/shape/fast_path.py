@@ -119,8 +119,7 @@ def use_numpy_decoder(model: nn.Module) -> nn.Module:
     def generate_cached(self, first: torch.Tensor, memory: torch.Tensor, need_weights: bool):
         if need_weights:  # the cross-attention weights come from the torch loop
             return torch_loop(self, first, memory, need_weights)
-        tokens, lengths, eos_prob = decoder.generate(first, memory, ignore_eos=getattr(self, "_ignore_eos", False))
-        return tokens, lengths, eos_prob, None
+        return (*decoder.generate(first, memory), None)
 
     model._generate_cached = types.MethodType(generate_cached, model)
     return model

@@ -58,6 +58,7 @@ class NumpyDecoder:
         self.point1 = (_np(heads.point1_t), _np(model.point_head[0].bias))
         self.point2 = (_np(heads.point2_t), _np(model.point_head[2].bias))
         self.eos = (_np(model.eos_head.weight.t()), _np(model.eos_head.bias))  # (d, 1), (1,)
+        self.stop_rule = model._stop_rule  # the torch loop's own rule (it reads the model's ignore_eos)
 
     def _layer_step(self, x: np.ndarray, cache: np.ndarray, step: int, cross: tuple[np.ndarray, np.ndarray],
                     weights: tuple) -> np.ndarray:
@@ -89,7 +90,7 @@ class NumpyDecoder:
         point = inner @ self.point2[0] + self.point2[1] + previous[:, 1:]
         return np.concatenate([knot, point], axis=-1), (hidden @ self.eos[0] + self.eos[1])[:, 0]
 
-    def generate(self, first: torch.Tensor, memory: torch.Tensor, ignore_eos: bool = False):
+    def generate(self, first: torch.Tensor, memory: torch.Tensor):
         """first tokens (B, 3), memory (B, N, d) -> (tokens (B, L, 3), lengths (B,), eos_prob (B, L)) as torch
         tensors, rows past a sample's length zero (SplineFormer._finish)."""
         config = self.config
@@ -116,13 +117,11 @@ class NumpyDecoder:
             next_token, eos_logit = self._heads(x, current)
             prob = 1.0 / (1.0 + np.exp(-eos_logit))
             eos_prob[:, step] = prob
-            count = step + 1
-            if count >= max_len:
-                done[:] = True
-            elif count >= config.min_tokens and not ignore_eos:
-                done |= prob > config.eos_threshold
-            if done.all():
-                break
+            stop = self.stop_rule(step, torch.from_numpy(prob))
+            if stop is not None:
+                done |= stop.numpy()
+                if done.all():
+                    break
             current = next_token.astype(np.float32)
         valid = np.arange(max_len)[None, :] < lengths[:, None]
         tokens *= valid[..., None]

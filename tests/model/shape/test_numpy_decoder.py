@@ -4,11 +4,13 @@ gives the attention weights through torch when they are asked for."""
 
 from __future__ import annotations
 
+import copy
+
 import numpy as np
 import pytest
 import torch
 
-from model.shape.fast_path import fast_model
+from model.shape.fast_path import fast_model, use_numpy_decoder
 from model.shape.network import SplineFormer, SplineFormerConfig
 from model.shape.numpy_decoder import NumpyDecoder
 
@@ -32,11 +34,16 @@ def model_and_inputs():
 
 
 @pytest.mark.parametrize("ignore_eos", [False, True])
-def test_numpy_loop_gives_the_torch_loops_tokens_lengths_and_eos(model_and_inputs, ignore_eos):
+def test_numpy_loop_gives_the_torch_loops_tokens_lengths_and_eos(model_and_inputs, ignore_eos, monkeypatch):
     model, first, memory = model_and_inputs
+    calls = []
+    numpy_generate = NumpyDecoder.generate
+    monkeypatch.setattr(NumpyDecoder, "generate", lambda self, *a: calls.append(1) or numpy_generate(self, *a))
+    numpy_model = use_numpy_decoder(copy.deepcopy(model))
     with torch.inference_mode():
         want = model.decode_greedy(first, memory, ignore_eos=ignore_eos)
-    got = NumpyDecoder(model).generate(first, memory, ignore_eos=ignore_eos)
+        got = numpy_model.decode_greedy(first, memory, ignore_eos=ignore_eos)
+    assert calls == [1]  # the NumPy loop decoded, with the torch loop's own stop rule
     assert torch.equal(got[1], want[1])  # the same stop for every sample
     if ignore_eos:
         assert (got[1] == SMALL.max_tokens).all()
