@@ -47,10 +47,14 @@ def _curve_distance_px(a: np.ndarray, b: np.ndarray) -> float:
     return float(np.linalg.norm(a - b, axis=1).max())
 
 
+@pytest.mark.parametrize("bf16_tip", [False, True], ids=["float32 tip CNN", "bfloat16 tip CNN"])
 def test_fast_path_keeps_the_networks_tip_within_half_a_pixel_and_curve_within_one_pixel_on_every_frame(
-        simulator_pairs):
-    reference = ShapePredictor.load(refine=None, image_check=False)
-    fast = ShapePredictor.load(refine=None, image_check=False, fast=True)
+        simulator_pairs, bf16_tip):
+    """With the tip CNN in float32 and in bfloat16 (the choice on CPUs that run it natively; emulated if not)."""
+    model, document = load_checkpoint(SHAPE_CHECKPOINT)
+    reference = ShapePredictor(model, document, refine=None, image_check=False)
+    fast = ShapePredictor(fast_model(model, bf16_tip=bf16_tip), document, refine=None, image_check=False)
+    assert fast.model.tip.dtype == (torch.bfloat16 if bf16_tip else torch.float32)
     for pair in simulator_pairs:
         for want, got in zip(reference.predict_batch(pair, attention=False), fast.predict_batch(pair, attention=False),
                              strict=True):
@@ -112,17 +116,3 @@ def test_fast_path_works_for_the_larger_real_preset_with_conv_stem_and_wire_head
     assert torch.allclose(got.wire_logits, want.wire_logits, atol=1e-4)  # float convs
     assert torch.allclose(got.tokens[:, 0], want.tokens[:, 0], atol=1e-5)  # the tip CNN's first token
     assert (got.presence_logit - want.presence_logit).abs().max() < 0.2  # the int8 encoder's pooled output
-
-
-def test_bf16_tip_cnn_keeps_the_tip_within_half_a_pixel_on_every_frame(simulator_pairs):
-    """The tip CNN in bfloat16 (the fast path's choice on CPUs that run it natively; emulated here if not)."""
-    model, document = load_checkpoint(SHAPE_CHECKPOINT)
-    reference = ShapePredictor(model, document, refine=None, image_check=False)
-    bf16 = ShapePredictor(fast_model(model, bf16_tip=True), document, refine=None, image_check=False)
-    assert bf16.model.fast_path["bf16_tip_cnn"] and bf16.model.tip.dtype == torch.bfloat16
-    for pair in simulator_pairs:
-        for want, got in zip(reference.predict_batch(pair, attention=False), bf16.predict_batch(pair, attention=False),
-                             strict=True):
-            assert np.linalg.norm(got.tip_px - want.tip_px) <= TIP_TOLERANCE_PX
-            assert got.curve_px.dtype == want.curve_px.dtype
-
