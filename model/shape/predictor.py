@@ -44,6 +44,8 @@ from model.shape.attention import (
 )
 from model.shape.bspline import tokens_to_curve
 from model.shape.fast_path import fast_model
+from model.shape.field_of_view import field_mask
+from model.shape.line_support import LineImage
 from model.shape.network import Generation
 from model.shape.refine import RefineConfig, refine_tokens
 from model.shape.validity import judge, sigmoid, to_frame, wire_probability_map
@@ -52,6 +54,8 @@ from model.shape.wire_trace import trace_wire
 DEFAULT_REFINE = RefineConfig()  # frozen: safe to share
 
 CURVE_SAMPLES = 200
+REQUIRE_FIELD_ENTRY = True  # a map-traced curve that does not reach the field's edge is called invalid
+EXTEND_TRACE = True  # a map-traced path is followed on along the image's line past the map's end (wire_extend)
 
 
 @dataclass(frozen=True)
@@ -187,8 +191,11 @@ class ShapePredictor:
             network, eos_confidence = tokens[i, :n], float(eos[i, n - 1])
             invalid_because = None  # a verdict that comes before the curve's own rules
             if traced:
+                frame = batch[i, 0].float().cpu().numpy()  # (S, S) in [-1, 1]
+                line_image = LineImage.of(frame, self.refine or DEFAULT_REFINE) if EXTEND_TRACE else None
                 trace = trace_wire(wire_grid, generation.tip_heatmap[i].float().cpu().numpy(), self.image_size_px,
-                                   self.config.max_tokens)
+                                   self.config.max_tokens, field_inside=field_mask((frame + 1.0) / 2.0),
+                                   line_image=line_image)
                 if trace is None:  # a point at the CNN's tip stands for the curve
                     presence = eos_confidence = float(wire_grid.max())
                     own = np.repeat(network[:1], 4, axis=0)
@@ -198,6 +205,8 @@ class ShapePredictor:
                     network, presence = trace.tokens, trace.mean_probability
                     eos_confidence = presence
                     own, checked = self._refine_and_check(batch[i, 0].cpu().numpy(), network, presence, wire_grid)
+                    if REQUIRE_FIELD_ENTRY and not trace.enters_field:
+                        invalid_because = "the traced wire does not reach the X-ray field's edge"
             else:
                 own, checked = self._refine_and_check(batch[i, 0].cpu().numpy(), network, presence, wire_grid)
             prediction = self._one(own, eos_confidence, (height, width), pooled[i], generation, i, attention,

@@ -152,10 +152,20 @@ def _walk(predecessors: np.ndarray, a: int, b: int) -> list[int]:
     return path[::-1]
 
 
-def wire_truth(mask: np.ndarray, bridge_fraction: float = BRIDGE_FRACTION) -> WireTruth:
-    """The ground truth of one wire mask ((H, W) bool or a white-on-black image); ValueError when it is empty."""
+@dataclass(frozen=True)
+class _Bridged:
+    """A mask's skeleton as a graph whose gaps up to the bridge distance are joined."""
+
+    points: np.ndarray  # (N, 2) skeleton pixel centres
+    graph: object  # (N, N) scipy CSR: pixel steps and bridges
+    group_of: np.ndarray  # (N,) bridged group of each pixel
+    total: np.ndarray  # (groups,) total edge length of each group
+    bridged: set  # {(p, q)} the bridges
+
+
+def _bridged(mask: np.ndarray, bridge_fraction: float) -> _Bridged:
     wire = mask if np.asarray(mask).dtype == np.bool_ else mask_pixels(mask)
-    height, width = wire.shape
+    width = wire.shape[1]
     skeleton = skeletonize(wire)
     rows, cols = np.nonzero(skeleton)
     if len(rows) == 0:
@@ -206,25 +216,56 @@ def wire_truth(mask: np.ndarray, bridge_fraction: float = BRIDGE_FRACTION) -> Wi
     all_w = np.concatenate([weight, np.asarray(bridge_w, dtype=np.float64)])
     graph = _graph(n, all_src, all_dst, all_w)
     groups, group_of = connected_components(graph, directed=False)
-
-    # Longest path over the bridged groups; a group's total edge length bounds its longest path, so the
-    # groups are tried largest first and the search stops once no other group can beat the best.
     total = np.zeros(groups)
     np.add.at(total, group_of[all_src], all_w)
+    return _Bridged(points, graph, group_of, total, set(zip(bridge_src, bridge_dst, strict=True)))
+
+
+def _group_path(bridged: _Bridged, group: int) -> tuple[list[int], float]:
+    start = int(np.nonzero(bridged.group_of == group)[0][0])
+    a, b, length, predecessors = _double_sweep(bridged.graph, start)
+    return _walk(predecessors, a, b), length
+
+
+def wire_truth(mask: np.ndarray, bridge_fraction: float = BRIDGE_FRACTION) -> WireTruth:
+    """The ground truth of one wire mask ((H, W) bool or a white-on-black image); ValueError when it is empty."""
+    height, width = np.asarray(mask).shape[:2]
+    bridged = _bridged(mask, bridge_fraction)
+    # Longest path over the bridged groups; a group's total edge length bounds its longest path, so the
+    # groups are tried largest first and the search stops once no other group can beat the best.
     best_path, best_length = [0], -1.0
-    for group in np.argsort(-total):
-        if total[group] <= best_length:
+    for group in np.argsort(-bridged.total):
+        if bridged.total[group] <= best_length:
             break
-        start = int(np.nonzero(group_of == group)[0][0])
-        a, b, length, predecessors = _double_sweep(graph, start)
+        path_index, length = _group_path(bridged, int(group))
         if length > best_length:
-            best_path, best_length = _walk(predecessors, a, b), length
-    bridged = {(p, q) for p, q in zip(bridge_src, bridge_dst, strict=True)}
-    bridges = sum((p, q) in bridged or (q, p) in bridged for p, q in zip(best_path[:-1], best_path[1:], strict=False))
-    path = points[best_path]
+            best_path, best_length = path_index, length
+    bridges = sum((p, q) in bridged.bridged or (q, p) in bridged.bridged
+                  for p, q in zip(best_path[:-1], best_path[1:], strict=False))
+    path = bridged.points[best_path]
     if _border_distance(path[0], width, height) < _border_distance(path[-1], width, height):
         path = path[::-1].copy()
-    return WireTruth(width=width, height=height, skeleton_px=points, path_px=path, bridges=int(bridges))
+    return WireTruth(width=width, height=height, skeleton_px=bridged.points, path_px=path, bridges=int(bridges))
+
+
+def group_paths(mask: np.ndarray, bridge_fraction: float = BRIDGE_FRACTION, min_length_px: float = 0.0
+                ) -> list[np.ndarray]:
+    """The longest path (K, 2) of every bridged group of the mask's skeleton at least `min_length_px` long,
+    longest first, each in the order found (not oriented); [] for an empty mask. The candidates a tracer
+    chooses among; wire_truth takes the first."""
+    try:
+        bridged = _bridged(mask, bridge_fraction)
+    except ValueError:
+        return []
+    found = []
+    for group in np.argsort(-bridged.total):
+        if bridged.total[group] < min_length_px:
+            break
+        path_index, length = _group_path(bridged, int(group))
+        if length >= min_length_px:
+            found.append((length, bridged.points[path_index]))
+    found.sort(key=lambda item: -item[0])
+    return [path for _, path in found]
 
 
 def _border_distance(point: np.ndarray, width: int, height: int) -> float:

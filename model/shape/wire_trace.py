@@ -1,11 +1,20 @@
 """The curve of a wire-map model (`curve_source="wire_map"`, the real preset): the wire head's map, traced.
 
-The map (S/4 x S/4 probabilities over the model frame) is thresholded at THRESHOLD, pieces of under
-MIN_PIECE_CELLS cells dropped; its skeleton's longest
-path, bridging gaps up to BRIDGE_FRACTION of the frame (model/shape/real_truth.py, the rule the real frames'
-ground truth uses), is the wire. Its tip is the end where the tip heatmap holds clearly more mass
-(TIP_MASS_RATIO), else the end farther from the frame's border (the wire leaves the field of view at its far
-end). A path shorter than MIN_LENGTH_FRACTION of the frame is no trace. The path is fitted with the tokens'
+The map (S/4 x S/4 probabilities over the model frame) is thresholded with hysteresis (cells above
+THRESHOLD, grown into neighbours above LOW_THRESHOLD: a faint stretch of wire stays joined), pieces of under
+MIN_PIECE_CELLS cells dropped. Each group of its skeleton, bridging gaps up to BRIDGE_FRACTION of the frame
+(model/shape/real_truth.py, the rule the real frames' ground truth uses), offers its longest path; paths
+shorter than MIN_LENGTH_FRACTION of the frame are specks.
+
+Which path is the wire: a guidewire comes into the image from outside the X-ray field, so a path with an end
+within ENTRY_REACH_FRACTION of the field's edge (model/shape/field_of_view.py: the round detector field or the
+frame's border) "enters"; the wire is the entering path with the most evidence (the map's probability summed
+along it), else, when none enters, the path with the most evidence (`enters_field` False: the prediction's
+validity says so). A vessel wall, bead row or burned-in line inside the field loses to a wire that reaches
+its edge, however long it is.
+
+Its tip: the end away from the field's edge when the path enters; otherwise the end where the tip heatmap
+holds clearly more mass (TIP_MASS_RATIO), else the end farther from the frame's border. The path is fitted with the tokens'
 cubic B-spline (one control point per CONTROL_SPACING_FRACTION of the frame), which the refinement then pulls
 onto the line in the image at sub-pixel precision (model/shape/refine.py).
 """
@@ -19,9 +28,14 @@ import numpy as np
 
 from common.polyline import arc_lengths
 from model.shape.bspline import MAX_CONTROL_POINTS, SplineFitError, curve_to_tokens, fit_polyline
-from model.shape.real_truth import wire_truth
+from model.shape.field_of_view import edge_distance_px
+from model.shape.line_support import LineImage
+from model.shape.real_truth import group_paths
+from model.shape.wire_extend import extend_tip
 
 THRESHOLD = 0.5  # wire probability of a wire cell
+LOW_THRESHOLD = 0.25  # a cell this probable joins the wire where it touches a wire cell (hysteresis)
+ENTRY_REACH_FRACTION = 0.04  # a path "enters" when an end is this close to the field's edge (share of the side)
 BRIDGE_FRACTION = 0.04  # gaps bridged on the map (share of the frame side): a faint stretch of wire drops out
 MIN_LENGTH_FRACTION = 0.03  # a shorter path is a speck, not a wire
 TIP_MASS_RATIO = 2.0  # the heatmap picks the tip end only when it holds this much more mass there
@@ -39,28 +53,49 @@ class WireTrace:
     length_px: float
     tip_from: str  # "heatmap" or "border"
     mean_probability: float  # of the map along the path
+    enters_field: bool = True  # an end lies at the X-ray field's edge (where a wire comes in)
+    candidates: int = 1  # paths the wire was chosen from
+    evidence_cells: float = 0.0  # the map's probability summed along the path (cells)
+    runner_up_ratio: float = 0.0  # the next candidate's evidence / this path's (0: no other candidate)
+    extended_px: float = 0.0  # length followed along the image past the map's end (wire_extend)
 
 
 def trace_wire(wire_probability: np.ndarray, tip_heatmap: np.ndarray | None, size_px: int,
-               max_tokens: int = MAX_CONTROL_POINTS) -> WireTrace | None:
+               max_tokens: int = MAX_CONTROL_POINTS, field_inside: np.ndarray | None = None,
+               line_image: LineImage | None = None) -> WireTrace | None:
     """(h, w) wire probabilities (and the (h, w) tip heatmap) over an S x S model frame -> the wire, or None
-    when the map holds no wire long enough."""
+    when the map holds no wire long enough. `field_inside`: the (S, S) bool X-ray field
+    (field_of_view.field_mask; default the whole frame); `line_image`: the model frame prepared for line
+    responses, to follow the wire past the map's end (model/shape/wire_extend.py; None: the map's path only)."""
     probability = np.asarray(wire_probability, np.float32)
     cells = probability.shape[1]
-    mask = _without_specks(probability > THRESHOLD)
+    mask = _without_specks(_hysteresis(probability))
     if int(mask.sum()) < 2:
         return None
-    try:
-        truth = wire_truth(mask, bridge_fraction=BRIDGE_FRACTION)
-    except ValueError:
+    paths = group_paths(mask, bridge_fraction=BRIDGE_FRACTION, min_length_px=MIN_LENGTH_FRACTION * cells)
+    if not paths:
         return None
     scale = size_px / cells
-    path_cells = truth.path_px  # (K, 2) cell units, centres at index + 0.5; tip = farther from the border
+    edge_cells = _edge_cells(None if field_inside is None else edge_distance_px(field_inside), probability.shape,
+                             scale)
+    reach = ENTRY_REACH_FRACTION * cells
+    scored = []
+    for path in paths:  # (K, 2) cell units, centres at index + 0.5
+        ends = [_at(edge_cells, path[0]), _at(edge_cells, path[-1])]
+        evidence = float(np.sum(_at(probability, path[:-1]) * np.linalg.norm(np.diff(path, axis=0), axis=1)))
+        scored.append((min(ends) <= reach, evidence, path, ends))
+    scored.sort(key=lambda item: (item[0], item[1]), reverse=True)
+    enters, evidence, path_cells, ends = scored[0]
+    runner_up = max((item[1] for item in scored[1:]), default=0.0) / max(evidence, 1e-9)
+    if enters:  # the wire comes in at the field's edge: the other end is the tip
+        tip_from = "field"
+        if ends[0] < ends[1]:
+            path_cells = path_cells[::-1].copy()
+    else:
+        path_cells = _far_end_first(path_cells, cells)
+        tip_from = "border"
     length_cells = float(arc_lengths(path_cells)[-1])
-    if length_cells < MIN_LENGTH_FRACTION * cells:
-        return None
-    tip_from = "border"
-    if tip_heatmap is not None:
+    if tip_heatmap is not None and not enters:
         near_start = _mass_near(np.asarray(tip_heatmap, np.float64), path_cells[0])
         near_end = _mass_near(np.asarray(tip_heatmap, np.float64), path_cells[-1])
         if near_end > TIP_MASS_RATIO * near_start:
@@ -68,6 +103,10 @@ def trace_wire(wire_probability: np.ndarray, tip_heatmap: np.ndarray | None, siz
         elif near_start > TIP_MASS_RATIO * near_end:
             tip_from = "heatmap"
     path_px = path_cells * scale
+    mapped_points = len(path_px)
+    if line_image is not None:
+        path_px = extend_tip(line_image, path_px, field_inside)
+    extended_px = float(arc_lengths(path_px[:len(path_px) - mapped_points + 1])[-1])
     try:
         fit = fit_polyline(path_px, max_control_points=max_tokens, image_size_px=(size_px, size_px),
                            tolerance_px=scale, control_spacing_px=CONTROL_SPACING_FRACTION * size_px)
@@ -76,8 +115,43 @@ def trace_wire(wire_probability: np.ndarray, tip_heatmap: np.ndarray | None, siz
     rows = np.clip(path_cells[:, 1].astype(int), 0, probability.shape[0] - 1)
     cols = np.clip(path_cells[:, 0].astype(int), 0, cells - 1)
     return WireTrace(path_px=path_px, tokens=curve_to_tokens(fit.curve, (size_px, size_px)).astype(np.float32),
-                     length_px=length_cells * scale, tip_from=tip_from,
-                     mean_probability=float(probability[rows, cols].mean()))
+                     length_px=length_cells * scale + extended_px, tip_from=tip_from,
+                     mean_probability=float(probability[rows, cols].mean()), enters_field=bool(enters),
+                     candidates=len(paths), evidence_cells=evidence, runner_up_ratio=float(runner_up),
+                     extended_px=extended_px)
+
+
+def _hysteresis(probability: np.ndarray) -> np.ndarray:
+    """Cells above THRESHOLD and the 8-connected cells above LOW_THRESHOLD that touch them."""
+    weak = (probability > LOW_THRESHOLD).astype(np.uint8)
+    count, labels = cv2.connectedComponents(weak, connectivity=8)
+    strong = np.unique(labels[probability > THRESHOLD])
+    return np.isin(labels, strong[strong > 0]) if count > 1 else np.zeros(probability.shape, bool)
+
+
+def _edge_cells(field_edge_px: np.ndarray | None, shape: tuple[int, int], scale: float) -> np.ndarray:
+    """The field-edge distance on the map's grid, in cells."""
+    if field_edge_px is None:
+        height, width = shape
+        ys, xs = np.mgrid[0:height, 0:width].astype(np.float32) + 0.5
+        return np.minimum(np.minimum(xs, width - xs), np.minimum(ys, height - ys))
+    small = cv2.resize(np.asarray(field_edge_px, np.float32), (shape[1], shape[0]), interpolation=cv2.INTER_AREA)
+    return small / np.float32(scale)
+
+
+def _at(grid: np.ndarray, points_cells: np.ndarray):
+    """Grid values at (K, 2) or (2,) cell-unit points (centres at index + 0.5)."""
+    pts = np.asarray(points_cells)
+    cols = np.clip(pts[..., 0].astype(int), 0, grid.shape[1] - 1)
+    rows = np.clip(pts[..., 1].astype(int), 0, grid.shape[0] - 1)
+    return grid[rows, cols]
+
+
+def _far_end_first(path_cells: np.ndarray, cells: int) -> np.ndarray:
+    """The path with the end farther from the frame's border first."""
+    def border(p):
+        return min(p[0], p[1], cells - p[0], cells - p[1])
+    return path_cells[::-1].copy() if border(path_cells[0]) < border(path_cells[-1]) else path_cells
 
 
 def _without_specks(mask: np.ndarray) -> np.ndarray:

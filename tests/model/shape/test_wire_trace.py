@@ -39,25 +39,56 @@ def _distance_to(points: np.ndarray, line: np.ndarray) -> np.ndarray:
     return np.linalg.norm(points[:, None] - dense[None], axis=2).min(axis=1)
 
 
-def test_trace_follows_the_map_and_puts_the_tip_at_the_end_away_from_the_border():
+def test_trace_follows_the_map_and_puts_the_tip_at_the_end_away_from_the_field_edge():
     wire = _arc(512)
     trace = trace_wire(_map_of(wire, 128, 512), None, 512)
-    assert trace is not None and trace.tip_from == "border"
+    assert trace is not None and trace.tip_from == "field" and trace.enters_field
     assert np.linalg.norm(trace.path_px[0] - wire[0]) < 8  # 2 cells of 4 px
     curve = tokens_to_curve(trace.tokens, (512, 512)).sample(100)
     assert np.median(_distance_to(curve, wire)) < 3.0
     assert trace.length_px == pytest.approx(np.linalg.norm(np.diff(wire, axis=0), axis=1).sum(), rel=0.1)
 
 
-def test_the_tip_heatmap_overrules_the_border_rule_only_when_clearly_at_one_end():
-    wire = _arc(512)
+def test_a_trace_inside_the_field_takes_its_tip_from_a_clear_heatmap_else_from_the_border_rule():
+    wire = _arc(512)[:40]  # ends 110 px from the left border: it does not enter the field
     heat = np.full((128, 128), 1e-6)
     end = np.clip((wire[-1] / 4).astype(int), 0, 127)
-    heat[end[1], end[0]] = 1.0  # the network says the tip is at the border end
+    heat[end[1], end[0]] = 1.0  # the network says the tip is at the end nearer the border
     trace = trace_wire(_map_of(wire, 128, 512), heat / heat.sum(), 512)
+    assert not trace.enters_field
     assert trace.tip_from == "heatmap" and np.linalg.norm(trace.path_px[0] - wire[-1]) < 8
     flat = np.full((128, 128), 1.0 / 128**2)
-    assert trace_wire(_map_of(wire, 128, 512), flat, 512).tip_from == "border"
+    by_border = trace_wire(_map_of(wire, 128, 512), flat, 512)
+    assert by_border.tip_from == "border" and np.linalg.norm(by_border.path_px[0] - wire[0]) < 8
+
+
+def test_a_wire_entering_at_the_field_edge_wins_over_a_longer_line_inside_the_field():
+    wire = np.stack([np.linspace(0, 150, 40), np.full(40, 100.0)], axis=1)  # from the left border, 150 px
+    inner = np.stack([np.linspace(120, 440, 80), np.full(80, 300.0)], axis=1)  # 320 px, well inside
+    both = np.maximum(_map_of(wire, 128, 512), _map_of(inner, 128, 512))
+    trace = trace_wire(both, None, 512)
+    assert trace.enters_field and trace.candidates == 2 and trace.runner_up_ratio > 1.5
+    assert np.linalg.norm(trace.path_px[0] - wire[-1]) < 8  # the tip: the end away from the edge
+    alone = trace_wire(_map_of(inner, 128, 512), None, 512)
+    assert not alone.enters_field and alone.candidates == 1
+
+
+def test_the_field_edge_is_the_detector_circle_when_one_is_given():
+    wire = np.stack([np.linspace(60, 200, 40), np.full(40, 256.0)], axis=1)  # starts 60 px inside the frame
+    ys, xs = np.mgrid[0:512, 0:512] + 0.5
+    circle = (xs - 256) ** 2 + (ys - 256) ** 2 <= 196.0**2  # its left edge at x = 60
+    grid = _map_of(wire, 128, 512)
+    assert not trace_wire(grid, None, 512).enters_field
+    on_circle = trace_wire(grid, None, 512, field_inside=circle)
+    assert on_circle.enters_field and np.linalg.norm(on_circle.path_px[0] - wire[-1]) < 8
+
+
+def test_a_faint_stretch_between_two_strong_ones_stays_one_wire():
+    wire = np.stack([np.linspace(0, 400, 100), np.full(100, 200.0)], axis=1)
+    grid = _map_of(wire, 128, 512)
+    grid[:, 40:60][grid[:, 40:60] > 0.5] = 0.35  # 80 px of the wire below the threshold, above the low one
+    trace = trace_wire(grid, None, 512)
+    assert trace.candidates == 1 and trace.length_px == pytest.approx(400, abs=12)
 
 
 def test_an_empty_map_or_a_speck_is_no_trace():
@@ -108,6 +139,13 @@ def test_map_model_reports_the_traced_wire_in_input_pixels_valid():
     assert np.linalg.norm(prediction.tip_px - wire[0]) < 6
     assert prediction.presence > 0.5 and prediction.eos_confidence == prediction.presence
     assert prediction.cross_attention.shape[0] == len(prediction.tokens)  # row 0 heatmap, others the map
+
+
+def test_map_model_calls_a_wire_that_reaches_no_field_edge_invalid():
+    inside = _arc(256)[:40]  # ends 55 px from every border
+    prediction = _map_predictor().predict(_frame_with(inside))
+    assert not prediction.valid and "field's edge" in prediction.reason
+    assert np.median(_distance_to(prediction.curve_px, inside)) < 2.5  # the curve is still reported, on the wire
 
 
 def test_map_model_calls_a_frame_without_wire_invalid_with_the_reason():

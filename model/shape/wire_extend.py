@@ -1,0 +1,102 @@
+"""Follow a traced wire past the end of its wire map, along the thin dark line in the image.
+
+A guidewire's distal stretch is often fainter than the map's threshold (thin, low contrast, seen in dashes),
+so the map-traced path (model/shape/wire_trace.py) stops short of the tip. From the path's tip this tracker
+steps STEP_PX at a time: of the directions within +-MAX_TURN_DEG of the current heading, the one whose
+straight LOOK_PX segment shows the strongest line response (as line_support.profile_z measures it: darker
+than SIDE_PX to both sides, averaged along the segment, in robust sigmas of the frame; turns cost a little)
+is taken when that response reaches EXTEND_Z (chosen on simulator validation frames, like every limit here); otherwise the wire
+coasts straight on, for at most MAX_GAP_PX, and the steps since the last supported one are dropped when it
+runs out. It stops at the X-ray field's edge, where it would cross the path itself, or after
+MAX_EXTEND_FRACTION of the frame side. All in model-frame pixels.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from model.shape.line_support import SIDE_PX, LineImage
+from model.shape.refine import sample_bilinear
+
+STEP_PX = 2.0
+LOOK_PX = 8.0  # the segment a direction is judged on (about line_support.SMOOTH_PX)
+MAX_TURN_DEG = 12.0  # per step of 2 px; wider turns let the tracker swap onto a crossing line
+TURN_STEPS = 9  # directions tried per step
+EXTEND_Z = 5.0  # line response a step needs (robust sigmas); validity's SUPPORT_Z (3) lets it wander onto other lines
+MAX_GAP_PX = 12.0  # unsupported run bridged (dashes, a wire crossing a denser tube)
+MAX_EXTEND_FRACTION = 0.5
+HEADING_PX = 10.0  # the starting heading: from this far back along the path to its tip
+SELF_DISTANCE_PX = 4.0  # a step this close to the path (bar its last HEADING_PX) would loop back: stop
+EDGE_MARGIN_PX = 3.0  # steps need this much room to the frame border
+TURN_COST_Z = 0.5  # score lost by the widest turn
+
+
+def extend_tip(image: LineImage, path_px: np.ndarray, inside: np.ndarray | None = None) -> np.ndarray:
+    """(K, 2) tip-first path -> the path with the tracked stretch prepended (tip first still); `inside`: the
+    (S, S) bool X-ray field (field_of_view.field_mask), the whole frame when None."""
+    path = np.asarray(path_px, np.float64)
+    if len(path) < 2:
+        return path
+    height, width = image.shape
+    heading = _heading(path)
+    if heading is None:
+        return path
+    turns = np.radians(np.linspace(-MAX_TURN_DEG, MAX_TURN_DEG, TURN_STEPS))
+    along = np.arange(1, int(LOOK_PX / STEP_PX) + 1) * STEP_PX  # (L,) sample distances on a look segment
+    older = path[_beyond(path, HEADING_PX):]  # the path a step must not come back to
+    point, added, since_support = path[0].copy(), [], 0.0
+    limit = MAX_EXTEND_FRACTION * max(height, width)
+    while len(added) * STEP_PX < limit:
+        angles = np.arctan2(heading[1], heading[0]) + turns
+        directions = np.stack([np.cos(angles), np.sin(angles)], axis=1)  # (T, 2)
+        samples = point[None, None] + along[None, :, None] * directions[:, None]  # (T, L, 2)
+        normals = np.stack([-directions[:, 1], directions[:, 0]], axis=1)[:, None]  # (T, 1, 2)
+        z = _line_z(image, samples, normals).mean(axis=1)  # (T,)
+        best = int(np.argmax(z - TURN_COST_Z * np.abs(turns) / np.radians(MAX_TURN_DEG)))
+        if z[best] >= EXTEND_Z:
+            heading, since_support = directions[best], 0.0
+        else:
+            since_support += STEP_PX
+            if since_support > MAX_GAP_PX:
+                break
+        step = point + STEP_PX * heading
+        if not _room(step, inside, width, height):
+            break
+        if len(older) and float(np.min(np.linalg.norm(older - step, axis=1))) < SELF_DISTANCE_PX:
+            break
+        point = step
+        added.append(point.copy())
+    keep = len(added) - int(round(since_support / STEP_PX))
+    if keep <= 0:
+        return path
+    return np.vstack([np.asarray(added[:keep])[::-1], path])
+
+
+def _line_z(image: LineImage, points: np.ndarray, normals: np.ndarray) -> np.ndarray:
+    """(T, L) line response at (T, L, 2) points across (T, 1, 2) normals, in the frame's robust sigmas."""
+    centre = sample_bilinear(image.blurred, points)
+    left = sample_bilinear(image.blurred, points - SIDE_PX * normals)
+    right = sample_bilinear(image.blurred, points + SIDE_PX * normals)
+    return (np.minimum(left, right) - centre - image.median) / image.sigma
+
+
+def _heading(path: np.ndarray) -> np.ndarray | None:
+    back = path[min(_beyond(path, HEADING_PX), len(path) - 1)]
+    vector = path[0] - back
+    norm = float(np.linalg.norm(vector))
+    return None if norm < 1e-6 else vector / norm
+
+
+def _beyond(path: np.ndarray, length_px: float) -> int:
+    """Index of the first path point at least `length_px` from the tip along the path."""
+    steps = np.linalg.norm(np.diff(path, axis=0), axis=1)
+    arc = np.concatenate([[0.0], np.cumsum(steps)])
+    return int(min(np.searchsorted(arc, length_px), len(path) - 1))
+
+
+def _room(point: np.ndarray, inside: np.ndarray | None, width: int, height: int) -> bool:
+    x, y = float(point[0]), float(point[1])
+    if not (EDGE_MARGIN_PX <= x <= width - EDGE_MARGIN_PX and EDGE_MARGIN_PX <= y <= height - EDGE_MARGIN_PX):
+        return False
+    return inside is None or bool(inside[int(y), int(x)])
+
