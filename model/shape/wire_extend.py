@@ -8,7 +8,13 @@ than SIDE_PX to both sides, averaged along the segment, in robust sigmas of the 
 is taken when that response reaches EXTEND_Z (chosen on simulator validation frames, like every limit here); otherwise the wire
 coasts straight on, for at most MAX_GAP_PX, and the steps since the last supported one are dropped when it
 runs out. It stops at the X-ray field's edge, where it would cross the path itself, or after
-MAX_EXTEND_FRACTION of the frame side. All in model-frame pixels.
+MAX_EXTEND_FRACTION of the frame side.
+
+The tip is then settled where the line ends (`settle_tip`): along the wire's heading, within +-END_SEARCH_PX
+of the tracked tip, the end is where the line response (the best within +-END_LATERAL_PX of the axis) last
+holds END_LEVEL of its level on the path just behind the tip (END_REFERENCE_PX). The map's 4 px cells and
+the tracker's look-ahead both put the tip a few px off; the line's own end does not (on simulator
+validation frames, 256 px scale: tip median 1.07 -> 0.80 px). All in model-frame pixels.
 """
 
 from __future__ import annotations
@@ -29,6 +35,12 @@ HEADING_PX = 10.0  # the starting heading: from this far back along the path to 
 SELF_DISTANCE_PX = 4.0  # a step this close to the path (bar its last HEADING_PX) would loop back: stop
 EDGE_MARGIN_PX = 3.0  # steps need this much room to the frame border
 TURN_COST_Z = 0.5  # score lost by the widest turn
+END_SEARCH_PX = 10.0
+END_STEP_PX = 0.5
+END_LATERAL_PX = 1.5  # a bent tip leaves the straight axis by about this much within END_SEARCH_PX
+END_LEVEL = 0.5  # the end: where the response falls below this share of its level on the wire
+END_REFERENCE_PX = ((4.0, 10.0), (10.0, 18.0))  # stretches of the path behind the tip (arc length): the
+#   level is the stronger one's (a tip past the line's end leaves the first partly off the line)
 
 
 def extend_tip(image: LineImage, path_px: np.ndarray, inside: np.ndarray | None = None) -> np.ndarray:
@@ -70,6 +82,59 @@ def extend_tip(image: LineImage, path_px: np.ndarray, inside: np.ndarray | None 
     if keep <= 0:
         return path
     return np.vstack([np.asarray(added[:keep])[::-1], path])
+
+
+def settle_tip(image: LineImage, path_px: np.ndarray) -> np.ndarray:
+    """(K, 2) tip-first path -> the same path with its tip moved along the heading to where the line ends
+    (cut back or grown, by at most END_SEARCH_PX); unchanged where the wire behind the tip is too faint to
+    tell (its level below EXTEND_Z)."""
+    path = np.asarray(path_px, np.float64)
+    heading = _heading(path) if len(path) >= 2 else None
+    if heading is None:
+        return path
+    normal = np.array([-heading[1], heading[0]])
+    along = np.arange(-END_SEARCH_PX, END_SEARCH_PX + END_STEP_PX / 2, END_STEP_PX)  # (A,)
+    lateral = np.arange(-END_LATERAL_PX, END_LATERAL_PX + END_STEP_PX / 2, END_STEP_PX)  # (W,)
+    points = path[0] + along[:, None, None] * heading + lateral[None, :, None] * normal  # (A, W, 2)
+    height, width = image.shape
+    if points[..., 0].min() < 1 or points[..., 1].min() < 1 or points[..., 0].max() > width - 1 \
+            or points[..., 1].max() > height - 1:
+        return path
+    z = _line_z(image, points, np.broadcast_to(normal, (1, 1, 2))).max(axis=1)  # (A,)
+    arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(path, axis=0), axis=1))])
+    if arc[-1] < END_REFERENCE_PX[-1][1] + 1.0:
+        return path
+    level = max(_level_along(image, path, arc, lateral, stretch) for stretch in END_REFERENCE_PX)
+    if level < EXTEND_Z:
+        return path
+    holds = z >= END_LEVEL * level
+    if not holds[0]:  # not even END_SEARCH_PX behind the tip: the tip is not near a line's end
+        return path
+    end = 0
+    while end + 1 < len(along) and holds[end + 1]:
+        end += 1
+    shift = float(along[end])
+    if shift >= 0:
+        return np.vstack([path[0] + shift * heading, path]) if shift > 0 else path
+    cut = -shift
+    if cut >= arc[-1]:
+        return path
+    keep = arc > cut
+    tip = np.array([np.interp(cut, arc, path[:, 0]), np.interp(cut, arc, path[:, 1])])
+    return np.vstack([tip, path[keep]])
+
+
+def _level_along(image: LineImage, path: np.ndarray, arc: np.ndarray, lateral: np.ndarray,
+                 stretch: tuple[float, float]) -> float:
+    """Median line response on the path over `stretch` (arc length behind its tip), the best within the lateral
+    offsets at each point."""
+    at = np.arange(stretch[0], stretch[1] + 1e-9, 1.0)
+    points = np.stack([np.interp(at, arc, path[:, 0]), np.interp(at, arc, path[:, 1])], axis=1)  # (R, 2)
+    tangent = np.gradient(points, axis=0)
+    tangent /= np.linalg.norm(tangent, axis=1, keepdims=True) + 1e-9
+    normals = np.stack([-tangent[:, 1], tangent[:, 0]], axis=1)[:, None]  # (R, 1, 2)
+    z = _line_z(image, points[:, None] + lateral[None, :, None] * normals, normals).max(axis=1)
+    return float(np.median(z))
 
 
 def _line_z(image: LineImage, points: np.ndarray, normals: np.ndarray) -> np.ndarray:

@@ -31,7 +31,7 @@ from model.shape.bspline import MAX_CONTROL_POINTS, SplineFitError, curve_to_tok
 from model.shape.field_of_view import edge_distance_px
 from model.shape.line_support import LineImage
 from model.shape.real_truth import group_paths
-from model.shape.wire_extend import extend_tip
+from model.shape.wire_extend import extend_tip, settle_tip
 
 THRESHOLD = 0.5  # wire probability of a wire cell
 LOW_THRESHOLD = 0.25  # a cell this probable joins the wire where it touches a wire cell (hysteresis)
@@ -57,7 +57,7 @@ class WireTrace:
     candidates: int = 1  # paths the wire was chosen from
     evidence_cells: float = 0.0  # the map's probability summed along the path (cells)
     runner_up_ratio: float = 0.0  # the next candidate's evidence / this path's (0: no other candidate)
-    extended_px: float = 0.0  # length followed along the image past the map's end (wire_extend)
+    extended_px: float = 0.0  # length followed along the image past the map's end (wire_extend; < 0: cut back)
 
 
 def trace_wire(wire_probability: np.ndarray, tip_heatmap: np.ndarray | None, size_px: int,
@@ -94,7 +94,6 @@ def trace_wire(wire_probability: np.ndarray, tip_heatmap: np.ndarray | None, siz
     else:
         path_cells = _far_end_first(path_cells, cells)
         tip_from = "border"
-    length_cells = float(arc_lengths(path_cells)[-1])
     if tip_heatmap is not None and not enters:
         near_start = _mass_near(np.asarray(tip_heatmap, np.float64), path_cells[0])
         near_end = _mass_near(np.asarray(tip_heatmap, np.float64), path_cells[-1])
@@ -103,10 +102,10 @@ def trace_wire(wire_probability: np.ndarray, tip_heatmap: np.ndarray | None, siz
         elif near_start > TIP_MASS_RATIO * near_end:
             tip_from = "heatmap"
     path_px = path_cells * scale
-    mapped_points = len(path_px)
+    mapped_px = float(arc_lengths(path_px)[-1])
     if line_image is not None:
-        path_px = extend_tip(line_image, path_px, field_inside)
-    extended_px = float(arc_lengths(path_px[:len(path_px) - mapped_points + 1])[-1])
+        path_px = settle_tip(line_image, extend_tip(line_image, path_px, field_inside))
+    extended_px = float(arc_lengths(path_px)[-1]) - mapped_px  # < 0: the tip was settled back onto the map
     try:
         fit = fit_polyline(path_px, max_control_points=max_tokens, image_size_px=(size_px, size_px),
                            tolerance_px=scale, control_spacing_px=CONTROL_SPACING_FRACTION * size_px)
@@ -115,7 +114,7 @@ def trace_wire(wire_probability: np.ndarray, tip_heatmap: np.ndarray | None, siz
     rows = np.clip(path_cells[:, 1].astype(int), 0, probability.shape[0] - 1)
     cols = np.clip(path_cells[:, 0].astype(int), 0, cells - 1)
     return WireTrace(path_px=path_px, tokens=curve_to_tokens(fit.curve, (size_px, size_px)).astype(np.float32),
-                     length_px=length_cells * scale + extended_px, tip_from=tip_from,
+                     length_px=float(arc_lengths(path_px)[-1]), tip_from=tip_from,
                      mean_probability=float(probability[rows, cols].mean()), enters_field=bool(enters),
                      candidates=len(paths), evidence_cells=evidence, runner_up_ratio=float(runner_up),
                      extended_px=extended_px)

@@ -7,7 +7,7 @@ import numpy as np
 from model.shape.field_of_view import edge_distance_px, field_mask
 from model.shape.line_support import LineImage
 from model.shape.refine import RefineConfig
-from model.shape.wire_extend import MAX_GAP_PX, extend_tip
+from model.shape.wire_extend import MAX_GAP_PX, extend_tip, settle_tip
 
 
 def _circle_frame(size: int = 512, radius: float = 230.0, seed: int = 0) -> np.ndarray:
@@ -94,3 +94,20 @@ def test_extension_adds_nothing_where_there_is_no_line():
     known = wire[:150][::-1]
     path = extend_tip(_image(_line_frame(np.zeros((2, 2)) - 50)), known)
     assert len(path) == len(known)
+
+
+def test_settle_tip_moves_a_tip_that_stops_short_or_overshoots_to_where_the_line_ends():
+    wire = _wire()  # points 1 px apart or so; tip = wire[-1]
+    image = _image(_line_frame(wire))
+    short = wire[:-6][::-1]  # tip about 6 px before the line's end
+    settled = settle_tip(image, short)
+    assert np.linalg.norm(settled[0] - wire[-1]) < 2.0 < np.linalg.norm(short[0] - wire[-1])  # the round cap: ~1 px
+    beyond = np.vstack([wire[-1] + (wire[-1] - wire[-2]) / np.linalg.norm(wire[-1] - wire[-2]) * 7, wire[::-1]])
+    settled = settle_tip(image, beyond)
+    assert np.linalg.norm(settled[0] - wire[-1]) < 2.0 < np.linalg.norm(beyond[0] - wire[-1])
+
+
+def test_settle_tip_leaves_a_path_over_no_line_alone():
+    wire = _wire()
+    path = wire[:150][::-1]
+    assert np.array_equal(settle_tip(_image(_line_frame(np.zeros((2, 2)) - 50)), path), path)
