@@ -9,7 +9,9 @@ shorter than MIN_LENGTH_FRACTION of the frame are specks.
 Which path is the wire: a guidewire comes into the image from outside the X-ray field, so a path with an end
 within ENTRY_REACH_FRACTION of the field's edge (model/shape/field_of_view.py: the round detector field or the
 frame's border) "enters"; the wire is the entering path with the most evidence (the map's probability summed
-along it), else, when none enters, the path with the most evidence (`enters_field` False: the prediction's
+along it). When none enters, the GROW_CANDIDATES most evident are followed along the image at both ends
+(model/shape/wire_extend.py: the map often loses a faint wire before the edge), and the first that then
+reaches the edge is the wire; else the path with the most evidence (`enters_field` False: the prediction's
 validity says so). A vessel wall, bead row or burned-in line inside the field loses to a wire that reaches
 its edge, however long it is.
 
@@ -36,6 +38,7 @@ from model.shape.wire_extend import extend_tip, settle_tip
 THRESHOLD = 0.5  # wire probability of a wire cell
 LOW_THRESHOLD = 0.25  # a cell this probable joins the wire where it touches a wire cell (hysteresis)
 ENTRY_REACH_FRACTION = 0.04  # a path "enters" when an end is this close to the field's edge (share of the side)
+GROW_CANDIDATES = 3  # when no path enters, the most evident ones are followed along the image towards the edge
 BRIDGE_FRACTION = 0.04  # gaps bridged on the map (share of the frame side): a faint stretch of wire drops out
 MIN_LENGTH_FRACTION = 0.03  # a shorter path is a speck, not a wire
 TIP_MASS_RATIO = 2.0  # the heatmap picks the tip end only when it holds this much more mass there
@@ -76,8 +79,8 @@ def trace_wire(wire_probability: np.ndarray, tip_heatmap: np.ndarray | None, siz
     if not paths:
         return None
     scale = size_px / cells
-    edge_cells = _edge_cells(None if field_inside is None else edge_distance_px(field_inside), probability.shape,
-                             scale)
+    edge_px = None if field_inside is None else edge_distance_px(field_inside)
+    edge_cells = _edge_cells(edge_px, probability.shape, scale)
     reach = ENTRY_REACH_FRACTION * cells
     scored = []
     for path in paths:  # (K, 2) cell units, centres at index + 0.5
@@ -87,21 +90,25 @@ def trace_wire(wire_probability: np.ndarray, tip_heatmap: np.ndarray | None, siz
     scored.sort(key=lambda item: (item[0], item[1]), reverse=True)
     enters, evidence, path_cells, ends = scored[0]
     runner_up = max((item[1] for item in scored[1:]), default=0.0) / max(evidence, 1e-9)
+    path_px, tip_from = path_cells * scale, "field"
     if enters:  # the wire comes in at the field's edge: the other end is the tip
-        tip_from = "field"
         if ends[0] < ends[1]:
-            path_cells = path_cells[::-1].copy()
-    else:
-        path_cells = _far_end_first(path_cells, cells)
-        tip_from = "border"
-    if tip_heatmap is not None and not enters:
-        near_start = _mass_near(np.asarray(tip_heatmap, np.float64), path_cells[0])
-        near_end = _mass_near(np.asarray(tip_heatmap, np.float64), path_cells[-1])
-        if near_end > TIP_MASS_RATIO * near_start:
-            path_cells, tip_from = path_cells[::-1].copy(), "heatmap"
-        elif near_start > TIP_MASS_RATIO * near_end:
-            tip_from = "heatmap"
-    path_px = path_cells * scale
+            path_px = path_px[::-1].copy()
+    elif line_image is not None:  # the map may have lost the wire before the edge: follow the image there
+        grown = _grown_to_edge(line_image, scored[:GROW_CANDIDATES], scale, field_inside, edge_cells, reach)
+        if grown is not None:
+            enters, evidence, path_px = True, grown[0], grown[1]
+            runner_up = max((item[1] for item in scored if item[1] != evidence), default=0.0) / max(evidence, 1e-9)
+    if not enters:
+        path_px, tip_from = _far_end_first(path_cells, cells) * scale, "border"
+        if tip_heatmap is not None:
+            near_start = _mass_near(np.asarray(tip_heatmap, np.float64), path_px[0] / scale)
+            near_end = _mass_near(np.asarray(tip_heatmap, np.float64), path_px[-1] / scale)
+            if near_end > TIP_MASS_RATIO * near_start:
+                path_px, tip_from = path_px[::-1].copy(), "heatmap"
+            elif near_start > TIP_MASS_RATIO * near_end:
+                tip_from = "heatmap"
+    path_cells = path_px / scale
     mapped_px = float(arc_lengths(path_px)[-1])
     if line_image is not None:
         path_px = settle_tip(line_image, extend_tip(line_image, path_px, field_inside))
@@ -118,6 +125,18 @@ def trace_wire(wire_probability: np.ndarray, tip_heatmap: np.ndarray | None, siz
                      mean_probability=float(probability[rows, cols].mean()), enters_field=bool(enters),
                      candidates=len(paths), evidence_cells=evidence, runner_up_ratio=float(runner_up),
                      extended_px=extended_px)
+
+
+def _grown_to_edge(line_image: LineImage, scored: list, scale: float, field_inside: np.ndarray | None,
+                   edge_cells: np.ndarray, reach_cells: float) -> tuple[float, np.ndarray] | None:
+    """The first of the candidates (most evidence first) that reaches the field's edge once both its ends are
+    followed along the image: (its evidence, its path in px, tip first), or None."""
+    for _, evidence, path_cells, _ in sorted(scored, key=lambda item: -item[1]):
+        grown = extend_tip(line_image, extend_tip(line_image, path_cells * scale, field_inside)[::-1], field_inside)
+        ends = [_at(edge_cells, grown[0] / scale), _at(edge_cells, grown[-1] / scale)]
+        if min(ends) <= reach_cells:
+            return evidence, grown[::-1].copy() if ends[0] < ends[1] else grown
+    return None
 
 
 def _hysteresis(probability: np.ndarray) -> np.ndarray:
