@@ -8,7 +8,8 @@ shorter than MIN_LENGTH_FRACTION of the frame are specks.
 
 Which path is the wire: a guidewire comes into the image from outside the X-ray field, so a path with an end
 within ENTRY_REACH_FRACTION of the field's edge (model/shape/field_of_view.py: the round detector field or the
-frame's border) "enters"; the wire is the entering path with the most evidence (the map's probability summed
+frame's border) that also goes INWARD_REACHES times that far into the field (a line along the edge is the
+edge's own artifact) "enters"; the wire is the entering path with the most evidence (the map's probability summed
 along it). When none enters, the GROW_CANDIDATES most evident are followed along the image at both ends
 (model/shape/wire_extend.py: the map often loses a faint wire before the edge), and the first that then
 reaches the edge is the wire; else the path with the most evidence (`enters_field` False: the prediction's
@@ -38,6 +39,7 @@ from model.shape.wire_extend import extend_tip, settle_tip
 THRESHOLD = 0.5  # wire probability of a wire cell
 LOW_THRESHOLD = 0.25  # a cell this probable joins the wire where it touches a wire cell (hysteresis)
 ENTRY_REACH_FRACTION = 0.04  # a path "enters" when an end is this close to the field's edge (share of the side)
+INWARD_REACHES = 2.0  # an entering path goes this many entry reaches into the field (else it runs along the edge)
 GROW_CANDIDATES = 3  # when no path enters, the most evident ones are followed along the image towards the edge
 BRIDGE_FRACTION = 0.04  # gaps bridged on the map (share of the frame side): a faint stretch of wire drops out
 MIN_LENGTH_FRACTION = 0.03  # a shorter path is a speck, not a wire
@@ -86,7 +88,8 @@ def trace_wire(wire_probability: np.ndarray, tip_heatmap: np.ndarray | None, siz
     for path in paths:  # (K, 2) cell units, centres at index + 0.5
         ends = [_at(edge_cells, path[0]), _at(edge_cells, path[-1])]
         evidence = float(np.sum(_at(probability, path[:-1]) * np.linalg.norm(np.diff(path, axis=0), axis=1)))
-        scored.append((min(ends) <= reach, evidence, path, ends))
+        inward = float(np.max(_at(edge_cells, path))) >= INWARD_REACHES * reach  # not a line along the edge
+        scored.append((min(ends) <= reach and inward, evidence, path, ends))
     scored.sort(key=lambda item: (item[0], item[1]), reverse=True)
     enters, evidence, path_cells, ends = scored[0]
     runner_up = max((item[1] for item in scored[1:]), default=0.0) / max(evidence, 1e-9)

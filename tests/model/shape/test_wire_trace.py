@@ -73,6 +73,15 @@ def test_a_wire_entering_at_the_field_edge_wins_over_a_longer_line_inside_the_fi
     assert not alone.enters_field and alone.candidates == 1
 
 
+def test_a_line_along_the_field_edge_does_not_count_as_entering():
+    along_edge = np.stack([np.full(80, 6.0), np.linspace(40, 470, 80)], axis=1)  # 6 px from the left border
+    wire = np.stack([np.linspace(200, 330, 40), np.linspace(511, 300, 40)], axis=1)  # from the bottom, 250 px
+    both = np.maximum(_map_of(along_edge, 128, 512), _map_of(wire, 128, 512))
+    trace = trace_wire(both, None, 512)
+    assert trace.enters_field and np.linalg.norm(trace.path_px[0] - wire[-1]) < 8  # the shorter, entering one
+    assert not trace_wire(_map_of(along_edge, 128, 512), None, 512).enters_field
+
+
 def test_the_field_edge_is_the_detector_circle_when_one_is_given():
     wire = np.stack([np.linspace(60, 200, 40), np.full(40, 256.0)], axis=1)  # starts 60 px inside the frame
     ys, xs = np.mgrid[0:512, 0:512] + 0.5
