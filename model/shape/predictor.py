@@ -55,6 +55,7 @@ DEFAULT_REFINE = RefineConfig()  # frozen: safe to share
 
 CURVE_SAMPLES = 200
 REQUIRE_FIELD_ENTRY = True  # a map-traced curve that does not reach the field's edge is called invalid
+MAX_RIVAL_RATIO = 0.5  # a second entering path of the wire map with this share of the wire's evidence: ambiguous
 EXTEND_TRACE = True  # a map-traced path is followed on along the image's line past the map's end (wire_extend)
 
 
@@ -207,6 +208,9 @@ class ShapePredictor:
                     own, checked = self._refine_and_check(batch[i, 0].cpu().numpy(), network, presence, wire_grid)
                     if REQUIRE_FIELD_ENTRY and not trace.enters_field:
                         invalid_because = "the traced wire does not reach the X-ray field's edge"
+                    elif trace.rival_ratio >= MAX_RIVAL_RATIO:
+                        invalid_because = ("ambiguous: another line enters the field about as strongly as the wire "
+                                           f"({trace.rival_ratio:.0%} of its wire-map evidence)")
             else:
                 own, checked = self._refine_and_check(batch[i, 0].cpu().numpy(), network, presence, wire_grid)
             prediction = self._one(own, eos_confidence, (height, width), pooled[i], generation, i, attention,

@@ -62,6 +62,7 @@ class WireTrace:
     candidates: int = 1  # paths the wire was chosen from
     evidence_cells: float = 0.0  # the map's probability summed along the path (cells)
     runner_up_ratio: float = 0.0  # the next candidate's evidence / this path's (0: no other candidate)
+    rival_ratio: float = 0.0  # the most evident other path that also enters the field: its evidence / this path's
     extended_px: float = 0.0  # length followed along the image past the map's end (wire_extend; < 0: cut back)
 
 
@@ -93,6 +94,7 @@ def trace_wire(wire_probability: np.ndarray, tip_heatmap: np.ndarray | None, siz
     scored.sort(key=lambda item: (item[0], item[1]), reverse=True)
     enters, evidence, path_cells, ends = scored[0]
     runner_up = max((item[1] for item in scored[1:]), default=0.0) / max(evidence, 1e-9)
+    rival = max((item[1] for item in scored[1:] if item[0]), default=0.0) / max(evidence, 1e-9) if enters else 0.0
     path_px, tip_from = path_cells * scale, "field"
     if enters:  # the wire comes in at the field's edge: the other end is the tip
         if ends[0] < ends[1]:
@@ -127,6 +129,7 @@ def trace_wire(wire_probability: np.ndarray, tip_heatmap: np.ndarray | None, siz
                      length_px=float(arc_lengths(path_px)[-1]), tip_from=tip_from,
                      mean_probability=float(probability[rows, cols].mean()), enters_field=bool(enters),
                      candidates=len(paths), evidence_cells=evidence, runner_up_ratio=float(runner_up),
+                     rival_ratio=float(rival),
                      extended_px=extended_px)
 
 

@@ -73,6 +73,15 @@ def test_a_wire_entering_at_the_field_edge_wins_over_a_longer_line_inside_the_fi
     assert not alone.enters_field and alone.candidates == 1
 
 
+def test_a_second_line_entering_the_field_is_a_rival_in_proportion_to_its_evidence():
+    wire = np.stack([np.linspace(0, 300, 60), np.full(60, 120.0)], axis=1)
+    rival = np.stack([np.linspace(0, 240, 50), np.full(50, 380.0)], axis=1)  # 80 % as long, also from the border
+    inner = np.stack([np.linspace(150, 400, 50), np.full(50, 250.0)], axis=1)  # does not enter: no rival
+    trace = trace_wire(np.maximum(_map_of(wire, 128, 512), _map_of(rival, 128, 512)), None, 512)
+    assert np.linalg.norm(trace.path_px[0] - wire[-1]) < 8 and trace.rival_ratio == pytest.approx(0.8, abs=0.08)
+    assert trace_wire(np.maximum(_map_of(wire, 128, 512), _map_of(inner, 128, 512)), None, 512).rival_ratio == 0
+
+
 def test_a_line_along_the_field_edge_does_not_count_as_entering():
     along_edge = np.stack([np.full(80, 6.0), np.linspace(40, 470, 80)], axis=1)  # 6 px from the left border
     wire = np.stack([np.linspace(200, 330, 40), np.linspace(511, 300, 40)], axis=1)  # from the bottom, 250 px
@@ -155,6 +164,14 @@ def test_map_model_calls_a_wire_that_reaches_no_field_edge_invalid():
     prediction = _map_predictor().predict(_frame_with(inside))
     assert not prediction.valid and "field's edge" in prediction.reason
     assert np.median(_distance_to(prediction.curve_px, inside)) < 2.5  # the curve is still reported, on the wire
+
+
+def test_map_model_calls_two_equally_strong_entering_lines_ambiguous():
+    wire = np.stack([np.linspace(0, 150, 40), np.full(40, 70.0)], axis=1)
+    twin = np.stack([np.linspace(0, 150, 40), np.full(40, 180.0)], axis=1)
+    prediction = _map_predictor().predict(np.minimum(_frame_with(wire), _frame_with(twin)))  # same noise: seed 0
+    assert not prediction.valid and prediction.reason.startswith("ambiguous: another line enters the field")
+    assert _map_predictor().predict(_frame_with(wire)).valid
 
 
 def test_map_model_calls_a_frame_without_wire_invalid_with_the_reason():
