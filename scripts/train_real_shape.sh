@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
-# How the real-frame shape model in progress was made (docs/results.md 2b): the data, then its tip CNN in two runs.
-# Usage: scripts/train_real_shape.sh WORK_DIR   (about 2 h on 2 CPU cores; a CUDA GPU is used when present)
+# How the real-frame shape model in progress was made (docs/results.md 2a): the data, then its tip CNN in three runs.
+# Usage: scripts/train_real_shape.sh WORK_DIR   (about 2.5 h on 2 CPU cores; a CUDA GPU is used when present)
 # Every dataset is seeded; the first two were drawn before the renderer learnt dashed wires, burned-in
 # graphics and the noise filter, and their JSON files switch those off again so the data comes out the same.
 set -euo pipefail
@@ -26,6 +26,10 @@ EOF
     --set tip_channels=24 --epochs 10 --stop-after 3 --batch-size 8 --lr 2e-3 --warmup-steps 300 --grad-clip 5 \
     --loss lambda_wire=4 --loss lambda_tip=0.5 --no-progress
 # Run 2: from run 1, on every set (the simulator's own frames too), with zoomed crops; 3 epochs of a 4-epoch schedule.
-run train --init wire1/last.safetensors --data real_a real_c real_d sim_b --out wire2 --config real --parts wire \
-    --epochs 4 --stop-after 3 --batch-size 8 --lr 1e-3 --warmup-steps 200 --grad-clip 5 \
+[ -f wire2/last.safetensors ] || run train --init wire1/last.safetensors --data real_a real_c real_d sim_b --out wire2 \
+    --config real --parts wire --epochs 4 --stop-after 3 --batch-size 8 --lr 1e-3 --warmup-steps 200 --grad-clip 5 \
+    --loss lambda_wire=4 --loss lambda_tip=0.5 --no-progress
+# Run 3: from run 2, one epoch on the same sets at a lower rate, annealed to zero (the checkpoint of docs/results.md).
+run train --init wire2/last.safetensors --data real_a real_c real_d sim_b --out wire3 --config real --parts wire \
+    --set tip_channels=24 --epochs 1 --batch-size 8 --lr 3e-4 --warmup-steps 50 --grad-clip 5 \
     --loss lambda_wire=4 --loss lambda_tip=0.5 --no-progress
