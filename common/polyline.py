@@ -6,8 +6,10 @@ import numpy as np
 
 
 def arc_lengths(points: np.ndarray) -> np.ndarray:
-    """(N,) distance along the polyline (N, 2) from its first point to each point."""
-    points = np.asarray(points, dtype=np.float64).reshape(-1, 2)
+    """(N,) distance along the polyline (N, D) from its first point to each point (2-D frame pixels or 3-D mm;
+    a flat (2N,) array or cv2's (N, 1, 2) read as (N, 2))."""
+    points = np.asarray(points, dtype=np.float64)
+    points = points.reshape(-1, points.shape[-1] if points.ndim >= 2 else 2)
     return np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(points, axis=0), axis=1))])
 
 

@@ -23,6 +23,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from common.polyline import arc_lengths
 from hardware.sim.anatomy.lumen import (
     extended_centerline,
     parallel_transport_frames,
@@ -231,7 +232,7 @@ def build_scene(tree: VesselTree, config: SceneConfig = SceneConfig()) -> SceneI
     aorta = tree["aorta"]
     line = aorta.centerline_mm
     # Sheath axis from the first ~SHEATH_INSIDE_MM of the aorta (which should be straight).
-    cum = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(line, axis=0), axis=1))])
+    cum = arc_lengths(line)
     k = int(np.searchsorted(cum, SHEATH_INSIDE_MM))
     k = min(max(k, 1), len(line) - 1)
     axis = line[k] - line[0]

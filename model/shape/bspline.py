@@ -15,6 +15,8 @@ import torch
 from scipy.interpolate import make_lsq_spline
 from scipy.spatial import cKDTree
 
+from common.polyline import arc_lengths
+
 DEGREE = 3
 MAX_CONTROL_POINTS = 23
 MIN_POINT_SPACING_PX = 2.0
@@ -178,13 +180,9 @@ def _clean_polyline(points_px: np.ndarray, image_size_px: tuple[int, int] | None
     return kept
 
 
-def _arc_length(points: np.ndarray) -> np.ndarray:
-    return np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(points, axis=0), axis=1))])
-
-
 def _densify(points: np.ndarray, min_points: int) -> np.ndarray:
     """Insert points along straight segments until there are at least `min_points` (for very short polylines)."""
-    u = _arc_length(points)
+    u = arc_lengths(points)
     u_new = np.union1d(u, np.linspace(0.0, u[-1], min_points))
     return np.stack([np.interp(u_new, u, points[:, 0]), np.interp(u_new, u, points[:, 1])], axis=1)
 
@@ -237,11 +235,11 @@ def fit_polyline(
     annotated = np.asarray(points_px, dtype=np.float64)
     if image_size_px is not None:
         annotated = np.clip(annotated, 0.0, image_size_px)
-    if _arc_length(points)[-1] < MIN_POINT_SPACING_PX:
+    if arc_lengths(points)[-1] < MIN_POINT_SPACING_PX:
         raise SplineFitError(f"frame {frame!r}: curve of zero length")
     if len(points) < 2 * (DEGREE + 1):
         points = _densify(points, 2 * (DEGREE + 1))
-    u = _arc_length(points)
+    u = arc_lengths(points)
     if control_spacing_px is not None and control_spacing_px <= 0:
         raise ValueError(f"control_spacing_px must be positive, got {control_spacing_px}")
     start = DEGREE + 1
@@ -249,7 +247,7 @@ def fit_polyline(
         start = max(start, min(max_control_points, int(np.ceil(u[-1] / control_spacing_px)) + 1))
     if len(points) < 2 * start:  # enough support for `start` control points
         points = _densify(points, 2 * start)
-        u = _arc_length(points)
+        u = arc_lengths(points)
     best: FitResult | None = None
     for n_control in range(start, min(max_control_points, len(points) - 1) + 1):
         try:

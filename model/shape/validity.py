@@ -46,6 +46,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from common.polyline import arc_lengths
 from model.shape.bspline import BSplineCurve, basis_functions_numpy
 from model.shape.line_support import (
     MIN_SEPARATION_PX,
@@ -131,7 +132,7 @@ class _Sampled:
 
 def _even(dense: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Curve points (N, 2) at parameters u -> parameters and points (N, 2) evenly spaced along its length."""
-    arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(dense, axis=0), axis=1))])
+    arc = arc_lengths(dense)
     if arc[-1] <= 0:
         return u, dense
     s = np.linspace(0.0, arc[-1], len(u))

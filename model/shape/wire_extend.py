@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from common.polyline import arc_lengths
 from model.shape.line_support import SIDE_PX, LineImage
 from model.shape.refine import sample_bilinear
 
@@ -101,7 +102,7 @@ def settle_tip(image: LineImage, path_px: np.ndarray) -> np.ndarray:
             or points[..., 1].max() > height - 1:
         return path
     z = _line_z(image, points, np.broadcast_to(normal, (1, 1, 2))).max(axis=1)  # (A,)
-    arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(path, axis=0), axis=1))])
+    arc = arc_lengths(path)
     if arc[-1] < END_REFERENCE_PX[-1][1] + 1.0:
         return path
     level = max(_level_along(image, path, arc, lateral, stretch) for stretch in END_REFERENCE_PX)
@@ -154,9 +155,7 @@ def _heading(path: np.ndarray) -> np.ndarray | None:
 
 def _beyond(path: np.ndarray, length_px: float) -> int:
     """Index of the first path point at least `length_px` from the tip along the path."""
-    steps = np.linalg.norm(np.diff(path, axis=0), axis=1)
-    arc = np.concatenate([[0.0], np.cumsum(steps)])
-    return int(min(np.searchsorted(arc, length_px), len(path) - 1))
+    return int(min(np.searchsorted(arc_lengths(path), length_px), len(path) - 1))
 
 
 def _room(point: np.ndarray, inside: np.ndarray | None, width: int, height: int) -> bool:

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from common.polyline import arc_lengths
 from hardware.sim.anatomy.vessels import Vessel, VesselTree
 
 
@@ -26,7 +27,7 @@ def simple_arch_tree(seed: int | None = None) -> VesselTree:
     ascending = np.stack([np.full(23, -22.0), np.full(23, -15.0), np.linspace(0.0, -45.0, 23)], axis=1)[1:]
     aorta_pts = np.vstack([descending, arch, ascending])  # (N, 3)
     # Radius 11 mm on the descending side growing to 14.5 mm at the root.
-    arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(aorta_pts, axis=0), axis=1))])
+    arc = arc_lengths(aorta_pts)
     aorta_r = 11.0 + 3.5 * np.clip((arc - arc[-1] * 0.55) / (arc[-1] * 0.45), 0.0, 1.0)
     vessels = {"aorta": Vessel("aorta", aorta_pts, aorta_r, None)}
     # (name, arch angle, direction, radius): LSA first from the descending side, then LCCA, then BCA.
@@ -59,7 +60,7 @@ def wire_along(tree: VesselTree, branch: str = "lcca", *, into_branch_mm: float 
     ostium = np.asarray(vessel.centerline_mm[0], float)
     k = int(np.argmin(np.linalg.norm(aorta - ostium, axis=1)))
     path = np.vstack([aorta[: k + 1], vessel.centerline_mm])
-    arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(path, axis=0), axis=1))])
+    arc = arc_lengths(path)
     branch_start = arc[k + 1]
     tip_s = min(arc[-1], branch_start + into_branch_mm)
     s = np.arange(tip_s, max(0.0, tip_s - length_mm), -spacing_mm)

@@ -14,6 +14,7 @@ import cv2
 import numpy as np
 from scipy import ndimage
 
+from common.polyline import arc_lengths
 from hardware.sim.anatomy.vessels import VesselTree
 from hardware.sim.fluoro.projection import ViewGeometry
 
@@ -45,7 +46,7 @@ def resample_tree(tree: VesselTree, spacing_mm: float) -> tuple[np.ndarray, np.n
             )
         if not (np.isfinite(c).all() and np.isfinite(r).all() and (r > 0).all()):
             raise ValueError(f"vessel {name!r}: centreline and radii must be finite, radii > 0")
-        arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(c, axis=0), axis=1))])
+        arc = arc_lengths(c)
         s = np.linspace(0.0, arc[-1], max(2, int(np.ceil(arc[-1] / spacing_mm)) + 1))
         points.append(np.stack([np.interp(s, arc, c[:, i]) for i in range(3)], axis=1))
         radii.append(np.interp(s, arc, r))

@@ -32,6 +32,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
+from common.polyline import arc_lengths
 from hardware.sim.anatomy.vessels import VesselTree
 from hardware.sim.fluoro import layers2d
 from hardware.sim.fluoro.background import background_attenuation
@@ -219,7 +220,7 @@ class RealisticRenderer:
         draw_wire = rng.random() >= cfg.no_wire_probability
         wire_px = scene.view.project(wire)
         if draw_wire:
-            arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(wire, axis=0), axis=1))])
+            arc = arc_lengths(wire)
             k = int(np.searchsorted(arc, cfg.tip_opaque_mm))
             value = im["wire_attenuation"] * float(np.exp(rng.normal(0, 0.05)))
             dashes = im["dashes"]
