@@ -54,9 +54,7 @@ from model.shape.wire_trace import trace_wire
 DEFAULT_REFINE = RefineConfig()  # frozen: safe to share
 
 CURVE_SAMPLES = 200
-REQUIRE_FIELD_ENTRY = True  # a map-traced curve that does not reach the field's edge is called invalid
 MAX_RIVAL_RATIO = 0.5  # a second entering path of the wire map with this share of the wire's evidence: ambiguous
-EXTEND_TRACE = True  # a map-traced path is followed on along the image's line past the map's end (wire_extend)
 
 
 @dataclass(frozen=True)
@@ -193,7 +191,7 @@ class ShapePredictor:
             invalid_because = None  # a verdict that comes before the curve's own rules
             if traced:
                 frame = batch[i, 0].float().cpu().numpy()  # (S, S) in [-1, 1]
-                line_image = LineImage.of(frame, self.refine or DEFAULT_REFINE) if EXTEND_TRACE else None
+                line_image = LineImage.of(frame, self.refine or DEFAULT_REFINE)  # the tracker's and the check's
                 trace = trace_wire(wire_grid, generation.tip_heatmap[i].float().cpu().numpy(), self.image_size_px,
                                    self.config.max_tokens, field_inside=field_mask((frame + 1.0) / 2.0),
                                    line_image=line_image)
@@ -205,8 +203,8 @@ class ShapePredictor:
                 else:
                     network, presence = trace.tokens, trace.mean_probability
                     eos_confidence = presence
-                    own, checked = self._refine_and_check(batch[i, 0].cpu().numpy(), network, presence, wire_grid)
-                    if REQUIRE_FIELD_ENTRY and not trace.enters_field:
+                    own, checked = self._refine_and_check(frame, network, presence, wire_grid, line_image)
+                    if not trace.enters_field:
                         invalid_because = "the traced wire does not reach the X-ray field's edge"
                     elif trace.rival_ratio >= MAX_RIVAL_RATIO:
                         invalid_because = ("ambiguous: another line enters the field about as strongly as the wire "
@@ -229,9 +227,11 @@ class ShapePredictor:
                           encoder_weights, None, wire)
 
     def _refine_and_check(self, gray: np.ndarray, network: np.ndarray, presence: float | None,
-                          wire_grid: np.ndarray | None) -> tuple[np.ndarray, tuple[bool, str, float | None] | None]:
+                          wire_grid: np.ndarray | None, line_image: LineImage | None = None
+                          ) -> tuple[np.ndarray, tuple[bool, str, float | None] | None]:
         """Network tokens (n, 3) -> the tokens to report and the image verdict (valid, reason, support), or None
-        where the image is not checked (image_check off, or a non-finite curve)."""
+        where the image is not checked (image_check off, or a non-finite curve); `line_image`: the frame's
+        LineImage where the caller made it already."""
         if not np.all(np.isfinite(network)):
             return network, None
         if not self.image_check:
@@ -241,7 +241,7 @@ class ShapePredictor:
         size = (gray.shape[1], gray.shape[0])
         judgement = judge(gray, tokens_to_curve(network, size),
                           None if refined is None else tokens_to_curve(refined, size), config,
-                          presence=presence, wire_probability=wire_grid)
+                          presence=presence, wire_probability=wire_grid, line_image=line_image)
         keep_refined = refined is not None and judgement.refinement is not None and judgement.refinement.accepted
         return (refined if keep_refined else network), (judgement.valid, judgement.reason, judgement.support)
 

@@ -210,14 +210,16 @@ class Judgement:
 
 
 def judge(gray: np.ndarray, network: BSplineCurve, refined: BSplineCurve | None, refine_config: RefineConfig,
-          presence: float | None = None, wire_probability: np.ndarray | None = None) -> Judgement:
+          presence: float | None = None, wire_probability: np.ndarray | None = None,
+          line_image: LineImage | None = None) -> Judgement:
     """All the checks on one prediction; `gray` is the (S, S) model frame, both curves in its pixels.
 
     `refined` is None when no refinement ran (the network curve is judged as it is); it has the network curve's
     knots. `presence` is sigmoid(presence_logit) and `wire_probability` the (h, w) sigmoid of the wire logits,
-    from a network with a wire head (None without one)."""
+    from a network with a wire head (None without one). `line_image`: LineImage.of(gray, refine_config) where
+    the caller has it already."""
     size = int(max(gray.shape))
-    image = LineImage.of(gray, refine_config)
+    image = LineImage.of(gray, refine_config) if line_image is None else line_image
     search = max(refine_config.search_px)
     sampled = _Sampled.of(network, refined, refine_config, image.shape)
     final, check = network, None

@@ -60,10 +60,8 @@ class WireTrace:
     mean_probability: float  # of the map along the path
     enters_field: bool = True  # an end lies at the X-ray field's edge (where a wire comes in)
     candidates: int = 1  # paths the wire was chosen from
-    evidence_cells: float = 0.0  # the map's probability summed along the path (cells)
     runner_up_ratio: float = 0.0  # the next candidate's evidence / this path's (0: no other candidate)
     rival_ratio: float = 0.0  # the most evident other path that also enters the field: its evidence / this path's
-    extended_px: float = 0.0  # length followed along the image past the map's end (wire_extend; < 0: cut back)
 
 
 def trace_wire(wire_probability: np.ndarray, tip_heatmap: np.ndarray | None, size_px: int,
@@ -92,9 +90,8 @@ def trace_wire(wire_probability: np.ndarray, tip_heatmap: np.ndarray | None, siz
         inward = float(np.max(_at(edge_cells, path))) >= INWARD_REACHES * reach  # not a line along the edge
         scored.append((min(ends) <= reach and inward, evidence, path, ends))
     scored.sort(key=lambda item: (item[0], item[1]), reverse=True)
-    enters, evidence, path_cells, ends = scored[0]
-    runner_up = max((item[1] for item in scored[1:]), default=0.0) / max(evidence, 1e-9)
-    rival = max((item[1] for item in scored[1:] if item[0]), default=0.0) / max(evidence, 1e-9) if enters else 0.0
+    chosen = 0
+    enters, _, path_cells, ends = scored[0]
     path_px, tip_from = path_cells * scale, "field"
     if enters:  # the wire comes in at the field's edge: the other end is the tip
         if ends[0] < ends[1]:
@@ -102,22 +99,24 @@ def trace_wire(wire_probability: np.ndarray, tip_heatmap: np.ndarray | None, siz
     elif line_image is not None:  # the map may have lost the wire before the edge: follow the image there
         grown = _grown_to_edge(line_image, scored[:GROW_CANDIDATES], scale, field_inside, edge_cells, reach)
         if grown is not None:
-            enters, evidence, path_px = True, grown[0], grown[1]
-            runner_up = max((item[1] for item in scored if item[1] != evidence), default=0.0) / max(evidence, 1e-9)
+            (chosen, path_px), enters = grown, True
     if not enters:
-        path_px, tip_from = _far_end_first(path_cells, cells) * scale, "border"
+        path_cells, tip_from = _far_end_first(path_cells, cells), "border"
         if tip_heatmap is not None:
-            near_start = _mass_near(np.asarray(tip_heatmap, np.float64), path_px[0] / scale)
-            near_end = _mass_near(np.asarray(tip_heatmap, np.float64), path_px[-1] / scale)
+            near_start = _mass_near(np.asarray(tip_heatmap, np.float64), path_cells[0])
+            near_end = _mass_near(np.asarray(tip_heatmap, np.float64), path_cells[-1])
             if near_end > TIP_MASS_RATIO * near_start:
-                path_px, tip_from = path_px[::-1].copy(), "heatmap"
+                path_cells, tip_from = path_cells[::-1].copy(), "heatmap"
             elif near_start > TIP_MASS_RATIO * near_end:
                 tip_from = "heatmap"
+        path_px = path_cells * scale
+    evidence = scored[chosen][1]
+    others = [item for k, item in enumerate(scored) if k != chosen]
+    runner_up = max((item[1] for item in others), default=0.0) / max(evidence, 1e-9)
+    rival = max((item[1] for item in others if item[0]), default=0.0) / max(evidence, 1e-9) if enters else 0.0
     path_cells = path_px / scale
-    mapped_px = float(arc_lengths(path_px)[-1])
     if line_image is not None:
         path_px = settle_tip(line_image, extend_tip(line_image, path_px, field_inside))
-    extended_px = float(arc_lengths(path_px)[-1]) - mapped_px  # < 0: the tip was settled back onto the map
     try:
         fit = fit_polyline(path_px, max_control_points=max_tokens, image_size_px=(size_px, size_px),
                            tolerance_px=scale, control_spacing_px=CONTROL_SPACING_FRACTION * size_px)
@@ -128,20 +127,18 @@ def trace_wire(wire_probability: np.ndarray, tip_heatmap: np.ndarray | None, siz
     return WireTrace(path_px=path_px, tokens=curve_to_tokens(fit.curve, (size_px, size_px)).astype(np.float32),
                      length_px=float(arc_lengths(path_px)[-1]), tip_from=tip_from,
                      mean_probability=float(probability[rows, cols].mean()), enters_field=bool(enters),
-                     candidates=len(paths), evidence_cells=evidence, runner_up_ratio=float(runner_up),
-                     rival_ratio=float(rival),
-                     extended_px=extended_px)
+                     candidates=len(paths), runner_up_ratio=float(runner_up), rival_ratio=float(rival))
 
 
 def _grown_to_edge(line_image: LineImage, scored: list, scale: float, field_inside: np.ndarray | None,
-                   edge_cells: np.ndarray, reach_cells: float) -> tuple[float, np.ndarray] | None:
-    """The first of the candidates (most evidence first) that reaches the field's edge once both its ends are
-    followed along the image: (its evidence, its path in px, tip first), or None."""
-    for _, evidence, path_cells, _ in sorted(scored, key=lambda item: -item[1]):
+                   edge_cells: np.ndarray, reach_cells: float) -> tuple[int, np.ndarray] | None:
+    """The first of the candidates (none entering, so most evident first) that reaches the field's edge once both
+    its ends are followed along the image: (its index in `scored`, its path in px, tip first), or None."""
+    for index, (_, _, path_cells, _) in enumerate(scored):
         grown = extend_tip(line_image, extend_tip(line_image, path_cells * scale, field_inside)[::-1], field_inside)
         ends = [_at(edge_cells, grown[0] / scale), _at(edge_cells, grown[-1] / scale)]
         if min(ends) <= reach_cells:
-            return evidence, grown[::-1].copy() if ends[0] < ends[1] else grown
+            return index, grown[::-1].copy() if ends[0] < ends[1] else grown
     return None
 
 
