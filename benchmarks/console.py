@@ -7,8 +7,8 @@
 
 Each scenario starts the whole console (control process, inference worker, web server) with a real headless
 Chromium watching (1400 x 900) and measures, over the same `seconds`:
-- live frames: distinct frames handed to the browsers and seen by the page (`#sf-frame`'s data-frame, read on
-  every animation frame) per source frame (the span of frame numbers the source produced meanwhile);
+- live frames: distinct frames handed to the browsers and displayed by the page (each picture names its frame;
+  benchmarks/page_frames.py) per source frame (the span of frame numbers the source produced meanwhile);
 - overlays: model results per second (both planes each) and overlays that reached the browsers;
 - frame -> browser (p50, p95) for the live frame and for the overlay (acquisition of the frame the overlay was
   computed from -> the page showing it), and their server-side parts (-> handed to viser);
@@ -36,6 +36,7 @@ from pathlib import Path
 
 import numpy as np
 
+from benchmarks.page_frames import DISPLAYED_FRAMES_JS
 from console.ports import free_local_port
 from console.timings import PATH_PARTS  # the parts of frame -> web server (FrameTimings.frame_path_ms)
 
@@ -43,32 +44,6 @@ CHROMIUM = "/usr/bin/chromium"
 CHROMIUM_ARGS = ["--headless=new", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
                  "--disable-background-networking", "--disable-component-update", "--disable-sync"]
 SCENARIOS = ("sim", "video", "biplanar")  # the simulator; one-plane video; bi-planar video (hardware.plane_videos)
-# Every animation frame: [wall ms, live frame id, overlay frame id] whenever either changes. The live view's line
-# is `#sf-frame` with data-* attributes (console.gui.frame_view.frame_info_html); older pages: "frame N ·" text.
-WATCH_JS = """
-() => {
-  window.__sf = [];
-  let last = null;
-  const tick = () => {
-    const el = document.getElementById('sf-frame');
-    let live = null, overlay = null;
-    if (el) {
-      live = el.dataset.frame; overlay = el.dataset.overlayFrame || null;
-    } else {
-      const old = [...document.querySelectorAll('p, div, span')].find(e => /^frame \\d+ ·/.test(e.textContent || ''));
-      const m = old ? /^frame (\\d+)/.exec(old.textContent) : null;
-      if (m) { live = m[1]; overlay = m[1]; }
-    }
-    const key = live + '/' + overlay;
-    if (live !== null && key !== last) {
-      last = key;
-      window.__sf.push([Date.now(), Number(live), overlay === null ? null : Number(overlay)]);
-    }
-    requestAnimationFrame(tick);
-  };
-  requestAnimationFrame(tick);
-}
-"""
 
 
 def _stats(values) -> dict:
@@ -269,7 +244,7 @@ def run(seconds: float = 20.0, stops: int = 10, checkpoint: str | None = None, p
             page = context.pages[0] if context.pages else context.new_page()
             page.goto(f"http://127.0.0.1:{app.port}")
             page.get_by_role("button", name="AUTONOMOUS", exact=True).first.wait_for(timeout=60000)
-            page.evaluate(WATCH_JS)
+            page.evaluate(DISPLAYED_FRAMES_JS)
             time.sleep(2.0)
         timings = app.timings
         timings.clear_frame_stats()

@@ -55,7 +55,20 @@ def compose(live: LiveFrame, result: InferenceResult | None, options: OverlayOpt
     ok, data = cv2.imencode(".jpg", canvas, [int(cv2.IMWRITE_JPEG_QUALITY), int(jpeg_quality)])
     if not ok:
         raise RuntimeError("JPEG encoding of the display frame failed")
-    return data.tobytes()
+    return with_frame_comment(data.tobytes(), frame.frame_id, result.frame.frame_id if result else None)
+
+
+def with_frame_comment(jpeg: bytes, frame_id: int, overlay_frame_id: int | None) -> bytes:
+    """`jpeg` with a comment segment naming the frame and the overlay's frame (`FRAME_COMMENT`), after the
+    start marker and the JFIF header, so whatever shows the picture can tell which frame it is
+    (benchmarks/page_frames.py)."""
+    text = FRAME_COMMENT.format(frame=int(frame_id), overlay=-1 if overlay_frame_id is None else int(overlay_frame_id))
+    body = text.encode("ascii")
+    at = 4 + int.from_bytes(jpeg[4:6], "big") if jpeg[2:4] == b"\xff\xe0" else 2  # after SOI (+ APP0)
+    return jpeg[:at] + b"\xff\xfe" + (len(body) + 2).to_bytes(2, "big") + body + jpeg[at:]
+
+
+FRAME_COMMENT = "splineformer frame={frame} overlay={overlay}"  # overlay -1: none
 
 
 def _marks(frame, plane: str, roadmap: Roadmap | None, image_scale: float):

@@ -108,6 +108,29 @@ def to_gray_unit(image: np.ndarray) -> np.ndarray:
     return np.clip(gray, 0.0, 1.0)
 
 
+def _resized(gray: np.ndarray, size_px: int) -> np.ndarray:
+    """(H, W) float32 -> (S, S): area average when shrinking, bilinear when enlarging."""
+    if gray.shape == (size_px, size_px):
+        return gray
+    shrink = gray.shape[0] > size_px or gray.shape[1] > size_px
+    return cv2.resize(gray, (size_px, size_px), interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR)
+
+
+def model_input(image: np.ndarray, size_px: int) -> np.ndarray:
+    """Any supported frame -> the network's (S, S) float32 input in [-1, 1] (ValueError as to_gray_unit).
+
+    A 2-D uint8 or uint16 frame (every live source's) is shrunk before it is scaled: the same numbers
+    (within float rounding) at a sixteenth of the float work for a 1024 frame at 256."""
+    if (isinstance(image, np.ndarray) and image.ndim == 2 and image.dtype in (np.uint8, np.uint16)
+            and min(image.shape) >= 16):
+        low, high = cv2.minMaxLoc(image)[:2]
+        if high > low:
+            full_scale = 255.0 if image.dtype == np.uint8 else 65535.0
+            gray = _resized(image.astype(np.float32), size_px)
+            return gray * np.float32(2.0 / full_scale) - np.float32(1.0)  # (g / full_scale - 0.5) / 0.5
+    return (_resized(to_gray_unit(image), size_px) - 0.5) / 0.5  # any other frame (and the errors)
+
+
 class ShapePredictor:
     """Wraps a SplineFormer in eval mode; thread-unsafe (one inference thread owns it)."""
 
@@ -153,12 +176,7 @@ class ShapePredictor:
 
     def preprocess(self, image: np.ndarray) -> torch.Tensor:
         """(H, W[, C]) frame -> (1, S, S) float32 in [-1, 1]."""
-        gray = to_gray_unit(image)
-        size = self.image_size_px
-        if gray.shape != (size, size):
-            shrink = gray.shape[0] > size or gray.shape[1] > size
-            gray = cv2.resize(gray, (size, size), interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR)
-        return torch.from_numpy((gray - 0.5) / 0.5)[None]
+        return torch.from_numpy(model_input(image, self.image_size_px))[None]
 
     def predict(self, image: np.ndarray, attention: bool = True) -> ShapePrediction:
         return self.predict_batch([image], attention=attention)[0]

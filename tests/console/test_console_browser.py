@@ -19,6 +19,7 @@ pytest.importorskip("playwright.sync_api")
 
 from console_standins import TOY_FACTORIES, wait_for  # noqa: E402
 
+from benchmarks.page_frames import DISPLAYED_FRAMES_JS  # noqa: E402
 from common.paths import STATIC_DIR  # noqa: E402
 from console.app import ConsoleApp, ConsoleConfig  # noqa: E402
 from console.autonomy import STALE_FRAME_STOP  # noqa: E402
@@ -149,19 +150,6 @@ def frame_src(page):
     return line.first.get_attribute("data-frame") if line.count() else None
 
 
-# Every change of the page's frame counter, read on each animation frame (performance.now() ms).
-COUNT_FRAMES_JS = """
-() => {
-  window.__frames = [];
-  let last = null;
-  const tick = () => {
-    const el = document.querySelector('#sf-frame');
-    if (el && el.dataset.frame !== last) { last = el.dataset.frame; window.__frames.push(performance.now()); }
-    requestAnimationFrame(tick);
-  };
-  requestAnimationFrame(tick);
-}
-"""
 VIEWPORT_JS = """() => { const c = [...document.querySelectorAll('canvas')]
     .map(e => e.getBoundingClientRect()).sort((a, b) => b.width * b.height - a.width * a.height)[0];
     return {x: c.left, y: c.top, width: c.width, height: c.height}; }"""
@@ -238,9 +226,14 @@ def test_both_planes_fill_the_viewport_at_480_px_or_more_and_keep_updating(conso
     widths = plane_widths_px(page.screenshot(clip=page.evaluate(VIEWPORT_JS)))
     page.screenshot(path=str(SHOTS / "02b_viewport.png"))
     assert widths[1] >= 480, widths  # the narrower of the two planes
-    page.evaluate(COUNT_FRAMES_JS)
+    page.evaluate(DISPLAYED_FRAMES_JS)
     page.wait_for_timeout(5000)
-    times_ms = page.evaluate("() => window.__frames")
+    shown = page.evaluate("() => window.__sf")  # [ms, live frame, overlay frame] per displayed picture
+    assert all(b[1] >= a[1] for a, b in zip(shown, shown[1:], strict=False)), "a displayed frame went back in time"
+    first_shown = {}
+    for t_ms, live, _ in shown:
+        first_shown.setdefault(live, t_ms)
+    times_ms = sorted(first_shown.values())  # each live frame once
     per_s = (len(times_ms) - 1) / ((times_ms[-1] - times_ms[0]) / 1e3) if len(times_ms) > 2 else 0.0
     record_property("displayed_frames_per_s", round(per_s, 1))
     record_property("plane_widths_px", widths[:2])

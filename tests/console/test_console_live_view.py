@@ -102,6 +102,17 @@ def test_a_large_live_frame_travels_downscaled_with_its_overlay_in_place():
     assert len(green[0]) > 100 and abs(np.median(green[0][:, 1]) - np.median(green[1][:, 1])) <= 1.0
 
 
+def test_every_display_jpeg_names_its_frame_and_its_overlays_frame():
+    """The comment the page-side counter reads (benchmarks/page_frames.py); the picture still decodes."""
+    layout = layout_for([(256, 256), (256, 256)], (1000, 900), 384)
+    older, live = _frame(3, 0.0), _frame(5, 0.1)
+    with_overlay = compose(LiveFrame(live), _result(older), OverlayOptions(), layout, 85)
+    without = compose(LiveFrame(live), None, OverlayOptions(), layout, 85)
+    assert b"splineformer frame=5 overlay=3" in with_overlay[:128]
+    assert b"splineformer frame=5 overlay=-1" in without[:128]
+    assert _decode(with_overlay).shape == (layout.image_px[1], layout.image_px[0], 3)
+
+
 def test_fast_downscale_keeps_a_thin_wire_where_area_averaging_puts_it():
     """Halvings then bilinear (console.overlay.fast_downscale) against OpenCV's area average, on a noisy frame
     with a 1-px dark wire: the same brightness and the wire in the same column, at 768 (one bilinear step)

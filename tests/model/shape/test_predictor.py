@@ -9,7 +9,7 @@ import torch
 
 from model.checkpoint import save_checkpoint
 from model.shape.network import SplineFormer, SplineFormerConfig
-from model.shape.predictor import ShapePrediction, ShapePredictor, to_gray_unit
+from model.shape.predictor import ShapePrediction, ShapePredictor, model_input, to_gray_unit
 from model.shape.synthetic_curves import random_polyline, render_frame
 
 torch.set_num_threads(1)
@@ -108,6 +108,21 @@ def test_batch_matches_single(predictor):
 def test_unusable_frames_raise_clear_errors(bad, message):
     with pytest.raises(ValueError, match=message):
         to_gray_unit(bad)
+    with pytest.raises(ValueError, match=message):
+        model_input(bad, 256)
+
+
+@pytest.mark.parametrize("shape", [(1024, 1024), (700, 513), (200, 300), (256, 256)])
+@pytest.mark.parametrize("dtype", [np.uint8, np.uint16])
+def test_model_input_of_an_integer_frame_equals_scaling_then_resizing(shape, dtype):
+    """The live path shrinks before it scales; the network must see the numbers of the general path."""
+    frame = (np.random.default_rng(3).random(shape) * np.iinfo(dtype).max).astype(dtype)
+    gray = to_gray_unit(frame)
+    shrink = shape[0] > 256 or shape[1] > 256
+    reference = cv2.resize(gray, (256, 256), interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR)
+    fast = model_input(frame, 256)
+    assert fast.shape == (256, 256) and fast.dtype == np.float32
+    np.testing.assert_allclose(fast, (reference - 0.5) / 0.5, atol=1e-6)
 
 
 def test_missing_checkpoint_names_the_file(tmp_path):
