@@ -242,9 +242,7 @@ def wire_truth(mask: np.ndarray, bridge_fraction: float = BRIDGE_FRACTION) -> Wi
             best_path, best_length = path_index, length
     bridges = sum((p, q) in bridged.bridged or (q, p) in bridged.bridged
                   for p, q in zip(best_path[:-1], best_path[1:], strict=False))
-    path = bridged.points[best_path]
-    if _border_distance(path[0], width, height) < _border_distance(path[-1], width, height):
-        path = path[::-1].copy()
+    path = far_end_first(bridged.points[best_path], width, height)
     return WireTruth(width=width, height=height, skeleton_px=bridged.points, path_px=path, bridges=int(bridges))
 
 
@@ -266,6 +264,13 @@ def group_paths(mask: np.ndarray, bridge_fraction: float = BRIDGE_FRACTION, min_
             found.append((length, bridged.points[path_index]))
     found.sort(key=lambda item: -item[0])
     return [path for _, path in found]
+
+
+def far_end_first(path: np.ndarray, width: int, height: int) -> np.ndarray:
+    """The path (K, 2) with the end farther from the frame's border first: the tip (the wire enters at the border)."""
+    if _border_distance(path[0], width, height) < _border_distance(path[-1], width, height):
+        return path[::-1].copy()
+    return path
 
 
 def _border_distance(point: np.ndarray, width: int, height: int) -> float:

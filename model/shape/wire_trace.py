@@ -33,7 +33,7 @@ from common.polyline import arc_lengths
 from model.shape.bspline import MAX_CONTROL_POINTS, SplineFitError, curve_to_tokens, fit_polyline
 from model.shape.field_of_view import edge_distance_px
 from model.shape.line_support import LineImage
-from model.shape.real_truth import group_paths
+from model.shape.real_truth import far_end_first, group_paths
 from model.shape.wire_extend import extend_tip, settle_tip
 
 THRESHOLD = 0.5  # wire probability of a wire cell
@@ -101,7 +101,7 @@ def trace_wire(wire_probability: np.ndarray, tip_heatmap: np.ndarray | None, siz
         if grown is not None:
             (chosen, path_px), enters = grown, True
     if not enters:
-        path_cells, tip_from = _far_end_first(path_cells, cells), "border"
+        path_cells, tip_from = far_end_first(path_cells, cells, cells), "border"
         if tip_heatmap is not None:
             near_start = _mass_near(np.asarray(tip_heatmap, np.float64), path_cells[0])
             near_end = _mass_near(np.asarray(tip_heatmap, np.float64), path_cells[-1])
@@ -166,13 +166,6 @@ def _at(grid: np.ndarray, points_cells: np.ndarray):
     cols = np.clip(pts[..., 0].astype(int), 0, grid.shape[1] - 1)
     rows = np.clip(pts[..., 1].astype(int), 0, grid.shape[0] - 1)
     return grid[rows, cols]
-
-
-def _far_end_first(path_cells: np.ndarray, cells: int) -> np.ndarray:
-    """The path with the end farther from the frame's border first."""
-    def border(p):
-        return min(p[0], p[1], cells - p[0], cells - p[1])
-    return path_cells[::-1].copy() if border(path_cells[0]) < border(path_cells[-1]) else path_cells
 
 
 def _without_specks(mask: np.ndarray) -> np.ndarray:
