@@ -1,7 +1,7 @@
 """End-to-end benchmark of the operator console: ratios measured in one run, on the simulator and on a
 30 frames/s 1024 x 1024 video source (one plane and bi-planar), with the shape model's own rate for scale.
 
-    python -m benchmarks.console [--seconds 20] [--stops 10] [--scenarios sim video biplanar]
+    python -m benchmarks.console [--seconds 20] [--stops 10] [--scenarios sim video biplanar] [--rounds N]
                                  [--video-fps 30] [--video-px 1024] [--checkpoint CKPT] [--policy-checkpoint P]
                                  [--no-browser] [--no-model-bench] [--grbl] [--json]
 
@@ -321,32 +321,88 @@ def model_scale(checkpoint: str | None = None, frames: int = 20, stage_pairs: in
 def run_suite(seconds: float = 20.0, stops: int = 10, scenarios: tuple[str, ...] = SCENARIOS,
               checkpoint: str | None = None, policy_checkpoint: str | None = None, browser: bool = True,
               factories: dict | None = None, display: dict | None = None, video_fps: float = 30.0,
-              video_px: int = 1024, model_bench: bool = True) -> dict:
-    """Every scenario and the model's own rate, in one run; ratios to the source and to the model."""
-    out: dict = {"cpu_count": os.cpu_count(), "load_average_1min_start": os.getloadavg()[0], "scenarios": {}}
+              video_px: int = 1024, model_bench: bool = True, rounds: int = 1) -> dict:
+    """Every scenario and the model's own rate, in one run; ratios to the source and to the model. With
+    `rounds` > 1 the scenarios run that many times in turn, each scenario's numbers are the medians over its
+    rounds (combine_rounds) and `spread` holds their lowest and highest."""
+    if rounds < 1:
+        raise ValueError(f"rounds must be >= 1, got {rounds}")
+    out: dict = {"cpu_count": os.cpu_count(), "load_average_1min_start": os.getloadavg()[0], "scenarios": {},
+                 "rounds": rounds}
     if model_bench:
         out.update(model_scale(checkpoint))
     videos = Path(tempfile.mkdtemp(prefix="bench-video-"))
+    every: dict[str, list[dict]] = {name: [] for name in scenarios}
     try:
+        sources = {}
         for name in scenarios:
             if name == "sim":
-                source = "sim"
+                sources[name] = "sim"
             else:
                 folder = videos / name
                 folder.mkdir()
-                source = make_video(folder, ("ap",) if name == "video" else ("ap", "lat"), video_fps, video_px)
-            result = run(seconds, stops, checkpoint, policy_checkpoint, browser=browser, factories=factories,
-                         display=display, source=source)
-            if name != "sim":
-                result["source_nominal_fps"] = video_fps
-                result["source_size_px"] = video_px
-            bench_fps = out.get("splineformer_bench_fps_one_plane")
-            result["overlay_results_per_bench_fps"] = result["overlay_results_per_s"] / bench_fps if bench_fps else None
-            out["scenarios"][name] = result
+                sources[name] = make_video(folder, ("ap",) if name == "video" else ("ap", "lat"), video_fps, video_px)
+        for _ in range(rounds):  # in turn, so a slow spell of the host falls on every scenario alike
+            for name in scenarios:
+                result = run(seconds, stops, checkpoint, policy_checkpoint, browser=browser, factories=factories,
+                             display=display, source=sources[name])
+                if name != "sim":
+                    result["source_nominal_fps"] = video_fps
+                    result["source_size_px"] = video_px
+                bench_fps = out.get("splineformer_bench_fps_one_plane")
+                result["overlay_results_per_bench_fps"] = (result["overlay_results_per_s"] / bench_fps if bench_fps
+                                                           else None)
+                every[name].append(result)
     finally:
         shutil.rmtree(videos, ignore_errors=True)
+    for name, results in every.items():
+        out["scenarios"][name] = combine_rounds(results) if rounds > 1 else results[0]
+    if rounds > 1:
+        out["spread"] = {name: round_spread(results) for name, results in every.items()}
     out["load_average_1min_end"] = os.getloadavg()[0]
     return out
+
+
+def _median_or_none(values: list) -> float | None:
+    values = [v for v in values if isinstance(v, (int, float)) and not isinstance(v, bool)]
+    return float(np.median(values)) if values else None
+
+
+def combine_rounds(results: list[dict]) -> dict:
+    """One scenario's rounds -> one result: every number of the table (TABLE_ROWS) and every process's cores
+    the median over the rounds (a p50/p95/max entry field by field); the rest from the last round."""
+    combined = dict(results[-1])
+    for _, key, _ in TABLE_ROWS:
+        values = [r.get(key) for r in results]
+        if all(isinstance(v, dict) for v in values):
+            fields = set().union(*values) - {"n"}
+            combined[key] = {f: _median_or_none([v.get(f) for v in values]) for f in fields}
+            combined[key]["n"] = sum(int(v.get("n") or 0) for v in values)
+        else:
+            combined[key] = _median_or_none(values)
+    roles = set().union(*(r.get("cpu_cores_by_role", {}) for r in results))
+    combined["cpu_cores_by_role"] = {role: _median_or_none([r.get("cpu_cores_by_role", {}).get(role)
+                                                            for r in results]) for role in roles}
+    return combined
+
+
+SPREAD_KEYS = (  # issue 21's targets: (key, field of a p50/p95/max entry or None, label)
+    ("browser_live_per_source_frame", None, "displayed / source frames"),
+    ("overlay_results_per_s", None, "overlays/s"),
+    ("live_frame_to_browser_ms", "p95", "live frame -> browser p95 ms"),
+    ("overlay_frame_to_browser_ms", "p95", "overlay frame -> browser p95 ms"))
+
+
+def round_spread(results: list[dict]) -> dict:
+    """key -> [lowest, highest] over the rounds of the numbers issue 21 sets targets for (p95 for latencies)."""
+    spread = {}
+    for key, field, _ in SPREAD_KEYS:
+        values = [r.get(key) for r in results]
+        values = [v.get(field) if field and isinstance(v, dict) else v for v in values]
+        values = [float(v) for v in values if isinstance(v, (int, float))]
+        if values:
+            spread[key] = [min(values), max(values)]
+    return spread
 
 
 def run_grbl_stop(stops: int = 10) -> dict:
@@ -469,6 +525,13 @@ def format_table(out: dict) -> str:
     for role in roles:
         lines.append(f"cores: {role}".ljust(width) + "".join(
             _cell(out["scenarios"][n].get("cpu_cores_by_role", {}).get(role), 2).rjust(18) for n in names))
+    if out.get("rounds", 1) > 1:
+        lines.insert(1, f"each number: the median over {out['rounds']} rounds; lowest - highest below")
+        for key, _, label in SPREAD_KEYS:
+            cells = [out["spread"][n].get(key) for n in names]
+            lines.append(f"  range: {label}".ljust(width) + "".join(
+                ("n/a" if c is None else f"{c[0]:.{2 if c[1] < 10 else 0}f}-{c[1]:.{2 if c[1] < 10 else 0}f}").rjust(18)
+                for c in cells))
     missing = [n for n in names if out["scenarios"][n].get("live_counters") is None]
     if missing:
         lines.append(f"(no live-view counters in this console for {', '.join(missing)}: "
@@ -492,6 +555,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--jpeg-quality", type=int, default=None, help="browser JPEG quality (default: the console's)")
     parser.add_argument("--grbl", action="store_true",
                         help="also time STOP on the GRBL path (fake GRBL 1.1 board on a pseudo-terminal)")
+    parser.add_argument("--rounds", type=int, default=1,
+                        help="run the scenarios this many times in turn and report medians and ranges (default 1)")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     args = parser.parse_args(argv)
     if not args.no_browser and not Path(CHROMIUM).exists():
@@ -504,7 +569,7 @@ def main(argv: list[str] | None = None) -> int:
         with contextlib.redirect_stdout(sys.stderr) if args.json else contextlib.nullcontext():
             out = run_suite(args.seconds, args.stops, tuple(args.scenarios), args.checkpoint, args.policy_checkpoint,
                             browser=not args.no_browser, display=display, video_fps=args.video_fps,
-                            video_px=args.video_px, model_bench=not args.no_model_bench)
+                            video_px=args.video_px, model_bench=not args.no_model_bench, rounds=args.rounds)
             if args.grbl:
                 out.update(run_grbl_stop(args.stops))
     except (RuntimeError, FileNotFoundError, ValueError, OSError) as error:

@@ -9,7 +9,15 @@ import os
 
 from console_standins import TOY_FACTORIES
 
-from benchmarks.console import SCENARIOS, TABLE_ROWS, format_table, model_scale, run_suite
+from benchmarks.console import (
+    SCENARIOS,
+    TABLE_ROWS,
+    combine_rounds,
+    format_table,
+    model_scale,
+    round_spread,
+    run_suite,
+)
 from model.shape.bench import STAGES
 
 os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
@@ -52,3 +60,29 @@ def test_model_scale_reports_the_one_plane_bench_rate_and_every_stage_float_and_
     for name in ("float", "fast", "ratio"):
         assert set(out["model_stages_ms"][name]) == set(STAGES)
         assert all(value > 0 for value in out["model_stages_ms"][name].values())
+
+
+def test_rounds_combine_into_medians_field_by_field_with_their_range():
+    rounds = [{"overlay_results_per_s": v, "browser_live_per_source_frame": d, "source": "sim",
+               "live_frame_to_browser_ms": {"median": m, "p95": p, "max": p + 10, "n": 100},
+               "cpu_cores_by_role": {"browser": c}}
+              for v, d, m, p, c in ((10.0, 0.8, 40.0, 120.0, 0.9), (16.0, 0.9, 30.0, 80.0, 0.7),
+                                    (12.0, 0.95, 35.0, 100.0, 0.8))]
+    combined = combine_rounds(rounds)
+    assert combined["overlay_results_per_s"] == 12.0 and combined["browser_live_per_source_frame"] == 0.9
+    assert combined["live_frame_to_browser_ms"] == {"median": 35.0, "p95": 100.0, "max": 110.0, "n": 300}
+    assert combined["cpu_cores_by_role"] == {"browser": 0.8} and combined["source"] == "sim"
+    assert combined["source_fps"] is None  # a number no round had
+    spread = round_spread(rounds)
+    assert spread["overlay_results_per_s"] == [10.0, 16.0]
+    assert spread["live_frame_to_browser_ms"] == [80.0, 120.0]  # the p95s
+    assert "overlay_frame_to_browser_ms" not in spread
+
+
+def test_suite_in_two_rounds_reports_medians_and_ranges():
+    out = run_suite(seconds=1.0, stops=1, scenarios=("sim",), browser=False, factories=TOY_FACTORIES,
+                    model_bench=False, rounds=2)
+    assert out["rounds"] == 2 and out["scenarios"]["sim"]["overlay_results_per_s"] > 0
+    low, high = out["spread"]["sim"]["overlay_results_per_s"]
+    assert low <= out["scenarios"]["sim"]["overlay_results_per_s"] <= high
+    assert "median over 2 rounds" in format_table(out)
