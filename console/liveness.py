@@ -179,8 +179,9 @@ def watch_controller(app: ConsoleApp) -> None:
         return
     if connection not in _stalled_connections:
         _stalled_connections.add(connection)
-        shown = "closed" if waited_s == float("inf") else f"no answer for {waited_s:.1f} s"
-        reason = f"controlling browser lost ({shown})"
+        # Closed: the event viser's disconnect callback reports too, with the same words whichever runs first.
+        reason = ("controlling browser disconnected" if waited_s == float("inf")
+                  else f"controlling browser lost (no answer for {waited_s:.1f} s)")
         app.modes.fault(reason)
         app._put(app.channels.commands, HaltRobot(reason))
         app._warn(f"the {reason}: motion stopped")

@@ -364,10 +364,7 @@ def test_controlling_browser_leaving_stops_autonomy(console, pages):
     engage_autonomy(console, page)
     page.context.close()
     wait_for(lambda: console.modes.mode is Mode.IDLE, 10, "autonomy to stop")
-    # Whichever sees it first: viser's disconnect callback ("... disconnected") or the liveness watchdog finding
-    # the connection closed ("... lost (closed)"); both stop the robot.
-    reason = console.modes.reason
-    assert "controlling browser" in reason and ("disconnected" in reason or "lost (closed)" in reason), reason
+    assert "disconnected" in console.modes.reason
     viewer = pages["b"]
     button(viewer, "Take control").wait_for(timeout=10000)
     button(viewer, "Take control").click()

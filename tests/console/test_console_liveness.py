@@ -236,9 +236,7 @@ def test_a_clean_disconnect_of_the_controlling_browser_in_teleop_halts_the_robot
     closed_s = time.monotonic()
     ws.close()
     wait_for(lambda: app.modes.mode is Mode.IDLE, 5, "TELEOP to end")
-    # viser's disconnect callback or the watchdog finding the connection closed, whichever runs first
-    reason = app.modes.reason
-    assert "controlling browser disconnected" in reason or "controlling browser lost (closed)" in reason, reason
+    assert "controlling browser disconnected" in app.modes.reason
     wait_for(lambda: app.latest_status.halts > halts_before, 5, "the halt to reach the control loop")
     assert app.latest_status.halted_s - closed_s < 1.0
     halted_s = app.latest_status.halted_s
