@@ -505,6 +505,14 @@ TABLE_ROWS = (  # (label, key, digits)
 )
 
 
+def _range_cell(low_high: list[float] | None) -> str:
+    """[lowest, highest] as "0.82-0.92" for ratios, "13-15" for rates and milliseconds."""
+    if low_high is None:
+        return "n/a"
+    digits = 2 if low_high[1] < 10 else 0
+    return f"{low_high[0]:.{digits}f}-{low_high[1]:.{digits}f}"
+
+
 def format_table(out: dict) -> str:
     """The suite's report as a text table: one column per scenario."""
     names = list(out["scenarios"])
@@ -529,9 +537,7 @@ def format_table(out: dict) -> str:
         lines.insert(1, f"each number: the median over {out['rounds']} rounds; lowest - highest below")
         for key, _, label in SPREAD_KEYS:
             cells = [out["spread"][n].get(key) for n in names]
-            lines.append(f"  range: {label}".ljust(width) + "".join(
-                ("n/a" if c is None else f"{c[0]:.{2 if c[1] < 10 else 0}f}-{c[1]:.{2 if c[1] < 10 else 0}f}").rjust(18)
-                for c in cells))
+            lines.append(f"  range: {label}".ljust(width) + "".join(_range_cell(c).rjust(18) for c in cells))
     missing = [n for n in names if out["scenarios"][n].get("live_counters") is None]
     if missing:
         lines.append(f"(no live-view counters in this console for {', '.join(missing)}: "

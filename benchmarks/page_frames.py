@@ -11,6 +11,10 @@ the page drawing 60 frames a second and take CPU from what it measures.
 
 from __future__ import annotations
 
+from console.gui.frame_view import FRAME_COMMENT
+
+_COMMENT_PATTERN = FRAME_COMMENT.format(frame=r"(\d+)", overlay=r"(-?\d+)")  # the JPEG comment, as a JS regex
+
 DISPLAYED_FRAMES_JS = r"""
 () => {
   window.__sf = [];
@@ -21,7 +25,7 @@ DISPLAYED_FRAMES_JS = r"""
     const url = create(obj);
     if (obj instanceof Blob && obj.type === 'image/jpeg') {
       obj.slice(0, 128).arrayBuffer().then((buf) => {
-        const m = /splineformer frame=(\d+) overlay=(-?\d+)/.exec(String.fromCharCode(...new Uint8Array(buf)));
+        const m = /COMMENT_PATTERN/.exec(String.fromCharCode(...new Uint8Array(buf)));
         if (!m) return;
         const id = [Number(m[1]), Number(m[2])];
         if (loaded.has(url)) note(url, loaded.get(url), id); else ids.set(url, id);
@@ -38,4 +42,4 @@ DISPLAYED_FRAMES_JS = r"""
     if (loaded.size > 256) loaded.delete(loaded.keys().next().value);
   }, true);
 }
-"""
+""".replace("COMMENT_PATTERN", _COMMENT_PATTERN)
