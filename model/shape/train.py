@@ -20,6 +20,10 @@ rotations by multiples of 90 degrees and flips, applied to the frame, its tokens
 neither run nor changed; the "real" augmentation also zooms into 40 % of the frames, augment.zoom_crops), about
 half the time a step: what the real preset needs, whose curve comes from the wire map
 (model/shape/wire_trace.py). It is validated on the wire maps' Dice and the CNN's tip.
+
+`--init CKPT --set tip_channels=N` with N wider than the checkpoint's tip CNN starts from that checkpoint widened
+(model/shape/widen.py: the same outputs to start with); other `--set` fields are ignored with `--init`, whose
+network is the checkpoint's own.
 """
 
 from __future__ import annotations
@@ -51,6 +55,7 @@ from model.shape.frame_cache import FrameCache, load_frame_cache, split_videos
 from model.shape.loss import LossWeights, spline_loss, tip_and_wire_loss, wire_target_maps
 from model.shape.network import CONFIGS, SplineFormer
 from model.shape.unet import UNet, UNetConfig, segmentation_loss, target_masks
+from model.shape.widen import widen_tip
 
 
 @dataclass(frozen=True)
@@ -311,6 +316,9 @@ def train(config: TrainConfig, resume: bool = False, progress: bool = True, init
         model, _ = load_checkpoint(out / "last.safetensors" if resume else init)
         if config.model != ("unet" if type(model).__name__ == "UNet" else "splineformer"):
             raise ValueError(f"checkpoint {init or out / 'last.safetensors'} does not hold a {config.model} model")
+        wider = config.overrides.get("tip_channels")
+        if init and not resume and wider is not None and int(wider) != model.config.tip_channels:
+            model = widen_tip(model, int(wider))  # the same outputs to start with (model/shape/widen.py)
     else:
         model = build_model(config)
     mcfg = model.config

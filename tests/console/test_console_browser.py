@@ -104,6 +104,43 @@ def pages():
     return {}
 
 
+def open_unlocked(console, browser, role_text: str):
+    """A new page of the console, unlocked, once it shows `role_text` ("This browser holds control." or
+    "View only")."""
+    page = browser()
+    page.goto(f"http://127.0.0.1:{console.port}")
+    button(page, "Unlock").wait_for(timeout=30000)
+    unlock(page, PASSCODE)
+    page.get_by_text(role_text).first.wait_for(timeout=10000)
+    return page
+
+
+@pytest.fixture
+def controlling_page(console, browser, pages):
+    """Page "a", the browser that holds control, as the tests before left it. A test run on its own (`-k`)
+    opens and unlocks one first and pushes the wire into view as the teleop test does (at the access the
+    shape model cannot see it, and autonomy is refused)."""
+    if "a" not in pages:
+        page = pages["a"] = open_unlocked(console, browser, "This browser holds control.")
+        button(page, "TELEOP").click()
+        wait_for(lambda: mode_shown(page) == "TELEOP", 10, "TELEOP shown")
+        button(page, "Advance").hover()
+        page.mouse.down()
+        page.wait_for_timeout(2500)
+        page.mouse.up()
+        button(page, "IDLE (hold still)").click()
+        wait_for(lambda: mode_shown(page) == "IDLE", 10, "IDLE shown")
+    return pages["a"]
+
+
+@pytest.fixture
+def watching_page(console, browser, pages, controlling_page):
+    """Page "b", a second unlocked browser that watches; opened here when no test before did."""
+    if "b" not in pages:
+        pages["b"] = open_unlocked(console, browser, "View only")
+    return pages["b"]
+
+
 def button(page, name):
     return page.get_by_role("button", name=name, exact=True).first  # STOP is shown twice
 
@@ -217,10 +254,10 @@ def test_unlocked_browser_holds_control_and_frames_update(console, pages):
     page.screenshot(path=str(SHOTS / "02_unlocked.png"))
 
 
-def test_both_planes_fill_the_viewport_at_480_px_or_more_and_keep_updating(console, pages, record_property):
+def test_both_planes_fill_the_viewport_at_480_px_or_more_and_keep_updating(console, controlling_page, record_property):
     """The Done-when check of issue 21 in a 1400x900 window: each plane >= 480 px wide on screen, and the
     displayed frames per second (reported; asserted only >= 5/s, which a loaded 2-core machine still makes)."""
-    page = pages["a"]
+    page = controlling_page
     wait_for(lambda: len(plane_widths_px(page.screenshot(clip=page.evaluate(VIEWPORT_JS)))) >= 2, 20,
              "both planes in the viewport")
     widths = plane_widths_px(page.screenshot(clip=page.evaluate(VIEWPORT_JS)))
@@ -241,8 +278,8 @@ def test_both_planes_fill_the_viewport_at_480_px_or_more_and_keep_updating(conso
     assert per_s >= 5.0, per_s
 
 
-def test_teleop_hold_to_jog_advances_the_wire(console, pages):
-    page = pages["a"]
+def test_teleop_hold_to_jog_advances_the_wire(console, controlling_page):
+    page = controlling_page
     button(page, "TELEOP").click()
     wait_for(lambda: mode_shown(page) == "TELEOP", 10, "TELEOP shown")
     before = console.latest_status.advance_mm
@@ -255,7 +292,7 @@ def test_teleop_hold_to_jog_advances_the_wire(console, pages):
     assert any(s.applied_source == "operator" for s in list(console.status_history))
 
 
-def test_second_browser_watches_with_its_controls_disabled(console, browser, pages):
+def test_second_browser_watches_with_its_controls_disabled(console, browser, pages, controlling_page):
     """The page side of view-only: frames, "View only", every control disabled. A disabled button sends nothing,
     so the server's own refusal is tested with a raw websocket client (test_console_access.py)."""
     viewer = browser()
@@ -272,8 +309,8 @@ def test_second_browser_watches_with_its_controls_disabled(console, browser, pag
     viewer.screenshot(path=str(SHOTS / "03_viewer.png"))
 
 
-def test_autonomous_moves_the_simulated_wire(console, pages):
-    page = pages["a"]
+def test_autonomous_moves_the_simulated_wire(console, controlling_page):
+    page = controlling_page
     start = console.latest_status
     engage_autonomy(console, page)  # clicks again if a loaded machine's frame made the console refuse
     wait_for(lambda: mode_shown(page) == "AUTONOMOUS", 10, "AUTONOMOUS shown")
@@ -292,10 +329,10 @@ def test_autonomous_moves_the_simulated_wire(console, pages):
     page.screenshot(path=str(SHOTS / "04_autonomous.png"))
 
 
-def test_jog_during_autonomy_hands_over_to_the_operator_at_once(console, pages):
+def test_jog_during_autonomy_hands_over_to_the_operator_at_once(console, controlling_page):
     """Human override: holding a jog button while the policy drives switches to TELEOP on the first
     callback, the policy's moves stop, and the operator's jog drives the wire."""
-    page = pages["a"]
+    page = controlling_page
     for _ in range(3):
         engage_autonomy(console, page)
         wait_for(lambda: any(s.applied_source == "policy" for s in list(console.status_history)[-20:]), 20,
@@ -323,8 +360,8 @@ def test_jog_during_autonomy_hands_over_to_the_operator_at_once(console, pages):
     page.screenshot(path=str(SHOTS / "04b_override.png"))
 
 
-def test_stop_stops_within_one_tick_and_latches(console, pages):
-    page = pages["a"]
+def test_stop_stops_within_one_tick_and_latches(console, controlling_page):
+    page = controlling_page
     for _ in range(3):
         engage_autonomy(console, page, "autonomy again")
         since = len(console.transitions_seen)
@@ -359,13 +396,13 @@ def test_stop_stops_within_one_tick_and_latches(console, pages):
     assert not console.channels.stop_event.is_set()
 
 
-def test_controlling_browser_leaving_stops_autonomy(console, pages):
-    page = pages["a"]
+def test_controlling_browser_leaving_stops_autonomy(console, controlling_page, watching_page):
+    page = controlling_page
     engage_autonomy(console, page)
     page.context.close()
     wait_for(lambda: console.modes.mode is Mode.IDLE, 10, "autonomy to stop")
     assert "disconnected" in console.modes.reason
-    viewer = pages["b"]
+    viewer = watching_page
     button(viewer, "Take control").wait_for(timeout=10000)
     button(viewer, "Take control").click()
     viewer.get_by_text("This browser holds control.").first.wait_for(timeout=10000)
