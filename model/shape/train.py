@@ -317,7 +317,8 @@ def train(config: TrainConfig, resume: bool = False, progress: bool = True, init
         if config.model != ("unet" if type(model).__name__ == "UNet" else "splineformer"):
             raise ValueError(f"checkpoint {init or out / 'last.safetensors'} does not hold a {config.model} model")
         wider = config.overrides.get("tip_channels")
-        if init and not resume and wider is not None and int(wider) != model.config.tip_channels:
+        if init and not resume and config.model == "splineformer" and wider is not None \
+                and int(wider) != model.config.tip_channels:
             model = widen_tip(model, int(wider))  # the same outputs to start with (model/shape/widen.py)
     else:
         model = build_model(config)

@@ -37,13 +37,12 @@ def widen_tip(model: SplineFormer, channels: int) -> SplineFormer:
             state[name] = old.clone()
             continue
         value = new.clone()
-        out_index = torch.arange(old.shape[0])
+        n_out = old.shape[0]
         if value.dim() == 1:  # biases, batch-norm weights and statistics: per output channel
-            value[out_index] = old
+            value[:n_out] = old
         else:  # conv (out, in, k, k) or linear (out, in) weights
-            in_index = _input_index(name, old.shape[1], old_c, channels)
-            value[out_index] = 0.0  # old outputs see no new inputs
-            value[out_index[:, None], in_index[None, :]] = old
+            value[:n_out] = 0.0  # old outputs see no new inputs
+            value[:n_out, _input_index(name, old.shape[1], old_c, channels)] = old
         state[name] = value
     wide.load_state_dict(state)
     return wide.train(model.training)

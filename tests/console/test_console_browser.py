@@ -124,10 +124,7 @@ def controlling_page(console, browser, pages):
         page = pages["a"] = open_unlocked(console, browser, "This browser holds control.")
         button(page, "TELEOP").click()
         wait_for(lambda: mode_shown(page) == "TELEOP", 10, "TELEOP shown")
-        button(page, "Advance").hover()
-        page.mouse.down()
-        page.wait_for_timeout(2500)
-        page.mouse.up()
+        hold(page, "Advance", 2500)
         button(page, "IDLE (hold still)").click()
         wait_for(lambda: mode_shown(page) == "IDLE", 10, "IDLE shown")
     return pages["a"]
@@ -143,6 +140,14 @@ def watching_page(console, browser, pages, controlling_page):
 
 def button(page, name):
     return page.get_by_role("button", name=name, exact=True).first  # STOP is shown twice
+
+
+def hold(page, name: str, ms: int) -> None:
+    """Press and hold a button with the mouse for `ms` milliseconds (the jog buttons move while held)."""
+    button(page, name).hover()
+    page.mouse.down()
+    page.wait_for_timeout(ms)
+    page.mouse.up()
 
 
 def mode_shown(page) -> str:
@@ -283,11 +288,7 @@ def test_teleop_hold_to_jog_advances_the_wire(console, controlling_page):
     button(page, "TELEOP").click()
     wait_for(lambda: mode_shown(page) == "TELEOP", 10, "TELEOP shown")
     before = console.latest_status.advance_mm
-    advance = button(page, "Advance")
-    advance.hover()
-    page.mouse.down()
-    page.wait_for_timeout(1500)
-    page.mouse.up()
+    hold(page, "Advance", 1500)
     wait_for(lambda: console.latest_status.advance_mm > before + 2.0, 10, "the wire to advance")
     assert any(s.applied_source == "operator" for s in list(console.status_history))
 
@@ -295,12 +296,7 @@ def test_teleop_hold_to_jog_advances_the_wire(console, controlling_page):
 def test_second_browser_watches_with_its_controls_disabled(console, browser, pages, controlling_page):
     """The page side of view-only: frames, "View only", every control disabled. A disabled button sends nothing,
     so the server's own refusal is tested with a raw websocket client (test_console_access.py)."""
-    viewer = browser()
-    pages["b"] = viewer
-    viewer.goto(f"http://127.0.0.1:{console.port}")
-    button(viewer, "Unlock").wait_for(timeout=30000)
-    unlock(viewer, PASSCODE)
-    viewer.get_by_text("View only").first.wait_for(timeout=10000)
+    viewer = pages["b"] = open_unlocked(console, browser, "View only")
     wait_for(lambda: frame_src(viewer) is not None, 20, "frames in the watching browser")
     for label in ("TELEOP", "AUTONOMOUS", "IDLE (hold still)", "Reset stop", "Advance", "Retract", "Rotate CCW",
                   "Rotate CW"):
