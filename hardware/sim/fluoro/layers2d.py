@@ -81,6 +81,17 @@ def add_shell_tube(att: np.ndarray, points_px: np.ndarray, outer_radius_px: floa
     att[y0:y0 + d.shape[0], x0:x0 + d.shape[1]] += (2.0 / max(1.0, r_out)) * chord.astype(np.float32)
 
 
+def add_lumen(att: np.ndarray, points_px: np.ndarray, radius_px: float, density_per_px: float) -> None:
+    """A filled lumen (contrast, water): `density_per_px` times the chord through it, in px."""
+    found = _distance_to_path(att.shape, points_px, radius_px)
+    if found is None:
+        return
+    d, (x0, y0) = found
+    d = np.minimum(d, np.float32(radius_px + 1.0))
+    chord = 2.0 * np.sqrt(np.clip(float(radius_px) ** 2 - d * d, 0.0, None))
+    att[y0:y0 + d.shape[0], x0:x0 + d.shape[1]] += (float(density_per_px) * chord).astype(np.float32)
+
+
 def add_line(att: np.ndarray, points_px: np.ndarray, width_px: float, attenuation: float,
              supersample: int = 2) -> None:
     """An anti-aliased dark line of sub-pixel to a few pixels width (`attenuation` at full coverage)."""

@@ -29,10 +29,11 @@ class RealismConfig:
     phantom_tube_diameter_px: Range = (14.0, 150.0)
     phantom_wall_fraction: Range = (0.06, 0.2)  # wall thickness / radius
     phantom_density: Range = (0.04, 0.25)  # attenuation of a wall chord one radius long
+    phantom_water: Range = (0.0, 0.0)  # water in the vessel tree's tubes: lumen density / wall density
     tank_edges: tuple[int, int] = (0, 3)  # straight water-tank / box edges
     screws: tuple[int, int] = (0, 3)
     ruler_probability: float = 0.25
-    contrast_probability: float = 0.3  # lumen filled with contrast (patient) or water/contrast (phantom)
+    contrast_probability: float = 0.3  # a view shows contrast in the lumen when its episode has contrast
     # Distractors (both scenes).
     catheters: tuple[int, int] = (0, 2)  # catheters and sheaths: tubes 4-10 px wide
     leads: tuple[int, int] = (0, 3)  # ECG leads: thin lines like the wire, from the border
@@ -54,6 +55,12 @@ class RealismConfig:
     overlay_probability: float = 0.3
     overlay_lines: tuple[int, int] = (1, 3)
     overlay_line_px: Range = (1.0, 4.0)
+    # Exported frames whose burned-in lines were removed by inpainting: straight strips across the frame
+    # refilled from their borders, so the wire and the tube walls break there (the ground truth stays whole).
+    inpainted_probability: float = 0.0
+    inpainted_strips: tuple[int, int] = (1, 4)
+    inpainted_strip_px: Range = (2.0, 12.0)  # strip width at 1024
+    inpainted_angle_deg: float = 5.0  # strips run within +-this of horizontal
     # Imaging chain (per episode, jittered per frame).
     dose_photons: Range = (80.0, 10000.0)  # mean photons per pixel of a 1024 frame (log-uniform)
     noise_reduction_probability: float = 0.4  # the system's spatial noise filter: smooth, low-noise frames
@@ -64,6 +71,9 @@ class RealismConfig:
     window_low_pct: Range = (0.0, 3.0)  # display window: these percentiles of the frame -> black / white
     window_high_pct: Range = (97.0, 100.0)
     vignette: Range = (0.0, 0.45)
+    edge_enhance_probability: float = 0.0  # the system's unsharp mask: dark rims inside every dark edge
+    edge_enhance_px: Range = (2.0, 10.0)  # its Gaussian sigma at 1024
+    edge_enhance_amount: Range = (0.3, 1.5)  # gray + amount x (gray - blurred gray)
     circle_probability: float = 0.7  # a round detector field, black outside
     circle_radius: Range = (0.44, 0.56)  # radius / frame side
     bit_depths: tuple[int, ...] = (8, 8, 12, 16)  # drawn uniformly; 12-bit values are stored << 4 in uint16

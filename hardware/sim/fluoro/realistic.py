@@ -16,7 +16,8 @@ round detector field, beside other thin dark lines. This renderer draws, per epi
 - **imaging**: dose (quantum noise), electronic noise, blur, the system's noise filter, display window and gamma, vignetting, a round
   detector field with black outside, 8/12/16-bit output, JPEG compression;
 - **what real frames add**: a wire seen in dashes (hidden or burnt out in stretches; its ground truth stays
-  whole) and burned-in display graphics (bright straight lines with dark specks, text) of exported frames.
+  whole), burned-in display graphics (bright straight lines with dark specks, text) of exported frames, the
+  strips where such graphics were removed by inpainting, and the system's edge enhancement (unsharp mask).
 
 Frames are rendered at `render_size_px` (1024, the size of a real capture) and reduced to the dataset size
 with the same area filter the shape model's preprocessing uses. A share of frames has no wire at all (the
@@ -41,6 +42,7 @@ from hardware.sim.fluoro.realism_config import RealismConfig
 from hardware.sim.fluoro.realistic_scene import (
     burned_in_overlay,
     distractors,
+    inpainted_strips,
     phantom_layers,
     posed_view,
     projected_vessels,
@@ -61,6 +63,7 @@ class _ViewScene:
     inside_sample: tuple | None = None  # indices of ~20k pixels inside the detector field (display window)
     median_attenuation: float = 0.0
     overlay: tuple[np.ndarray, np.ndarray] | None = None  # burned-in graphics: (brightness floor, speck gain), (S, S)
+    inpainted: np.ndarray | None = None  # (S, S) uint8, 255 where removed graphics were refilled
 
 
 def _inside_field(p: np.ndarray, size_px: int, circle: tuple[float, float, float] | None) -> np.ndarray:
@@ -155,7 +158,7 @@ class RealisticRenderer:
             att = cv2.resize(base, (size, size), interpolation=cv2.INTER_LINEAR)
             lumen = np.zeros_like(att)
             for pts, r in projected_vessels(self.tree, view):  # contrast in the lumen: a filled tube per vessel
-                layers2d.add_shell_tube(lumen, pts, r, r, 0.0, lumen_density=1.0)
+                layers2d.add_lumen(lumen, pts, r, 1.0)
         distractors(att, scene, rng, cfg)
         circle = None
         if rng.random() < cfg.circle_probability:
@@ -181,6 +184,8 @@ class RealisticRenderer:
             if rng.random() < cfg.noise_reduction_probability else 0.0,
             "dashes": (uniform(rng, cfg.wire_dash_px) * size / 1024, uniform(rng, cfg.wire_gap_px) * size / 1024)
             if rng.random() < cfg.wire_gap_probability else None,
+            "edge_enhance": (uniform(rng, cfg.edge_enhance_px) * size / 1024, uniform(rng, cfg.edge_enhance_amount))
+            if cfg.edge_enhance_probability > 0 and rng.random() < cfg.edge_enhance_probability else None,
         }
         overlay = burned_in_overlay(size, rng, cfg) if rng.random() < cfg.overlay_probability else None
         yy, xx = np.mgrid[0:size, 0:size].astype(np.float32) + 0.5
@@ -195,8 +200,14 @@ class RealisticRenderer:
             gain *= np.clip((r - dist) / 3.0, 0.0, 1.0)
         rows, cols = np.nonzero(dist <= r)
         pick = rng.choice(len(rows), size=min(len(rows), 20000), replace=False)
+        # Drawn last, and nothing when off, nothing so the frames of an older config's seed stay the same.
+        inpainted = inpainted_strips(size, rng, cfg) \
+            if cfg.inpainted_probability > 0 and rng.random() < cfg.inpainted_probability else None
+        if rng.random() >= cfg.contrast_probability:
+            lumen = None  # this view shows no contrast even in an episode with contrast
         return _ViewScene(view, scene, att, lumen, circle, imaging, gain.astype(np.float32),
-                          (rows[pick], cols[pick]), float(np.median(att[rows[pick], cols[pick]])), overlay)
+                          (rows[pick], cols[pick]), float(np.median(att[rows[pick], cols[pick]])), overlay,
+                          inpainted)
 
     def render(self, wire_mm: np.ndarray, contrast: bool, rng: np.random.Generator, params=None,
                views: Sequence[str] | None = None) -> dict[str, RenderedView]:
@@ -261,11 +272,17 @@ class RealisticRenderer:
         gray = (log - np.float32(low)) * np.float32(1.0 / max(1e-3, high - low))
         np.clip(gray, 1e-6, 1.0, out=gray)
         gray = cv2.pow(gray, float(im["gamma"]))
+        if im.get("edge_enhance") is not None:
+            sigma, amount = im["edge_enhance"]
+            gray = cv2.addWeighted(gray, 1.0 + amount, cv2.GaussianBlur(gray, (0, 0), sigma), -amount, 0.0)
+            np.clip(gray, 0.0, 1.0, out=gray)
         gray *= scene.field_gain
         if scene.overlay is not None:
             bright, specks = scene.overlay
             np.maximum(gray, bright, out=gray)
             gray *= specks
+        if scene.inpainted is not None:
+            gray = cv2.inpaint(gray, scene.inpainted, 3, cv2.INPAINT_NS)  # (Telea misreads float frames in [0, 1])
         bits = im["bits"]
         if bits == 8:
             out = np.round(gray * 255.0).astype(np.uint8)

@@ -70,11 +70,12 @@ def phantom_layers(att: np.ndarray, tree: VesselTree, view: ViewGeometry, rng: n
     lumen = np.zeros_like(att)
     wall = uniform(rng, config.phantom_wall_fraction)
     density = uniform(rng, config.phantom_density)
+    water = density * uniform(rng, config.phantom_water) if config.phantom_water[1] > 0 else 0.0  # no draw: old seeds keep their frames
     for pts, radius_px in projected_vessels(tree, view):
         # The wall outside the lumen: outer radius = lumen radius / (1 - wall fraction).
         outer = radius_px / max(0.5, 1.0 - wall)
-        layers2d.add_shell_tube(att, pts, outer, outer - radius_px, density)
-        layers2d.add_shell_tube(lumen, pts, radius_px, radius_px, 0.0, lumen_density=1.0)
+        layers2d.add_shell_tube(att, pts, outer, outer - radius_px, density, lumen_density=water)
+        layers2d.add_lumen(lumen, pts, radius_px, 1.0)
     for _ in range(count(rng, config.phantom_tubes)):
         start, heading = layers2d.border_start(rng, size, margin_px=20)
         diameter = float(np.exp(rng.uniform(*np.log(config.phantom_tube_diameter_px))))
@@ -129,6 +130,19 @@ def distractors(att: np.ndarray, scene: str, rng: np.random.Generator, config: R
     for _ in range(count(rng, config.markers)):
         layers2d.add_disc(att, rng.uniform(0.05, 0.95, size=2) * size, rng.uniform(1.5, 5.0) * k,
                           rng.uniform(0.4, 1.5))
+
+
+def inpainted_strips(size: int, rng: np.random.Generator, config: RealismConfig) -> np.ndarray:
+    """Where burned-in lines were removed from an exported frame: (S, S) uint8, 255 on the strips to refill."""
+    mask = np.zeros((size, size), np.uint8)
+    for _ in range(count(rng, config.inpainted_strips)):
+        centre = rng.uniform(0.15, 0.85, size=2) * size
+        angle = np.radians(rng.uniform(-config.inpainted_angle_deg, config.inpainted_angle_deg))
+        direction = 2 * size * np.array([np.cos(angle), np.sin(angle)])
+        width = max(1, int(round(uniform(rng, config.inpainted_strip_px) * size / 1024)))
+        a, b = (tuple(int(v) for v in np.round(centre + sign * direction)) for sign in (-1, 1))
+        cv2.line(mask, a, b, 255, width, cv2.LINE_8)
+    return mask
 
 
 def burned_in_overlay(size: int, rng: np.random.Generator, config: RealismConfig) -> tuple[np.ndarray, np.ndarray]:

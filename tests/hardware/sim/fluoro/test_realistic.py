@@ -224,3 +224,76 @@ def test_a_dashed_wires_opaque_tip_has_the_shafts_gaps(tree, wire):
         assert hidden.any()
         # The opaque tip leaves them hidden (a wire drawn there is 70-100 darker; an edge's blur reaches ~12).
         assert _darkness_along(opaque)[hidden].max() < 40
+
+
+def _resampled(points_px, step_px):
+    """A polyline (N, 2) resampled at equal arc-length steps."""
+    arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(points_px, axis=0), axis=1))])
+    s = np.arange(0.0, arc[-1], step_px)
+    return np.stack([np.interp(s, arc, points_px[:, 0]), np.interp(s, arc, points_px[:, 1])], axis=1)
+
+
+def test_inpainted_strips_refill_only_their_pixels_and_keep_the_whole_ground_truth(tree, wire):
+    fields = {**QUIET, "wire_width_px": (3.0, 3.0), "wire_attenuation": (0.6, 0.6), "dose_photons": (300.0, 300.0),
+              "circle_probability": 0.0, "inpainted_strips": (4, 4), "inpainted_strip_px": (40.0, 40.0)}
+    plain = _renderer(tree, **fields).render(wire, contrast=False, rng=np.random.default_rng(0))["ap"]
+    renderer = _renderer(tree, **{**fields, "inpainted_probability": 1.0})
+    strips = renderer.render(wire, contrast=False, rng=np.random.default_rng(0))["ap"]
+    assert np.allclose(plain.wire_px, strips.wire_px)
+    mask = renderer.scenes["ap"].inpainted > 0
+    assert 0.02 < mask.mean() < 0.4
+    a, b = plain.image.astype(float), strips.image.astype(float)
+    assert np.array_equal(a[~mask], b[~mask])  # the same frame outside the strips
+    deep = cv2.erode(mask.astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
+    texture = np.abs(cv2.Laplacian(b, cv2.CV_64F))  # the quantum noise is gone where the strips were refilled
+    assert texture[deep].mean() < 0.5 * texture[~mask].mean()
+    assert np.abs(a - b)[deep].mean() > 2
+
+
+def test_edge_enhancement_darkens_the_dark_side_of_an_edge_and_leaves_flat_areas(tree, wire):
+    fields = {**QUIET, "circle_probability": 0.0, "vignette": (0.0, 0.0), "dose_photons": (1e6, 1e6),
+              "electronic_sigma": (0.0, 0.0), "no_wire_probability": 1.0, "phantom_probability": 1.0,
+              "window_low_pct": (0.0, 0.0), "window_high_pct": (100.0, 100.0), "gamma": (1.0, 1.0)}
+    plain = _renderer(tree, seed=2, **fields).render(wire, contrast=False, rng=np.random.default_rng(0))["ap"]
+    sharp = _renderer(tree, seed=2, **{**fields, "edge_enhance_probability": 1.0, "edge_enhance_px": (8.0, 8.0),
+                                       "edge_enhance_amount": (1.0, 1.0)}).render(
+        wire, contrast=False, rng=np.random.default_rng(0))["ap"]
+    a, b = plain.image.astype(float), sharp.image.astype(float)
+    edges = cv2.dilate((cv2.Canny(plain.image, 10, 30) > 0).astype(np.uint8), np.ones((5, 5), np.uint8)) > 0
+    assert edges.mean() > 0.01, "the phantom must have edges for this test to mean anything"
+    assert np.abs(b - a)[edges].mean() > 3 * np.abs(b - a)[~edges].mean()  # the change sits at the edges
+    assert np.percentile(b[edges], 2) < np.percentile(a[edges], 2) - 3  # and the rims get darker
+
+
+def test_water_in_the_phantoms_tubes_darkens_their_lumen(tree, wire):
+    fields = {**QUIET, "circle_probability": 0.0, "vignette": (0.0, 0.0), "dose_photons": (1e6, 1e6),
+              "no_wire_probability": 1.0, "phantom_probability": 1.0, "window_low_pct": (0.0, 0.0),
+              "window_high_pct": (100.0, 100.0), "tank_edges": (1, 1), "contrast_probability": 1.0}
+    dry = _renderer(tree, seed=4, **fields, phantom_water=(1e-6, 1e-6))  # the same draws as wet, almost no water
+    wet = _renderer(tree, seed=4, **{**fields, "phantom_water": (1.0, 1.0)})
+    lumen = dry.scenes["ap"].lumen > 0.5 * dry.scenes["ap"].lumen.max()  # the middle of the tree's tubes
+    assert lumen.mean() > 0.005
+    a = dry.scenes["ap"].attenuation[lumen]
+    b = wet.scenes["ap"].attenuation[lumen]
+    assert np.all(b >= a) and np.median(b - a) > 0.05
+
+
+@pytest.mark.parametrize("scene", ["phantom", "patient"])
+def test_contrast_darkens_the_vessels_lumen_in_views_drawn_with_it(tree, wire, scene):
+    fields = {**QUIET, "circle_probability": 0.0, "vignette": (0.0, 0.0), "dose_photons": (1e6, 1e6),
+              "no_wire_probability": 1.0, "phantom_probability": 1.0 if scene == "phantom" else 0.0,
+              "window_low_pct": (0.0, 0.0), "window_high_pct": (100.0, 100.0), "contrast_probability": 1.0}
+    renderer = _renderer(tree, seed=4, **fields)
+    assert renderer.scenes["ap"].scene == scene
+    lumen = renderer.scenes["ap"].lumen > 20.0  # chords over 20 px of the render size (256)
+    assert lumen.mean() > 0.02
+    plain, filled = (renderer.render(wire, contrast=c, rng=np.random.default_rng(0))["ap"].image.astype(float)
+                     for c in (False, True))
+    outside = renderer.scenes["ap"].lumen == 0
+
+    def lumen_contrast(image):  # how much darker the lumen is than the rest (the display window rescales both)
+        return np.median(image[outside]) - np.median(image[lumen])
+
+    assert lumen_contrast(filled) > lumen_contrast(plain) + 10
+    never = _renderer(tree, seed=4, **{**fields, "contrast_probability": 0.0})
+    assert never.scenes["ap"].lumen is None
