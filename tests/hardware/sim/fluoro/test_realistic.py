@@ -226,13 +226,6 @@ def test_a_dashed_wires_opaque_tip_has_the_shafts_gaps(tree, wire):
         assert _darkness_along(opaque)[hidden].max() < 40
 
 
-def _resampled(points_px, step_px):
-    """A polyline (N, 2) resampled at equal arc-length steps."""
-    arc = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(points_px, axis=0), axis=1))])
-    s = np.arange(0.0, arc[-1], step_px)
-    return np.stack([np.interp(s, arc, points_px[:, 0]), np.interp(s, arc, points_px[:, 1])], axis=1)
-
-
 def test_inpainted_strips_refill_only_their_pixels_and_keep_the_whole_ground_truth(tree, wire):
     fields = {**QUIET, "wire_width_px": (3.0, 3.0), "wire_attenuation": (0.6, 0.6), "dose_photons": (300.0, 300.0),
               "circle_probability": 0.0, "inpainted_strips": (4, 4), "inpainted_strip_px": (40.0, 40.0)}
