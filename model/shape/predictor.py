@@ -224,6 +224,8 @@ class ShapePredictor:
                     own, checked = self._refine_and_check(frame, network, presence, wire_grid, line_image)
                     if not trace.enters_field:
                         invalid_because = "the traced wire does not reach the X-ray field's edge"
+                    elif trace.tip_at_edge:
+                        invalid_because = "the traced line runs from the field's edge to its edge: no tip inside the field"
                     elif trace.rival_ratio >= MAX_RIVAL_RATIO:
                         invalid_because = ("ambiguous: another line enters the field about as strongly as the wire "
                                            f"({trace.rival_ratio:.0%} of its wire-map evidence)")

@@ -16,7 +16,8 @@ reaches the edge is the wire; else the path with the most evidence (`enters_fiel
 validity says so). A vessel wall, bead row or burned-in line inside the field loses to a wire that reaches
 its edge, however long it is.
 
-Its tip: the end away from the field's edge when the path enters; otherwise the end where the tip heatmap
+Its tip: the end away from the field's edge when the path enters (`tip_at_edge` when that end is at the edge
+too: a line across the field, or the wire joined with a line that crosses it, with no tip to steer by); otherwise the end where the tip heatmap
 holds clearly more mass (TIP_MASS_RATIO), else the end farther from the frame's border. The path is fitted with the tokens'
 cubic B-spline (one control point per CONTROL_SPACING_FRACTION of the frame), which the refinement then pulls
 onto the line in the image at sub-pixel precision (model/shape/refine.py).
@@ -62,6 +63,7 @@ class WireTrace:
     candidates: int = 1  # paths the wire was chosen from
     runner_up_ratio: float = 0.0  # the next candidate's evidence / this path's (0: no other candidate)
     rival_ratio: float = 0.0  # the most evident other path that also enters the field: its evidence / this path's
+    tip_at_edge: bool = False  # the tip end too lies at the field's edge: a line across the field, no tip inside it
 
 
 def trace_wire(wire_probability: np.ndarray, tip_heatmap: np.ndarray | None, size_px: int,
@@ -117,6 +119,7 @@ def trace_wire(wire_probability: np.ndarray, tip_heatmap: np.ndarray | None, siz
     path_cells = path_px / scale
     if line_image is not None:
         path_px = settle_tip(line_image, extend_tip(line_image, path_px, field_inside))
+    tip_at_edge = bool(enters and _at(edge_cells, path_px[0] / scale) <= reach)
     try:
         fit = fit_polyline(path_px, max_control_points=max_tokens, image_size_px=(size_px, size_px),
                            tolerance_px=scale, control_spacing_px=CONTROL_SPACING_FRACTION * size_px)
@@ -127,7 +130,8 @@ def trace_wire(wire_probability: np.ndarray, tip_heatmap: np.ndarray | None, siz
     return WireTrace(path_px=path_px, tokens=curve_to_tokens(fit.curve, (size_px, size_px)).astype(np.float32),
                      length_px=float(arc_lengths(path_px)[-1]), tip_from=tip_from,
                      mean_probability=float(probability[rows, cols].mean()), enters_field=bool(enters),
-                     candidates=len(paths), runner_up_ratio=float(runner_up), rival_ratio=float(rival))
+                     candidates=len(paths), runner_up_ratio=float(runner_up), rival_ratio=float(rival),
+                     tip_at_edge=tip_at_edge)
 
 
 def _grown_to_edge(line_image: LineImage, scored: list, scale: float, field_inside: np.ndarray | None,

@@ -101,6 +101,13 @@ def test_the_field_edge_is_the_detector_circle_when_one_is_given():
     assert on_circle.enters_field and np.linalg.norm(on_circle.path_px[0] - wire[-1]) < 8
 
 
+def test_a_line_from_edge_to_edge_has_its_tip_at_the_edge_and_an_entering_wire_does_not():
+    across = np.stack([np.linspace(0, 511, 100), 150 + 60 * np.sin(np.linspace(0, np.pi, 100))], axis=1)
+    trace = trace_wire(_map_of(across, 128, 512), None, 512)
+    assert trace.enters_field and trace.tip_at_edge
+    assert not trace_wire(_map_of(_arc(512), 128, 512), None, 512).tip_at_edge
+
+
 def test_a_faint_stretch_between_two_strong_ones_stays_one_wire():
     wire = np.stack([np.linspace(0, 400, 100), np.full(100, 200.0)], axis=1)
     grid = _map_of(wire, 128, 512)
@@ -172,6 +179,13 @@ def test_map_model_calls_two_equally_strong_entering_lines_ambiguous():
     prediction = _map_predictor().predict(np.minimum(_frame_with(wire), _frame_with(twin)))  # same noise: seed 0
     assert not prediction.valid and prediction.reason.startswith("ambiguous: another line enters the field")
     assert _map_predictor().predict(_frame_with(wire)).valid
+
+
+def test_map_model_calls_a_line_across_the_field_invalid_for_want_of_a_tip():
+    across = np.stack([np.linspace(0, 255, 60), 90 + 40 * np.sin(np.linspace(0, np.pi, 60))], axis=1)
+    prediction = _map_predictor().predict(_frame_with(across))
+    assert not prediction.valid and prediction.reason.startswith("the traced line runs from the field's edge to its edge")
+    assert np.median(_distance_to(prediction.curve_px, across)) < 2.5  # the curve is still reported, on the line
 
 
 def test_map_model_calls_a_frame_without_wire_invalid_with_the_reason():
