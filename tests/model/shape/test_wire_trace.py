@@ -62,15 +62,29 @@ def test_a_trace_inside_the_field_takes_its_tip_from_a_clear_heatmap_else_from_t
     assert by_border.tip_from == "border" and np.linalg.norm(by_border.path_px[0] - wire[0]) < 8
 
 
-def test_a_wire_entering_at_the_field_edge_wins_over_a_longer_line_inside_the_field():
+def test_a_wire_entering_at_the_field_edge_wins_over_a_line_inside_up_to_twice_as_long():
     wire = np.stack([np.linspace(0, 150, 40), np.full(40, 100.0)], axis=1)  # from the left border, 150 px
-    inner = np.stack([np.linspace(120, 440, 80), np.full(80, 300.0)], axis=1)  # 320 px, well inside
+    inner = np.stack([np.linspace(120, 400, 80), np.full(80, 300.0)], axis=1)  # 280 px, well inside
     both = np.maximum(_map_of(wire, 128, 512), _map_of(inner, 128, 512))
     trace = trace_wire(both, None, 512)
     assert trace.enters_field and trace.candidates == 2 and trace.runner_up_ratio > 1.5
     assert np.linalg.norm(trace.path_px[0] - wire[-1]) < 8  # the tip: the end away from the edge
     alone = trace_wire(_map_of(inner, 128, 512), None, 512)
     assert not alone.enters_field and alone.candidates == 1
+    longer = np.stack([np.linspace(60, 480, 100), np.full(100, 300.0)], axis=1)  # 420 px: more than twice
+    assert not trace_wire(np.maximum(_map_of(wire, 128, 512), _map_of(longer, 128, 512)), None, 512).enters_field
+
+
+def test_the_tip_heatmap_picks_between_entering_lines_of_similar_evidence():
+    upper = np.stack([np.linspace(0, 300, 60), np.full(60, 120.0)], axis=1)
+    lower = np.stack([np.linspace(0, 260, 50), np.full(50, 380.0)], axis=1)  # a little less evident
+    grid = np.maximum(_map_of(upper, 128, 512), _map_of(lower, 128, 512))
+    assert np.linalg.norm(trace_wire(grid, None, 512).path_px[0] - upper[-1]) < 8
+    heat = np.full((128, 128), 1e-6)
+    end = (lower[-1] / 4).astype(int)
+    heat[end[1], end[0]] = 1.0  # the tip CNN puts the tip at the lower line's inner end
+    trace = trace_wire(grid, heat / heat.sum(), 512)
+    assert trace.enters_field and np.linalg.norm(trace.path_px[0] - lower[-1]) < 8
 
 
 def test_a_second_line_entering_the_field_is_a_rival_in_proportion_to_its_evidence():
