@@ -16,7 +16,8 @@ first is the wire when it enters; otherwise the GROW_CANDIDATES first are follow
 ends (model/shape/wire_extend.py: the map often loses a faint wire before the edge), and the first that then
 reaches the edge is the wire; else the first (`enters_field` False: the prediction's validity says so).
 Ranked this way on simulator validation frames (80 views of 40 anatomies), the path on the true wire was
-chosen in 183 of the 381 frames where the map held one, against 131 when every entering path came first.
+chosen in 184 of the 381 frames where the map held one, against 131 when every entering path came first
+(on the older 12 views: 87 of 222 against 72).
 
 Its tip: the end away from the field's edge when the path enters (`tip_at_edge` when that end is at the edge
 too: a line across the field, or the wire joined with a line that crosses it, with no tip to steer by); otherwise the end where the tip heatmap
