@@ -148,17 +148,8 @@ class GrblRobot(GrblLink, Robot):
             self._changed.notify_all()
         self._notice(reason)
 
-    def _on_serial_lost(self, error: object) -> None:
-        lost = self._fault is None
-        super()._on_serial_lost(error)
-        if lost and self._fault is not None:
-            self._lose_position(f"robot connection lost: position unknown ({self._fault})")
-
-    def _fail_silent(self, reason: str) -> None:
-        lost = self._fault is None
-        super()._fail_silent(reason)
-        if lost and self._fault is not None:
-            self._lose_position(f"robot connection lost: position unknown ({self._fault})")
+    def _faulted(self) -> None:
+        self._lose_position(f"robot connection lost: position unknown ({self._fault})")
 
     def _on_board_state(self, state: str) -> None:
         if state not in ("Idle", "Jog", "Run") and self._host_queue:

@@ -264,11 +264,16 @@ class GrblLink(GrblReceiver):
         self.settings[number] = float(value)
 
     # ------------------------------------------------------------------ faults
+    def _faulted(self) -> None:
+        """Called under the lock the moment a fault is set, so that whoever reads the state after it sees
+        everything that goes with the fault (the driver: the position is lost)."""
+
     def _on_serial_lost(self, error: object) -> None:
         with self._changed:
             if self._fault is not None:
                 return
             self._fault = f"serial connection lost on {self.port}: {error}"
+            self._faulted()
             self._drop_queued_motion()
             self._event(self._fault)
             self._connected = False
@@ -291,6 +296,7 @@ class GrblLink(GrblReceiver):
             if self._fault is not None:
                 return
             self._fault = f"GRBL on {self.port} is not answering: {reason}"
+            self._faulted()
             self._event(self._fault)
             self._drop_queued_motion()
             self._connected = False
