@@ -55,6 +55,8 @@ DEFAULT_REFINE = RefineConfig()  # frozen: safe to share
 
 CURVE_SAMPLES = 200
 MAX_RIVAL_RATIO = 0.5  # a second entering path of the wire map with this share of the wire's evidence: ambiguous
+MAX_CONTINUATION_FRACTION = 20 / 1024  # a fainter line going on this far past a traced tip (share of the frame): the
+#   tip may lie further on (simulator validation frames: 1 of 35 good valid predictions, 29 of 136 bad ones)
 
 
 @dataclass(frozen=True)
@@ -226,6 +228,9 @@ class ShapePredictor:
                         invalid_because = "the traced wire does not reach the X-ray field's edge"
                     elif trace.tip_at_edge:
                         invalid_because = "the traced line runs from the field's edge to its edge: no tip inside the field"
+                    elif trace.continues_px >= MAX_CONTINUATION_FRACTION * self.image_size_px:
+                        invalid_because = ("the tip may lie further on: a fainter line continues past it "
+                                           f"({trace.continues_px * width / self.image_size_px:.0f} px)")
                     elif trace.rival_ratio >= MAX_RIVAL_RATIO:
                         invalid_because = ("ambiguous: another line enters the field about as strongly as the wire "
                                            f"({trace.rival_ratio:.0%} of its wire-map evidence)")

@@ -10,6 +10,9 @@ coasts straight on, for at most MAX_GAP_PX, and the steps since the last support
 runs out. It stops at the X-ray field's edge, where it would cross the path itself, or after
 MAX_EXTEND_FRACTION of the frame side.
 
+`continuation_px` measures how far a fainter line (CONTINUE_Z, gaps up to CONTINUE_GAP_PX) goes on past a tip:
+the predictor calls a traced wire invalid when it does (model/shape/predictor.py, MAX_CONTINUATION_FRACTION).
+
 The tip is then settled where the line ends (`settle_tip`): along the wire's heading, within +-END_SEARCH_PX
 of the tracked tip, the end is where the line response (the best within +-END_LATERAL_PX of the axis) last
 holds END_LEVEL of its level on the path just behind the tip (END_REFERENCE_PX). The map's 4 px cells and
@@ -36,6 +39,8 @@ HEADING_PX = 10.0  # the starting heading: from this far back along the path to 
 SELF_DISTANCE_PX = 4.0  # a step this close to the path (bar its last HEADING_PX) would loop back: stop
 EDGE_MARGIN_PX = 3.0  # steps need this much room to the frame border
 TURN_COST_Z = 0.5  # score lost by the widest turn
+CONTINUE_Z = 4.0  # continuation_px: a line this faint past the tip still counts
+CONTINUE_GAP_PX = 24.0
 END_SEARCH_PX = 10.0
 END_STEP_PX = 0.5
 END_LATERAL_PX = 1.5  # a bent tip leaves the straight axis by about this much within END_SEARCH_PX
@@ -44,9 +49,11 @@ END_REFERENCE_PX = ((4.0, 10.0), (10.0, 18.0))  # stretches of the path behind t
 #   level is the stronger one's (a tip past the line's end leaves the first partly off the line)
 
 
-def extend_tip(image: LineImage, path_px: np.ndarray, inside: np.ndarray | None = None) -> np.ndarray:
+def extend_tip(image: LineImage, path_px: np.ndarray, inside: np.ndarray | None = None, min_z: float = EXTEND_Z,
+               max_gap_px: float = MAX_GAP_PX) -> np.ndarray:
     """(K, 2) tip-first path -> the path with the tracked stretch prepended (tip first still); `inside`: the
-    (S, S) bool X-ray field (field_of_view.field_mask), the whole frame when None."""
+    (S, S) bool X-ray field (field_of_view.field_mask), the whole frame when None; `min_z`, `max_gap_px`: the
+    line response a step needs and the unsupported run bridged."""
     path = np.asarray(path_px, np.float64)
     if len(path) < 2:
         return path
@@ -66,11 +73,11 @@ def extend_tip(image: LineImage, path_px: np.ndarray, inside: np.ndarray | None 
         normals = np.stack([-directions[:, 1], directions[:, 0]], axis=1)[:, None]  # (T, 1, 2)
         z = _line_z(image, samples, normals).mean(axis=1)  # (T,)
         best = int(np.argmax(z - TURN_COST_Z * np.abs(turns) / np.radians(MAX_TURN_DEG)))
-        if z[best] >= EXTEND_Z:
+        if z[best] >= min_z:
             heading, since_support = directions[best], 0.0
         else:
             since_support += STEP_PX
-            if since_support > MAX_GAP_PX:
+            if since_support > max_gap_px:
                 break
         step = point + STEP_PX * heading
         if not _room(step, inside, width, height):
@@ -83,6 +90,14 @@ def extend_tip(image: LineImage, path_px: np.ndarray, inside: np.ndarray | None 
     if keep <= 0:
         return path
     return np.vstack([np.asarray(added[:keep])[::-1], path])
+
+
+def continuation_px(image: LineImage, path_px: np.ndarray, inside: np.ndarray | None = None) -> float:
+    """How far a fainter line (CONTINUE_Z, gaps up to CONTINUE_GAP_PX) goes on past the path's tip, in px: a tip
+    the tracker stopped at may not be where the wire ends."""
+    path = np.asarray(path_px, np.float64)
+    grown = extend_tip(image, path, inside, min_z=CONTINUE_Z, max_gap_px=CONTINUE_GAP_PX)
+    return float(arc_lengths(grown)[-1] - arc_lengths(path)[-1])
 
 
 def settle_tip(image: LineImage, path_px: np.ndarray) -> np.ndarray:

@@ -38,7 +38,7 @@ from model.shape.bspline import MAX_CONTROL_POINTS, SplineFitError, curve_to_tok
 from model.shape.field_of_view import edge_distance_px
 from model.shape.line_support import LineImage
 from model.shape.real_truth import far_end_first, group_paths
-from model.shape.wire_extend import extend_tip, settle_tip
+from model.shape.wire_extend import continuation_px, extend_tip, settle_tip
 
 THRESHOLD = 0.5  # wire probability of a wire cell
 LOW_THRESHOLD = 0.25  # a cell this probable joins the wire where it touches a wire cell (hysteresis)
@@ -69,6 +69,7 @@ class WireTrace:
     runner_up_ratio: float = 0.0  # the next candidate's evidence / this path's (0: no other candidate)
     rival_ratio: float = 0.0  # the most evident other path that also enters the field: its evidence / this path's
     tip_at_edge: bool = False  # the tip end too lies at the field's edge: a line across the field, no tip inside it
+    continues_px: float = 0.0  # a fainter line goes on this far past the tip (wire_extend.continuation_px)
 
 
 def trace_wire(wire_probability: np.ndarray, tip_heatmap: np.ndarray | None, size_px: int,
@@ -130,6 +131,7 @@ def trace_wire(wire_probability: np.ndarray, tip_heatmap: np.ndarray | None, siz
     if line_image is not None:
         path_px = settle_tip(line_image, extend_tip(line_image, path_px, field_inside))
     tip_at_edge = bool(enters and _at(edge_cells, path_px[0] / scale) <= reach)
+    continues = continuation_px(line_image, path_px, field_inside) if line_image is not None else 0.0
     try:
         fit = fit_polyline(path_px, max_control_points=max_tokens, image_size_px=(size_px, size_px),
                            tolerance_px=scale, control_spacing_px=CONTROL_SPACING_FRACTION * size_px)
@@ -141,7 +143,7 @@ def trace_wire(wire_probability: np.ndarray, tip_heatmap: np.ndarray | None, siz
                      length_px=float(arc_lengths(path_px)[-1]), tip_from=tip_from,
                      mean_probability=float(probability[rows, cols].mean()), enters_field=bool(enters),
                      candidates=len(paths), runner_up_ratio=float(runner_up), rival_ratio=float(rival),
-                     tip_at_edge=tip_at_edge)
+                     tip_at_edge=tip_at_edge, continues_px=continues)
 
 
 def _grown_to_edge(line_image: LineImage, scored: list, scale: float, field_inside: np.ndarray | None,

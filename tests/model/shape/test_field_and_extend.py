@@ -7,7 +7,7 @@ import numpy as np
 from model.shape.field_of_view import edge_distance_px, field_mask
 from model.shape.line_support import LineImage
 from model.shape.refine import RefineConfig
-from model.shape.wire_extend import MAX_GAP_PX, extend_tip, settle_tip
+from model.shape.wire_extend import MAX_GAP_PX, continuation_px, extend_tip, settle_tip
 
 
 def _circle_frame(size: int = 512, radius: float = 230.0, seed: int = 0) -> np.ndarray:
@@ -111,3 +111,14 @@ def test_settle_tip_leaves_a_path_over_no_line_alone():
     wire = _wire()
     path = wire[:150][::-1]
     assert np.array_equal(settle_tip(_image(_line_frame(np.zeros((2, 2)) - 50)), path), path)
+
+
+def test_continuation_measures_the_line_past_a_tip_the_tracker_stopped_at_and_nothing_past_a_real_end():
+    wire = np.stack([np.linspace(20, 420, 401), np.full(401, 250.0)], axis=1)  # straight, 1 px apart
+    gap = _line_frame(wire[:200]) + _line_frame(wire[226:], seed=2) - _line_frame(np.zeros((2, 2)) - 50, seed=3)
+    image = _image(gap)  # a 26 px gap: more than the tracker bridges, less than the continuation does
+    stopped = extend_tip(image, wire[:150][::-1])
+    assert np.linalg.norm(stopped[0] - wire[199]) < MAX_GAP_PX / 2
+    assert continuation_px(image, stopped) > 150  # on past the gap to the line's end (~200 px)
+    whole = _image(_line_frame(wire))
+    assert continuation_px(whole, wire[::-1]) < 6  # the tip is where the line ends

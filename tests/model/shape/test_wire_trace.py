@@ -202,6 +202,16 @@ def test_map_model_calls_a_line_across_the_field_invalid_for_want_of_a_tip():
     assert np.median(_distance_to(prediction.curve_px, across)) < 2.5  # the curve is still reported, on the line
 
 
+def test_map_model_calls_a_wire_invalid_when_a_line_goes_on_past_its_tip_across_a_gap():
+    first = np.stack([np.linspace(0, 110, 40), np.full(40, 128.0)], axis=1)  # from the left border
+    second = np.stack([np.linspace(162, 220, 20), np.full(20, 128.0)], axis=1)  # 52 px on, past a gap
+    frame = np.minimum(_frame_with(first), _frame_with(second))
+    prediction = _map_predictor().predict(frame)
+    assert not prediction.valid and prediction.reason.startswith("the tip may lie further on"), prediction.reason
+    whole = _map_predictor().predict(_frame_with(np.vstack([first, second])))
+    assert whole.valid, whole.reason
+
+
 def test_map_model_calls_a_frame_without_wire_invalid_with_the_reason():
     prediction = _map_predictor().predict(_frame_with(np.zeros((0, 2))))
     assert not prediction.valid and prediction.reason.startswith("no wire in the wire map")
