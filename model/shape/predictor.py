@@ -49,7 +49,7 @@ from model.shape.line_support import LineImage
 from model.shape.network import Generation
 from model.shape.refine import RefineConfig, refine_tokens
 from model.shape.validity import judge, sigmoid, to_frame, wire_probability_map
-from model.shape.wire_trace import trace_wire
+from model.shape.wire_trace import WireTrace, trace_wire
 
 DEFAULT_REFINE = RefineConfig()  # frozen: safe to share
 
@@ -78,6 +78,7 @@ class ShapePrediction:
     presence: float | None = None  # sigmoid(presence_logit): a wire in the frame; None without a wire head
     wire_map: np.ndarray | None = None  # (H, W) float32 wire probability in the input frame; None without a wire head
     support: float | None = None  # share of the curve on a thin dark line (validity.py); None when not checked
+    trace: WireTrace | None = None  # the wire-map trace of a curve_source "wire_map" model (model frame px)
 
 
 def to_gray_unit(image: np.ndarray) -> np.ndarray:
@@ -209,6 +210,7 @@ class ShapePredictor:
             wire_grid = None if wire_logits is None else wire_probability_map(wire_logits[i])
             network, eos_confidence = tokens[i, :n], float(eos[i, n - 1])
             invalid_because = None  # a verdict that comes before the curve's own rules
+            trace = None
             if traced:
                 frame = batch[i, 0].float().cpu().numpy()  # (S, S) in [-1, 1]
                 line_image = LineImage.of(frame, self.refine or DEFAULT_REFINE)  # the tracker's and the check's
@@ -239,7 +241,7 @@ class ShapePredictor:
             prediction = self._one(own, eos_confidence, (height, width), pooled[i], generation, i, attention,
                                    checked, wire_grid if traced else None, invalid_because, attention_hw)
             results.append(replace(prediction, presence=presence, wire_map=None if wire_grid is None
-                                   else to_frame(wire_grid, (height, width))))
+                                   else to_frame(wire_grid, (height, width)), trace=trace))
         elapsed_ms = (time.perf_counter() - start) * 1000.0 / len(images)
         return [_with_latency(r, elapsed_ms) for r in results]
 

@@ -15,9 +15,9 @@ TIP_MASS_FLOOR): a thin dark line lights the map wherever it is, the tip CNN say
 first is the wire when it enters; otherwise the GROW_CANDIDATES first are followed along the image at both
 ends (model/shape/wire_extend.py: the map often loses a faint wire before the edge), and the first that then
 reaches the edge is the wire; else the first (`enters_field` False: the prediction's validity says so).
-Ranked this way on simulator validation frames (80 views of 40 anatomies), the path on the true wire was
-chosen in 184 of the 381 frames where the map held one, against 131 when every entering path came first
-(on the older 12 views: 87 of 222 against 72).
+Ranked this way on simulator validation frames (80 views of 40 anatomies), the path on the true wire is
+chosen in 167 of the 381 frames where the map holds one, against 127 when every entering path came first (on
+the older 12 views: 83 of 222 against 72; `python -m benchmarks.trace_choice`).
 
 Its tip: the end away from the field's edge when the path enters (`tip_at_edge` when that end is at the edge
 too: a line across the field, or the wire joined with a line that crosses it, with no tip to steer by); otherwise the end where the tip heatmap
@@ -70,6 +70,8 @@ class WireTrace:
     rival_ratio: float = 0.0  # the most evident other path that also enters the field: its evidence / this path's
     tip_at_edge: bool = False  # the tip end too lies at the field's edge: a line across the field, no tip inside it
     continues_px: float = 0.0  # a fainter line goes on this far past the tip (wire_extend.continuation_px)
+    candidates_px: tuple = ()  # every (K, 2) path of the map the wire was chosen from, in rank order, model px
+    chosen: int = 0  # the wire's index in candidates_px
 
 
 def trace_wire(wire_probability: np.ndarray, tip_heatmap: np.ndarray | None, size_px: int,
@@ -143,7 +145,8 @@ def trace_wire(wire_probability: np.ndarray, tip_heatmap: np.ndarray | None, siz
                      length_px=float(arc_lengths(path_px)[-1]), tip_from=tip_from,
                      mean_probability=float(probability[rows, cols].mean()), enters_field=bool(enters),
                      candidates=len(paths), runner_up_ratio=float(runner_up), rival_ratio=float(rival),
-                     tip_at_edge=tip_at_edge, continues_px=continues)
+                     tip_at_edge=tip_at_edge, continues_px=continues,
+                     candidates_px=tuple(item[2] * scale for item in scored), chosen=chosen)
 
 
 def _grown_to_edge(line_image: LineImage, scored: list, scale: float, field_inside: np.ndarray | None,

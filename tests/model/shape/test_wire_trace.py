@@ -93,6 +93,9 @@ def test_a_second_line_entering_the_field_is_a_rival_in_proportion_to_its_eviden
     inner = np.stack([np.linspace(150, 400, 50), np.full(50, 250.0)], axis=1)  # does not enter: no rival
     trace = trace_wire(np.maximum(_map_of(wire, 128, 512), _map_of(rival, 128, 512)), None, 512)
     assert np.linalg.norm(trace.path_px[0] - wire[-1]) < 8 and trace.rival_ratio == pytest.approx(0.8, abs=0.08)
+    assert len(trace.candidates_px) == 2  # both kept, in rank order, the chosen one named
+    assert np.median(_distance_to(trace.candidates_px[trace.chosen], wire)) < 4
+    assert np.median(_distance_to(trace.candidates_px[1 - trace.chosen], rival)) < 4
     assert trace_wire(np.maximum(_map_of(wire, 128, 512), _map_of(inner, 128, 512)), None, 512).rival_ratio == 0
 
 

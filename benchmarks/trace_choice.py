@@ -1,0 +1,95 @@
+"""Which of a wire-map model's lines is the wire: does the map hold a path on the true wire, and does the tracer
+choose it? On an annotated dataset (CVAT XML + images: a simulated set made with `splineformer simulate`).
+
+    python -m benchmarks.trace_choice real_val2 --checkpoint WORK/wire3/last.safetensors --json
+
+A candidate path (model/shape/wire_trace.py: the map's paths the wire is chosen from) is "on the wire" when its
+median distance to the true wire is within ON_WIRE_PX of a 1024-wide frame. Reported over the frames with a
+wire: how many hold a candidate on the wire (`map_holds_wire`), how many the tracer chose one of those in
+(`chosen_on_wire`), and how far down its ranking the first candidate on the wire stood (`rank_of_wire`, 0 =
+chosen). Only for models whose curve comes from the map (`curve_source: "wire_map"`, the real preset).
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import json
+from pathlib import Path
+
+import numpy as np
+
+from common.polyline import arc_lengths, resample_even
+
+ON_WIRE_PX = 10.0  # of a 1024-wide frame
+
+
+def median_distance_px(path_px: np.ndarray, truth_px: np.ndarray) -> float:
+    """Median distance of a (K, 2) path's points to the (N, 2) true wire polyline (sampled about 1 px apart)."""
+    dense = resample_even(truth_px, int(np.ceil(arc_lengths(truth_px)[-1])) + 2)
+    return float(np.median(np.min(np.linalg.norm(np.asarray(path_px)[:, None] - dense[None], axis=2), axis=1)))
+
+
+def wire_rank(candidates_px: list[np.ndarray], truth_px: np.ndarray, on_wire_px: float) -> int | None:
+    """Index of the first candidate (rank order) within `on_wire_px` of the true wire, None when none is."""
+    for index, path in enumerate(candidates_px):
+        if median_distance_px(path, truth_px) <= on_wire_px:
+            return index
+    return None
+
+
+def run(data: Path, checkpoint: str | None, limit: int | None) -> dict:
+    import torch
+
+    from common.formats.cvat import read_cvat
+    from model.shape.predictor import ShapePredictor
+    from model.shape.real_eval import read_image
+
+    torch.set_num_threads(1)
+    predictor = ShapePredictor.load(checkpoint)
+    if getattr(predictor.config, "curve_source", "decoder") != "wire_map":
+        raise ValueError(f"{predictor.checkpoint_path}: its curve does not come from a wire map (curve_source "
+                         f"{getattr(predictor.config, 'curve_source', 'decoder')!r}); nothing to choose from")
+    annotations = [a for a in read_cvat(data / "annotations.xml") if len(a.points_px) >= 2]
+    if limit:
+        annotations = annotations[::max(1, len(annotations) // limit)][:limit]
+    counts, ranks = collections.Counter(), collections.Counter()
+    for annotation in annotations:
+        image = read_image(data / annotation.name)
+        prediction = predictor.predict(image, attention=False)
+        counts["frames"] += 1
+        trace = prediction.trace
+        if trace is None:
+            counts["no_trace"] += 1
+            continue
+        to_input = image.shape[1] / predictor.image_size_px
+        candidates = [path * to_input for path in trace.candidates_px]
+        on_wire_px = ON_WIRE_PX * image.shape[1] / 1024.0
+        rank = wire_rank(candidates, annotation.points_px, on_wire_px)
+        if rank is None:
+            continue
+        counts["map_holds_wire"] += 1
+        counts["chosen_on_wire"] += median_distance_px(candidates[trace.chosen], annotation.points_px) <= on_wire_px
+        ranks[str(rank) if rank < 3 else "3+"] += 1
+    return {"data": str(data), "checkpoint": str(predictor.checkpoint_path), "wire_frames": counts["frames"],
+            "no_trace": counts["no_trace"], "map_holds_wire": counts["map_holds_wire"],
+            "chosen_on_wire": counts["chosen_on_wire"], "rank_of_wire": dict(sorted(ranks.items()))}
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("data", type=Path, help="dataset folder (annotations.xml + images)")
+    parser.add_argument("--checkpoint", default=None, help="shape checkpoint with curve_source wire_map")
+    parser.add_argument("--limit", type=int, default=None, help="at most this many frames, spread over the set")
+    parser.add_argument("--json", action="store_true", help="one JSON object")
+    args = parser.parse_args(argv)
+    try:
+        result = run(args.data, args.checkpoint, args.limit)
+    except ValueError as error:
+        parser.exit(2, f"trace_choice: {error}\n")
+    print(json.dumps(result) if args.json else json.dumps(result, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
