@@ -12,13 +12,12 @@ chosen). Only for models whose curve comes from the map (`curve_source: "wire_ma
 
 from __future__ import annotations
 
-import argparse
 import collections
-import json
 from pathlib import Path
 
 import numpy as np
 
+from benchmarks.dataset_cli import dataset_main
 from common.polyline import arc_lengths, resample_even
 
 ON_WIRE_PX = 10.0  # of a 1024-wide frame
@@ -77,18 +76,7 @@ def run(data: Path, checkpoint: str | None, limit: int | None) -> dict:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("data", type=Path, help="dataset folder (annotations.xml + images)")
-    parser.add_argument("--checkpoint", default=None, help="shape checkpoint with curve_source wire_map")
-    parser.add_argument("--limit", type=int, default=None, help="at most this many frames, spread over the set")
-    parser.add_argument("--json", action="store_true", help="one JSON object")
-    args = parser.parse_args(argv)
-    try:
-        result = run(args.data, args.checkpoint, args.limit)
-    except ValueError as error:
-        parser.exit(2, f"trace_choice: {error}\n")
-    print(json.dumps(result) if args.json else json.dumps(result, indent=2))
-    return 0
+    return dataset_main(run, __doc__, "shape checkpoint with curve_source wire_map", argv)
 
 
 if __name__ == "__main__":

@@ -11,13 +11,12 @@ true wire within GOOD_CURVE_PX, "wrong" when its curve's median distance exceeds
 
 from __future__ import annotations
 
-import argparse
 import collections
-import json
 from pathlib import Path
 
 import numpy as np
 
+from benchmarks.dataset_cli import dataset_main
 from common.polyline import arc_lengths, resample_even
 
 GOOD_TIP_PX = 20.0
@@ -82,15 +81,7 @@ def run(data: Path, checkpoint: str | None, limit: int | None) -> dict:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("data", type=Path, help="dataset folder (annotations.xml + images)")
-    parser.add_argument("--checkpoint", default=None, help="shape checkpoint (default: the shipped one)")
-    parser.add_argument("--limit", type=int, default=None, help="at most this many frames, spread over the set")
-    parser.add_argument("--json", action="store_true", help="one JSON object")
-    args = parser.parse_args(argv)
-    result = run(args.data, args.checkpoint, args.limit)
-    print(json.dumps(result) if args.json else json.dumps(result, indent=2))
-    return 0
+    return dataset_main(run, __doc__, "shape checkpoint (default: the shipped one)", argv)
 
 
 if __name__ == "__main__":

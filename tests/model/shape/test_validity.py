@@ -275,8 +275,10 @@ def test_a_network_with_a_wire_head_gives_presence_and_wire_map():
 
 def test_shape_prediction_keeps_its_old_constructor():
     fields = [f.name for f in dataclasses.fields(ShapePrediction)]
-    assert fields[-3:] == ["presence", "wire_map", "support"]
-    assert all(f.default is None for f in dataclasses.fields(ShapePrediction)[-3:])
+    first_new = fields.index("presence")
+    assert first_new == 12  # the first release's twelve fields keep their places; every one after them is optional
+    assert fields[first_new:first_new + 3] == ["presence", "wire_map", "support"]
+    assert all(f.default is None for f in dataclasses.fields(ShapePrediction)[first_new:])
 
 
 # ---------------------------------------------------------------- the shipped model on simulator frames
