@@ -20,9 +20,9 @@ chosen in 167 of the 381 frames where the map holds one, against 127 when every 
 the older 12 views: 83 of 222 against 72; `python -m benchmarks.trace_choice`).
 
 Its tip: the end away from the field's edge when the path enters (`tip_at_edge` when that end is at the edge
-too: a line across the field, or the wire joined with a line that crosses it, with no tip to steer by); otherwise the end where the tip heatmap
-holds clearly more mass (TIP_MASS_RATIO), else the end farther from the frame's border. The path is fitted with the tokens'
-cubic B-spline (one control point per CONTROL_SPACING_FRACTION of the frame), which the refinement then pulls
+too: a line across the field, or the wire joined with a line that crosses it, with no tip to steer by);
+otherwise the end where the tip heatmap holds clearly more mass (TIP_MASS_RATIO), else the end farther from the
+frame's border. The path is fitted with the tokens' cubic B-spline (one control point per CONTROL_SPACING_FRACTION of the frame), which the refinement then pulls
 onto the line in the image at sub-pixel precision (model/shape/refine.py).
 """
 
