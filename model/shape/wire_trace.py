@@ -22,8 +22,9 @@ the older 12 views: 83 of 222 against 72; `python -m benchmarks.trace_choice`).
 Its tip: the end away from the field's edge when the path enters (`tip_at_edge` when that end is at the edge
 too: a line across the field, or the wire joined with a line that crosses it, with no tip to steer by);
 otherwise the end where the tip heatmap holds clearly more mass (TIP_MASS_RATIO), else the end farther from the
-frame's border. The path is fitted with the tokens' cubic B-spline (one control point per CONTROL_SPACING_FRACTION of the frame), which the refinement then pulls
-onto the line in the image at sub-pixel precision (model/shape/refine.py).
+frame's border. The path is fitted with the tokens' cubic B-spline (one control point per
+CONTROL_SPACING_FRACTION of the frame), which the refinement then pulls onto the line in the image at sub-pixel
+precision (model/shape/refine.py).
 """
 
 from __future__ import annotations
