@@ -18,15 +18,9 @@ from pathlib import Path
 import numpy as np
 
 from benchmarks.dataset_cli import dataset_main
-from common.polyline import arc_lengths, resample_even
+from benchmarks.validity_on_dataset import median_distance_px
 
 ON_WIRE_PX = 10.0  # of a 1024-wide frame
-
-
-def median_distance_px(path_px: np.ndarray, truth_px: np.ndarray) -> float:
-    """Median distance of a (K, 2) path's points to the (N, 2) true wire polyline (sampled about 1 px apart)."""
-    dense = resample_even(truth_px, int(np.ceil(arc_lengths(truth_px)[-1])) + 2)
-    return float(np.median(np.min(np.linalg.norm(np.asarray(path_px)[:, None] - dense[None], axis=2), axis=1)))
 
 
 def wire_rank(candidates_px: list[np.ndarray], truth_px: np.ndarray, on_wire_px: float) -> int | None:
@@ -46,9 +40,10 @@ def run(data: Path, checkpoint: str | None, limit: int | None) -> dict:
 
     torch.set_num_threads(1)
     predictor = ShapePredictor.load(checkpoint)
-    if getattr(predictor.config, "curve_source", "decoder") != "wire_map":
+    source = getattr(predictor.config, "curve_source", "decoder")
+    if source != "wire_map":
         raise ValueError(f"{predictor.checkpoint_path}: its curve does not come from a wire map (curve_source "
-                         f"{getattr(predictor.config, 'curve_source', 'decoder')!r}); nothing to choose from")
+                         f"{source!r}); nothing to choose from")
     annotations = [a for a in read_cvat(data / "annotations.xml") if len(a.points_px) >= 2]
     if limit:
         annotations = annotations[::max(1, len(annotations) // limit)][:limit]

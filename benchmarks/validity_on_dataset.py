@@ -24,12 +24,15 @@ GOOD_CURVE_PX = 5.0
 WRONG_CURVE_PX = 20.0
 
 
+def median_distance_px(points_px: np.ndarray, truth_px: np.ndarray) -> float:
+    """Median distance of (K, 2) points to the (N, 2) true wire polyline (sampled about 1 px apart)."""
+    dense = resample_even(truth_px, int(np.ceil(arc_lengths(truth_px)[-1])) + 2)
+    return float(np.median(np.min(np.linalg.norm(np.asarray(points_px)[:, None] - dense[None], axis=2), axis=1)))
+
+
 def score(curve_px: np.ndarray, tip_px: np.ndarray, truth_px: np.ndarray) -> tuple[float, float]:
     """(tip error, median distance of the curve to the true wire), in the frame's px."""
-    tip = float(np.linalg.norm(np.asarray(tip_px) - truth_px[0]))
-    dense = resample_even(truth_px, int(np.ceil(arc_lengths(truth_px)[-1])) + 2)  # about 1 px apart
-    d = np.min(np.linalg.norm(np.asarray(curve_px)[:, None] - dense[None], axis=2), axis=1)
-    return tip, float(np.median(d))
+    return float(np.linalg.norm(np.asarray(tip_px) - truth_px[0])), median_distance_px(curve_px, truth_px)
 
 
 def run(data: Path, checkpoint: str | None, limit: int | None) -> dict:

@@ -118,9 +118,9 @@ def trace_wire(wire_probability: np.ndarray, tip_heatmap: np.ndarray | None, siz
             (chosen, path_px), enters = grown, True
     if not enters:
         path_cells, tip_from = far_end_first(path_cells, cells, cells), "border"
-        if tip_heatmap is not None:
-            near_start = _mass_near(np.asarray(tip_heatmap, np.float64), path_cells[0])
-            near_end = _mass_near(np.asarray(tip_heatmap, np.float64), path_cells[-1])
+        if heatmap is not None:
+            near_start = _mass_near(heatmap, path_cells[0])
+            near_end = _mass_near(heatmap, path_cells[-1])
             if near_end > TIP_MASS_RATIO * near_start:
                 path_cells, tip_from = path_cells[::-1].copy(), "heatmap"
             elif near_start > TIP_MASS_RATIO * near_end:

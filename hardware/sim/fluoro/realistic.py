@@ -200,7 +200,7 @@ class RealisticRenderer:
             gain *= np.clip((r - dist) / 3.0, 0.0, 1.0)
         rows, cols = np.nonzero(dist <= r)
         pick = rng.choice(len(rows), size=min(len(rows), 20000), replace=False)
-        # Drawn last, and nothing when off, nothing so the frames of an older config's seed stay the same.
+        # Drawn last, and nothing drawn when off, so the frames of an older config's seed stay the same.
         inpainted = inpainted_strips(size, rng, cfg) \
             if cfg.inpainted_probability > 0 and rng.random() < cfg.inpainted_probability else None
         if rng.random() >= cfg.contrast_probability:
