@@ -117,8 +117,8 @@ class GrblRobot(GrblLink, Robot):
             if jump:
                 self._origin = [m - c for m, c in zip(mpos, self._carry, strict=True)]
                 self._planned = list(mpos)
+                self._write_realtime(JOG_CANCEL)  # whatever GRBL still runs, stop it: before the loss is reported
                 self._lose_position(f"robot reset: position unknown (position jumped without a command: {jump})")
-                self._write_realtime(JOG_CANCEL)  # whatever GRBL still runs, stop it
         if self._planned is None:
             self._planned = list(mpos)
         self._reported = list(mpos)

@@ -88,7 +88,8 @@ def test_position_jump_without_a_banner_is_detected_and_stops_the_board(fake, ro
     eventually(lambda: "position jumped" in lost(robot))
     assert lost(robot).startswith("robot reset: position unknown")
     assert "X 4.000 -> 0.000 mm" in lost(robot)
-    assert JOG_CANCEL in fake.received_realtime()
+    # Written before the loss is reported; the fake board reads it off the pty a moment later.
+    eventually(lambda: JOG_CANCEL in fake.received_realtime(), timeout=2.0, message="no jog cancel sent")
     assert not robot.status().position_known
 
 
